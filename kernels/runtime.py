@@ -1,0 +1,166 @@
+"""Backend choice and torch <-> Warp / Taichi hand-off, shared by every kernel.
+
+Rules (see DESIGN.md):
+- the backend follows the input tensor's device: a CUDA tensor runs on CUDA, a CPU tensor on CPU;
+  nothing is moved to another device behind the caller's back;
+- Warp and Taichi are initialised lazily, once per process, and never re-initialised when the user
+  already started them (a second ``ti.init`` would destroy the user's fields);
+- Warp's kernel cache lives in a writable place: ``WARP_CACHE_PATH`` when set, else Warp's default
+  when writable, else a per-user folder under the system temp directory.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from typing import Iterable, Sequence
+
+import torch
+
+__all__ = [
+    "warp", "taichi", "warp_device", "to_warp", "launch",
+    "check_tensor", "check_same_device", "check_positive",
+]
+
+_warp_module = None
+_cuda_stream_cache: dict = {}
+
+
+def _writable(path: str) -> bool:
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, ".write-probe")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+        return True
+    except OSError:
+        return False
+
+
+def warp():
+    """The ``warp`` module, initialised once (quiet banner, writable kernel cache)."""
+    global _warp_module
+    if _warp_module is not None:
+        return _warp_module
+    import warp as wp
+    from warp._src import context as _wp_context
+
+    if getattr(_wp_context, "runtime", None) is None:  # the user has not called wp.init() yet
+        cache = os.environ.get("WARP_CACHE_PATH")
+        if not cache:
+            default = wp.config.kernel_cache_dir or os.path.join(
+                os.path.expanduser("~"), ".cache", "warp")
+            if not _writable(default):
+                default = os.path.join(tempfile.gettempdir(), f"warp-cache-{os.getuid()}")
+            cache = default
+        wp.config.kernel_cache_dir = cache
+        wp.config.log_level = wp.LOG_WARNING
+        wp.init()
+    _warp_module = wp
+    return wp
+
+
+def taichi(device: torch.device | str | None = None):
+    """The ``taichi`` module, initialised once if the user has not done so.
+
+    The arch is ``ti.cuda`` when CUDA is available (CPU tensors are then copied by taichi, which
+    works but costs a copy), else ``ti.cpu``; never ``ti.gpu``, which crashes without a GPU.
+    """
+    import taichi as ti
+
+    if ti.lang.impl.get_runtime().prog is None:
+        wants_cuda = torch.cuda.is_available() and (
+            device is None or torch.device(device).type == "cuda")
+        ti.init(arch=ti.cuda if wants_cuda else ti.cpu, log_level=ti.WARN,
+                offline_cache=True, default_ip=ti.i32, default_fp=ti.f32)
+    return ti
+
+
+def warp_device(device: torch.device | str) -> str:
+    """Warp's name for a torch device: ``"cpu"`` or ``"cuda:N"``."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+    if device.type == "cpu":
+        return "cpu"
+    raise ValueError(f"unsupported device {device}: kernels run on 'cpu' or 'cuda'")
+
+
+def to_warp(tensor: torch.Tensor, dtype=None):
+    """Zero-copy Warp view of a torch tensor (detached, so torch's autograd state is untouched)."""
+    wp = warp()
+    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False)
+
+
+def _stream_for(device: torch.device):
+    wp = warp()
+    if device.type != "cuda":
+        return None
+    torch_stream = torch.cuda.current_stream(device)
+    key = (device.index, torch_stream.cuda_stream)
+    stream = _cuda_stream_cache.get(key)
+    if stream is None:
+        stream = wp.stream_from_torch(torch_stream)
+        _cuda_stream_cache[key] = stream
+    return stream
+
+
+def launch(kernel, dim, inputs: Sequence, device: torch.device | str) -> None:
+    """Launch a Warp kernel on torch's current stream of ``device``.
+
+    ``inputs`` may mix torch tensors (viewed zero-copy with their natural Warp dtype), Warp arrays
+    and scalars.
+    """
+    wp = warp()
+    device = torch.device(device)
+    args = [to_warp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+    wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=_stream_for(device))
+
+
+# --------------------------------------------------------------------------------------------
+# argument checks: every public kernel validates its inputs with these, so errors read alike
+
+
+def check_tensor(name: str, value, *, ndim: int | None = None, last_dim: int | None = None,
+                 shape_tail: Sequence[int] | None = None, dtypes: Iterable[torch.dtype] | None = None,
+                 floating: bool = False, finite: bool = False) -> torch.Tensor:
+    """Validate a tensor argument; raise ``TypeError`` / ``ValueError`` naming it."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if ndim is not None and value.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(value.shape)}")
+    if last_dim is not None and (value.dim() == 0 or value.shape[-1] != last_dim):
+        raise ValueError(f"{name} must have a last dimension of {last_dim}, got shape {tuple(value.shape)}")
+    if shape_tail is not None and tuple(value.shape[-len(shape_tail):]) != tuple(shape_tail):
+        raise ValueError(f"{name} must have shape [..., {', '.join(map(str, shape_tail))}], "
+                         f"got {tuple(value.shape)}")
+    if floating and not value.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got {value.dtype}")
+    if dtypes is not None:
+        dtypes = tuple(dtypes)
+        if value.dtype not in dtypes:
+            raise TypeError(f"{name} must have dtype in {[str(d) for d in dtypes]}, got {value.dtype}")
+    if finite and value.numel() and not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return value
+
+
+def check_same_device(**tensors: torch.Tensor | None) -> torch.device:
+    """All given tensors (None ignored) must share one device; returns it."""
+    named = [(k, v) for k, v in tensors.items() if v is not None]
+    device = named[0][1].device
+    for k, v in named[1:]:
+        if v.device != device:
+            raise ValueError(f"{k} is on {v.device} but {named[0][0]} is on {device}; "
+                             "move them to one device")
+    return device
+
+
+def check_positive(name: str, value: float) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}") from None
+    if not value > 0 or value == float("inf"):
+        raise ValueError(f"{name} must be a positive finite number, got {value}")
+    return value
