@@ -1,0 +1,194 @@
+"""Greedy non-maximum suppression for axis-aligned boxes and wall quads, plus box IoU.
+
+Both NMS flavours share one scheme (as mmcv's GPU NMS): a parallel Warp kernel writes, for every
+score-sorted candidate ``i``, a bit mask of the later candidates ``j > i`` it suppresses; one serial
+Warp kernel then walks the candidates in score order and keeps those no kept candidate suppresses.
+The serial walk touches only the mask rows of kept candidates.
+"""
+from __future__ import annotations
+
+import torch
+
+from .runtime import check_positive, check_same_device, check_tensor, launch, warp
+
+wp = warp()
+
+_MODES = ("bev", "3d")
+
+
+@wp.func
+def _overlap(lo_a: float, hi_a: float, lo_b: float, hi_b: float) -> float:
+    return wp.max(wp.min(hi_a, hi_b) - wp.max(lo_a, lo_b), 0.0)
+
+
+@wp.func
+def _box_iou(boxes: wp.array2d(dtype=wp.float32), i: int, j: int, use_z: int) -> float:
+    inter = float(1.0)
+    vol_i = float(1.0)
+    vol_j = float(1.0)
+    n_axes = 2 + use_z
+    for a in range(n_axes):
+        hi = 0.5 * boxes[i, 3 + a]
+        hj = 0.5 * boxes[j, 3 + a]
+        inter *= _overlap(boxes[i, a] - hi, boxes[i, a] + hi, boxes[j, a] - hj, boxes[j, a] + hj)
+        vol_i *= boxes[i, 3 + a]
+        vol_j *= boxes[j, 3 + a]
+    union = vol_i + vol_j - inter
+    if union <= 0.0:
+        return 0.0
+    return inter / union
+
+
+@wp.kernel
+def _box_suppression_mask(boxes: wp.array2d(dtype=wp.float32), labels: wp.array(dtype=wp.int32),
+                          iou_threshold: float, use_z: int, mask: wp.array2d(dtype=wp.int64)):
+    i, word = wp.tid()
+    n = boxes.shape[0]
+    bits = wp.int64(0)
+    first = wp.max(word * 64, i + 1)
+    last = wp.min(word * 64 + 64, n)
+    for j in range(first, last):
+        if labels[i] == labels[j]:
+            if _box_iou(boxes, i, j, use_z) > iou_threshold:
+                bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
+    mask[i, word] = bits
+
+
+@wp.kernel
+def _wall_suppression_mask(quads: wp.array3d(dtype=wp.float32), radius: float,
+                           mask: wp.array2d(dtype=wp.int64)):
+    i, word = wp.tid()
+    n = quads.shape[0]
+    bits = wp.int64(0)
+    first = wp.max(word * 64, i + 1)
+    last = wp.min(word * 64 + 64, n)
+    r2 = radius * radius
+    for j in range(first, last):
+        close = int(1)
+        for c in range(4):
+            dx = quads[i, c, 0] - quads[j, c, 0]
+            dy = quads[i, c, 1] - quads[j, c, 1]
+            dz = quads[i, c, 2] - quads[j, c, 2]
+            if dx * dx + dy * dy + dz * dz > r2:
+                close = 0
+        if close == 1:
+            bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
+    mask[i, word] = bits
+
+
+@wp.kernel
+def _greedy_walk(mask: wp.array2d(dtype=wp.int64), removed: wp.array(dtype=wp.int64),
+                 keep: wp.array(dtype=wp.int32), n_keep: wp.array(dtype=wp.int32)):
+    n = mask.shape[0]
+    n_words = mask.shape[1]
+    count = int(0)
+    for i in range(n):
+        word = i // 64
+        if (removed[word] >> wp.int64(i - word * 64)) & wp.int64(1) == wp.int64(0):
+            keep[count] = i
+            count += 1
+            for w in range(word, n_words):
+                removed[w] = removed[w] | mask[i, w]
+    n_keep[0] = count
+
+
+def _greedy(order: torch.Tensor, mask_kernel, inputs: list, device: torch.device) -> torch.Tensor:
+    """Run a suppression-mask kernel on score-sorted candidates, then the serial greedy walk."""
+    n = order.shape[0]
+    n_words = (n + 63) // 64
+    mask = torch.empty(n, n_words, dtype=torch.int64, device=device)
+    launch(mask_kernel, (n, n_words), inputs + [mask], device)
+    removed = torch.zeros(n_words, dtype=torch.int64, device=device)
+    keep = torch.empty(n, dtype=torch.int32, device=device)
+    n_keep = torch.zeros(1, dtype=torch.int32, device=device)
+    launch(_greedy_walk, 1, [mask, removed, keep, n_keep], device)
+    return order.index_select(0, keep[: int(n_keep.item())].long())
+
+
+def _check_scores(scores, n: int) -> None:
+    check_tensor("scores", scores, ndim=1, floating=True, finite=True)
+    if scores.shape[0] != n:
+        raise ValueError(f"scores has {scores.shape[0]} entries but there are {n} candidates")
+
+
+def nms_boxes(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | None,
+              iou_threshold: float, mode: str = "bev") -> torch.Tensor:
+    """Greedy NMS of axis-aligned boxes.
+
+    Args:
+        boxes: float [K,6] ``(cx, cy, cz, dx, dy, dz)``, metres.
+        scores: float [K]; ties keep the lower index first.
+        labels: int [K] or None; with labels, only boxes of one label suppress each other.
+        iou_threshold: a box is dropped when its IoU with a kept box is ``> iou_threshold``.
+        mode: ``"bev"`` (x-y IoU, TUN3D's and mmcv's ``nms3d_normal``) or ``"3d"``.
+
+    Returns:
+        int64 [k] indices of kept boxes, by descending score.
+    """
+    check_tensor("boxes", boxes, ndim=2, last_dim=6, floating=True, finite=True)
+    _check_scores(scores, boxes.shape[0])
+    if labels is not None:
+        check_tensor("labels", labels, ndim=1, dtypes=(torch.int32, torch.int64))
+        if labels.shape[0] != boxes.shape[0]:
+            raise ValueError(f"labels has {labels.shape[0]} entries but boxes has {boxes.shape[0]}")
+    if mode not in _MODES:
+        raise ValueError(f"mode must be 'bev' or '3d', got {mode!r}")
+    iou_threshold = float(iou_threshold)
+    device = check_same_device(boxes=boxes, scores=scores, labels=labels)
+    if boxes.shape[0] == 0:
+        return torch.empty(0, dtype=torch.int64, device=device)
+    order = torch.argsort(scores, descending=True, stable=True)
+    sorted_boxes = boxes.index_select(0, order).float().contiguous()
+    sorted_labels = (torch.zeros(order.shape[0], dtype=torch.int32, device=device) if labels is None
+                     else labels.index_select(0, order).to(torch.int32))
+    return _greedy(order, _box_suppression_mask,
+                   [sorted_boxes, sorted_labels, iou_threshold, int(mode == "3d")], device)
+
+
+def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch.Tensor:
+    """TUN3D's wall NMS: drop a quad whose four corners are all within ``radius`` (metres) of the
+    index-aligned corners of a kept, higher-scoring quad.
+
+    Args:
+        quads: float [K,4,3] wall corners ``[a_bottom, b_bottom, a_top, b_top]``.
+        scores: float [K].
+        radius: metres (> 0).
+
+    Returns:
+        int64 [k] indices of kept quads, by descending score.
+    """
+    check_tensor("quads", quads, ndim=3, shape_tail=(4, 3), floating=True, finite=True)
+    _check_scores(scores, quads.shape[0])
+    radius = check_positive("radius", radius)
+    device = check_same_device(quads=quads, scores=scores)
+    if quads.shape[0] == 0:
+        return torch.empty(0, dtype=torch.int64, device=device)
+    order = torch.argsort(scores, descending=True, stable=True)
+    sorted_quads = quads.index_select(0, order).float().contiguous()
+    return _greedy(order, _wall_suppression_mask, [sorted_quads, radius], device)
+
+
+def box_iou(a: torch.Tensor, b: torch.Tensor, mode: str = "3d") -> torch.Tensor:
+    """Pairwise IoU of axis-aligned boxes, differentiable.
+
+    Args:
+        a: float [A,6], b: float [B,6] ``(cx, cy, cz, dx, dy, dz)``.
+        mode: ``"3d"`` (volume IoU) or ``"bev"`` (x-y area IoU).
+
+    Returns:
+        float [A,B].
+    """
+    check_tensor("a", a, ndim=2, last_dim=6, floating=True)
+    check_tensor("b", b, ndim=2, last_dim=6, floating=True)
+    check_same_device(a=a, b=b)
+    if mode not in _MODES:
+        raise ValueError(f"mode must be 'bev' or '3d', got {mode!r}")
+    axes = 3 if mode == "3d" else 2
+    ca, sa = a[:, None, :axes], a[:, None, 3:3 + axes]
+    cb, sb = b[None, :, :axes], b[None, :, 3:3 + axes]
+    lo = torch.maximum(ca - sa / 2, cb - sb / 2)
+    hi = torch.minimum(ca + sa / 2, cb + sb / 2)
+    inter = (hi - lo).clamp(min=0).prod(-1)
+    union = sa.prod(-1) + sb.prod(-1) - inter
+    return torch.where(union > 0, inter / union.clamp(min=torch.finfo(union.dtype).tiny),
+                       torch.zeros_like(inter))
