@@ -9,6 +9,8 @@ so that every voxel sums its points in a fixed order (bitwise deterministic on C
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .runtime import check_positive, check_same_device, check_tensor, launch, warp
@@ -97,16 +99,15 @@ class _VoxelMean(torch.autograd.Function):
         return (grad_out * scale).index_select(0, inverse), None, None, None, None
 
 
-def _cell_keys(cells: torch.Tensor, batch: torch.Tensor) -> torch.Tensor:
-    """Pack (batch, x, y, z) integer cells [N,4] into unique non-negative int64 keys (mixed radix)."""
-    lo = cells.amin(0)
-    extent = cells.amax(0) - lo + 1
-    total_bits = sum(int(e).bit_length() for e in extent.tolist())
-    if total_bits > 62:
+def _cell_keys(cells: torch.Tensor, lo: list[int], hi: list[int]) -> torch.Tensor:
+    """Pack integer cells [N,4] ``(batch, x, y, z)`` with per-column bounds into unique
+    non-negative int64 keys (mixed radix)."""
+    extent = [h - l + 1 for l, h in zip(lo, hi)]
+    if sum(e.bit_length() for e in extent) > 62:
         raise ValueError("points span too many voxels to be keyed in 64 bits "
-                         f"(extent {extent.tolist()} voxels per (batch, x, y, z)); "
+                         f"(extent {extent} voxels per (batch, x, y, z)); "
                          "use a larger voxel_size or split the cloud")
-    shifted = cells - lo
+    shifted = cells - torch.tensor(lo, dtype=torch.int64, device=cells.device)
     key = shifted[:, 0]
     for axis in range(1, 4):
         key = key * extent[axis] + shifted[:, axis]
@@ -131,7 +132,7 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
         coords int32 [M,4] ``(batch, x, y, z)`` in voxel units, ordered by each voxel's first point;
         feats [M,C] reduced features; inverse int64 [N] voxel index of every point.
     """
-    check_tensor("points", points, ndim=2, last_dim=3, floating=True, finite=True)
+    check_tensor("points", points, ndim=2, last_dim=3, floating=True)
     voxel_size = check_positive("voxel_size", voxel_size)
     if reduce not in ("mean", "first", "random"):
         raise ValueError(f"reduce must be 'mean', 'first' or 'random', got {reduce!r}")
@@ -144,8 +145,6 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
         check_tensor("batch", batch, ndim=1, dtypes=(torch.int32, torch.int64))
         if batch.shape[0] != n:
             raise ValueError(f"batch has {batch.shape[0]} entries but points has {n}")
-        if n and int(batch.min()) < 0:
-            raise ValueError("batch indices must be non-negative")
     device = check_same_device(points=points, features=features, batch=batch)
     values = points if features is None else features
 
@@ -154,14 +153,20 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
                 values.new_empty(0, values.shape[1]),
                 torch.empty(0, dtype=torch.int64, device=device))
 
-    cells = torch.floor(points.double() / voxel_size)
-    if float(cells.abs().max()) > _INT32_MAX:
+    batch_col = (torch.zeros(n, 1, dtype=torch.float64, device=device) if batch is None
+                 else batch.to(torch.float64)[:, None])
+    cells = torch.cat([batch_col, torch.floor(points.double() / voxel_size)], dim=1)
+    # one host transfer validates everything: NaN/inf propagate into the bounds
+    lo, hi = torch.stack([cells.amin(0), cells.amax(0)]).cpu().tolist()
+    if not all(map(math.isfinite, lo + hi)):
+        raise ValueError("points contains NaN or infinite values")
+    if lo[0] < 0:
+        raise ValueError("batch indices must be non-negative")
+    if max(map(abs, lo[1:] + hi[1:])) > _INT32_MAX:
         raise ValueError("voxel coordinates overflow int32: points are too far from the origin "
                          "for this voxel_size")
-    batch_col = (torch.zeros(n, dtype=torch.int64, device=device) if batch is None
-                 else batch.to(torch.int64))
-    cells = torch.cat([batch_col[:, None], cells.to(torch.int64)], dim=1)
-    keys = _cell_keys(cells, batch_col)
+    cells = cells.to(torch.int64)
+    keys = _cell_keys(cells, [int(v) for v in lo], [int(v) for v in hi])
 
     if reduce == "random":
         priority = torch.randperm(n, generator=generator, device="cpu").to(device, torch.int32)
