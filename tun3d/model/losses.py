@@ -1,0 +1,104 @@
+"""TUN3D losses: sigmoid focal, axis-aligned DIoU, wall L1, and how they are reduced over a batch.
+
+Reduction (the released code's ``loss_by_feat``): every sample's terms are first multiplied by its
+dataset's weights, then
+
+- ``cls_bbox_loss``   = sum of focal terms over all locations, classes and samples / #box positives;
+- ``bbox_loss``       = mean over all positive locations of the batch of ``1 - DIoU``;
+- ``cls_layout_loss`` = sum of wall focal terms of the samples that have wall positives / #wall positives;
+- ``layout_loss``     = mean over wall positives of the summed L1 of the wall parameters.
+
+Divergence from the reference: a batch with no positives divides by 1 instead of 0 (the reference
+gives inf/NaN); a term with no positives is an exact zero that stays in the autograd graph.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .boxes import box_to_corners
+
+__all__ = ["sigmoid_focal_loss", "diou_loss", "wall_l1_loss", "SceneLossTerms", "reduce_losses"]
+
+
+def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
+                       gamma: float = 2.0) -> torch.Tensor:
+    """Element-wise sigmoid focal loss ``-alpha_t (1 - p_t)^gamma log p_t`` (mmdet ``FocalLoss``).
+
+    Args:
+        logits: float [N,C].
+        targets: int [N] in ``0..C``; ``C`` means background (all C columns negative).
+    Returns:
+        float32 [N,C].
+    """
+    n_cls = logits.shape[1]
+    logits = logits.float()
+    onehot = F.one_hot(targets.long(), n_cls + 1)[:, :n_cls].to(logits.dtype)
+    p = logits.sigmoid()
+    p_t = p * onehot + (1 - p) * (1 - onehot)
+    alpha_t = alpha * onehot + (1 - alpha) * (1 - onehot)
+    bce = F.binary_cross_entropy_with_logits(logits, onehot, reduction="none")
+    return alpha_t * (1 - p_t).pow(gamma) * bce
+
+
+def diou_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Axis-aligned DIoU loss ``1 - IoU + |c_p - c_t|^2 / diag^2`` of paired boxes.
+
+    Args: pred, target float [P,6] ``(cx,cy,cz,dx,dy,dz)``. ``diag`` is the diagonal of the smallest
+    box enclosing both; the union is clamped at ``eps``. Returns float32 [P].
+    """
+    p, t = box_to_corners(pred.float()), box_to_corners(target.float())
+    lo, hi = torch.maximum(p[:, :3], t[:, :3]), torch.minimum(p[:, 3:], t[:, 3:])
+    inter = (hi - lo).clamp(min=0).prod(dim=1)
+    vol_p = (p[:, 3:] - p[:, :3]).prod(dim=1)
+    vol_t = (t[:, 3:] - t[:, :3]).prod(dim=1)
+    iou = inter / (vol_p + vol_t - inter).clamp(min=eps)
+    centre2 = ((pred[:, :3].float() - target[:, :3].float()) ** 2).sum(dim=1)
+    enclose = torch.maximum(p[:, 3:], t[:, 3:]) - torch.minimum(p[:, :3], t[:, :3])
+    diag2 = (enclose ** 2).sum(dim=1).clamp(min=eps)
+    return 1 - iou + centre2 / diag2
+
+
+def wall_l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Summed L1 over wall parameters: [P,n], [P,n] -> float32 [P] (for "bev": |d a|+|d b|+|d h|)."""
+    return (pred.float() - target.float()).abs().sum(dim=1)
+
+
+class SceneLossTerms:
+    """One sample's weighted loss terms before the batch reduction.
+
+    ``det_cls``: focal terms summed (scalar); ``det_pos``: #box positives; ``det_reg``: [P] DIoU
+    losses of the positives; the same three for walls.
+    """
+    __slots__ = ("det_cls", "det_pos", "det_reg", "layout_cls", "layout_pos", "layout_reg")
+
+    def __init__(self, det_cls, det_pos, det_reg, layout_cls, layout_pos, layout_reg):
+        self.det_cls, self.det_pos, self.det_reg = det_cls, int(det_pos), det_reg
+        self.layout_cls, self.layout_pos, self.layout_reg = layout_cls, int(layout_pos), layout_reg
+
+
+def _mean_or_zero(parts, anchor):
+    parts = [p for p in parts if p.numel()]
+    return torch.cat(parts).mean() if parts else anchor * 0.0
+
+
+def reduce_losses(terms: list, anchor: torch.Tensor) -> dict:
+    """Batch reduction of per-sample terms (see the module docstring).
+
+    ``anchor`` is any scalar of the graph (e.g. the sum of the outputs) used to make zeros that keep
+    the graph. Returns ``{"cls_bbox_loss", "bbox_loss", "cls_layout_loss", "layout_loss", "loss"}``,
+    float32 scalars; ``"loss"`` is their sum.
+    """
+    anchor = anchor.float()
+    det_pos = sum(t.det_pos for t in terms)
+    layout_pos = sum(t.layout_pos for t in terms)
+    cls_bbox = sum((t.det_cls for t in terms), anchor * 0.0) / max(det_pos, 1)
+    cls_layout = sum((t.layout_cls for t in terms if t.layout_pos > 0), anchor * 0.0) / max(layout_pos, 1)
+    out = {
+        "cls_bbox_loss": cls_bbox,
+        "bbox_loss": _mean_or_zero([t.det_reg for t in terms], anchor),
+        "cls_layout_loss": cls_layout,
+        "layout_loss": _mean_or_zero([t.layout_reg for t in terms], anchor),
+    }
+    out["loss"] = sum(out.values())
+    return out

@@ -1,0 +1,77 @@
+"""Inference decoding of one scene: detections and walls (TUN3D ``predict_by_feat``)."""
+from __future__ import annotations
+
+import torch
+
+import kernels
+
+from .boxes import decode_boxes
+from .configs import InferenceConfig
+from .walls import WallParameterization
+
+__all__ = ["postprocess_detections", "postprocess_walls", "walls_to_boxes"]
+
+
+def postprocess_detections(locations: torch.Tensor, reg: torch.Tensor, logits: torch.Tensor,
+                           cfg: InferenceConfig):
+    """Boxes of one scene from the detection head's outputs (all levels concatenated).
+
+    sigmoid -> top ``cfg.nms_pre`` locations by max class score -> for each class, the locations
+    scoring ``> cfg.score_thr`` -> per-class axis-aligned BEV NMS at ``cfg.iou_thr``. A location may
+    give boxes of several classes. No cap on the number of boxes.
+
+    Args:
+        locations: float [L,3] metres; reg: float [L,6] raw regression; logits: float [L,C] (the
+        scene's dataset classes only).
+    Returns:
+        boxes float32 [K,6], scores float32 [K], labels int64 [K], by descending score.
+    """
+    scores = logits.float().sigmoid()
+    if cfg.nms_pre > 0 and scores.shape[0] > cfg.nms_pre:
+        keep = scores.max(dim=1).values.topk(cfg.nms_pre).indices
+        locations, reg, scores = locations[keep], reg[keep], scores[keep]
+    boxes = decode_boxes(locations.float(), reg.float())
+    loc_idx, labels = torch.nonzero(scores > cfg.score_thr, as_tuple=True)
+    cand_boxes, cand_scores = boxes[loc_idx], scores[loc_idx, labels]
+    kept = kernels.nms_boxes(cand_boxes.contiguous(), cand_scores.contiguous(), labels,
+                             cfg.iou_thr, mode="bev")
+    return cand_boxes[kept], cand_scores[kept], labels[kept]
+
+
+def walls_to_boxes(quads: torch.Tensor, thickness: float) -> torch.Tensor:
+    """Axis-aligned boxes [W,6] around wall quads [W,4,3]; x and y extents are at least
+    ``thickness`` metres (Structured3D's second wall NMS)."""
+    lo, hi = quads.min(dim=1).values, quads.max(dim=1).values
+    size = hi - lo
+    size[:, :2] = size[:, :2].clamp(min=thickness)
+    return torch.cat([0.5 * (lo + hi), size], dim=1)
+
+
+def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.Tensor,
+                      param: WallParameterization, cfg: InferenceConfig):
+    """Walls of one scene from the layout head's outputs.
+
+    sigmoid -> top ``cfg.nms_pre_layout`` -> ``> cfg.score_thr_layout`` -> greedy corner NMS
+    (``kernels.nms_walls``, radius ``cfg.nms_radius``) -> if ``cfg.iou_thr_layout`` is set, 3D-IoU
+    NMS of the walls' thickened boxes.
+
+    Args:
+        locations: float [M,D] layout locations (metres); raw: float [M,n] raw wall regression;
+        logits: float [M] or [M,1].
+    Returns:
+        walls float32 [W,4,3] ``[a_bottom, b_bottom, a_top, b_top]``, scores float32 [W], descending.
+    """
+    scores = logits.float().reshape(-1).sigmoid()
+    quads = param.decode_raw(raw.float(), locations.float())
+    if cfg.nms_pre_layout > 0 and scores.shape[0] > cfg.nms_pre_layout:
+        keep = scores.topk(cfg.nms_pre_layout).indices
+        quads, scores = quads[keep], scores[keep]
+    keep = scores > cfg.score_thr_layout
+    quads, scores = quads[keep].contiguous(), scores[keep].contiguous()
+    kept = kernels.nms_walls(quads, scores, cfg.nms_radius)
+    quads, scores = quads[kept], scores[kept]
+    if cfg.iou_thr_layout is not None and quads.shape[0]:
+        kept = kernels.nms_boxes(walls_to_boxes(quads, cfg.wall_box_thickness), scores, None,
+                                 cfg.iou_thr_layout, mode="3d")
+        quads, scores = quads[kept], scores[kept]
+    return quads, scores
