@@ -12,22 +12,9 @@ from scipy.optimize import linear_sum_assignment
 from shapely.geometry import Polygon
 
 import kernels
+from tun3d.io.arrays import as_array
 
 STRUCTURED3D_CLASSES = ("wall", "door", "window")
-
-
-def _array(value, name, dtype, tail):
-    """numpy view of `value` (numpy or torch) with shape [K, *tail]; raises ValueError otherwise."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    arr = np.asarray(value, dtype=dtype)
-    if arr.size == 0:
-        arr = arr.reshape((0, *tail))
-    if arr.ndim != 1 + len(tail) or arr.shape[1:] != tuple(tail):
-        raise ValueError(f"{name} must have shape [K{''.join(f', {t}' for t in tail)}], got {arr.shape}")
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains non-finite values")
-    return arr
 
 
 def _key(thr):
@@ -69,11 +56,11 @@ def detection_map(preds, gts, iou_thresholds=(0.25, 0.5), class_names=None, nan_
     thresholds = [float(t) for t in iou_thresholds]
     scenes = []
     for i, (pred, gt) in enumerate(zip(preds, gts)):
-        pb = _array(pred["boxes"], f"preds[{i}]['boxes']", np.float64, (6,))
-        ps = _array(pred["scores"], f"preds[{i}]['scores']", np.float64, ())
-        pl = _array(pred["labels"], f"preds[{i}]['labels']", np.int64, ())
-        gb = _array(gt["boxes"], f"gts[{i}]['boxes']", np.float64, (6,))
-        gl = _array(gt["labels"], f"gts[{i}]['labels']", np.int64, ())
+        pb = as_array(pred["boxes"], f"preds[{i}]['boxes']", np.float64, (6,))
+        ps = as_array(pred["scores"], f"preds[{i}]['scores']", np.float64, ())
+        pl = as_array(pred["labels"], f"preds[{i}]['labels']", np.int64, ())
+        gb = as_array(gt["boxes"], f"gts[{i}]['boxes']", np.float64, (6,))
+        gl = as_array(gt["labels"], f"gts[{i}]['labels']", np.int64, ())
         if not len(pb) == len(ps) == len(pl):
             raise ValueError(f"preds[{i}]: boxes, scores and labels differ in length")
         if len(gb) != len(gl):
@@ -179,9 +166,9 @@ def layout_f1(preds, gts, dist_threshold=0.4, rule="tun3d", count_floor_and_ceil
     thr = float(dist_threshold)
     tp = fp = npos = 0
     for i, (pred, gt) in enumerate(zip(preds, gts)):
-        quads = _array(pred["walls"], f"preds[{i}]['walls']", np.float64, (4, 3))
-        remaining = list(_array(gt["walls"], f"gts[{i}]['walls']", np.float64, (4, 3)))
-        horizontal = _array(gt.get("horizontal", np.zeros((0, 4, 3))), f"gts[{i}]['horizontal']",
+        quads = as_array(pred["walls"], f"preds[{i}]['walls']", np.float64, (4, 3))
+        remaining = list(as_array(gt["walls"], f"gts[{i}]['walls']", np.float64, (4, 3)))
+        horizontal = as_array(gt.get("horizontal"), f"gts[{i}]['horizontal']",
                             np.float64, (4, 3))
         n_eval = int(gt.get("n_quads_eval", len(remaining) + len(horizontal)))
         if skip_empty and not remaining and n_eval == 0:
@@ -255,8 +242,8 @@ def structured3d_f1(preds, gts, thresholds=(0.25, 0.5), parallel_deg=5.0, dist_t
     for i, (pred, gt) in enumerate(zip(preds, gts)):
         for c in STRUCTURED3D_CLASSES:
             name = c + "s"
-            pq = _array(pred.get(name, np.zeros((0, 4, 3))), f"preds[{i}][{name!r}]", np.float64, (4, 3))
-            gq = _array(gt.get(name, np.zeros((0, 4, 3))), f"gts[{i}][{name!r}]", np.float64, (4, 3))
+            pq = as_array(pred.get(name), f"preds[{i}][{name!r}]", np.float64, (4, 3))
+            gq = as_array(gt.get(name), f"gts[{i}][{name!r}]", np.float64, (4, 3))
             if not len(pq) and not len(gq):
                 continue                                # masked scene for this class
             iou = np.array([[thin_quad_iou(p, g, parallel_deg, dist_tolerance) for g in gq]
@@ -282,7 +269,7 @@ def structured3d_f1(preds, gts, thresholds=(0.25, 0.5), parallel_deg=5.0, dist_t
 def thin_boxes_to_quads(boxes):
     """Door/window AABBs [K,6] -> quads [K,4,3] in the box's mid-plane across its thinner horizontal
     axis (TUN3D's conversion of predicted door/window boxes for `structured3d_f1`)."""
-    boxes = _array(boxes, "boxes", np.float64, (6,))
+    boxes = as_array(boxes, "boxes", np.float64, (6,))
     c, half = boxes[:, :3], boxes[:, 3:] / 2
     along = np.where(half[:, 0] >= half[:, 1], 0, 1)       # the wider horizontal axis
     u = np.zeros((len(boxes), 3))

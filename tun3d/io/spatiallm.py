@@ -11,6 +11,8 @@ import re
 
 import numpy as np
 
+from tun3d.io.arrays import as_array
+
 _LINE = re.compile(r"^([A-Za-z_]\w*)\s*=\s*([A-Za-z]+)\s*\((.*)\)$")
 _MARKERS = ("<|layout_s|>", "<|layout_e|>")
 _BAD_NAME = re.compile(r"[\s,()=]")
@@ -21,15 +23,6 @@ def _fmt(value, decimals):
     text = f"{round(float(value), decimals):.{decimals}f}".rstrip("0")
     text = text + "0" if text.endswith(".") else text
     return "0.0" if text == "-0.0" else text
-
-
-def _quads(name, value):
-    arr = np.zeros((0, 4, 3)) if value is None else np.asarray(value, dtype=np.float64)
-    if arr.ndim != 3 or arr.shape[1:] != (4, 3):
-        raise ValueError(f"{name} must have shape [K, 4, 3], got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains non-finite values")
-    return arr
 
 
 def _height(quads):
@@ -56,17 +49,14 @@ def format_layout(walls, boxes=None, labels=None, class_names=None, doors=None, 
     doors [D,4,3] / windows [Wi,4,3] quads in a wall plane, each attached to the wall whose bottom
     segment is nearest to its centre in xy (width = bottom-edge length, height = mean vertical extent).
     """
-    walls = _quads("walls", walls)
-    doors, windows = _quads("doors", doors), _quads("windows", windows)
-    boxes = np.zeros((0, 6)) if boxes is None else np.asarray(boxes, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] != 6:
-        raise ValueError(f"boxes must have shape [B, 6], got {boxes.shape}")
-    labels = np.zeros(0, dtype=np.int64) if labels is None else np.asarray(labels).reshape(-1)
-    if len(labels) != len(boxes):
-        raise ValueError(f"labels has {len(labels)} entries for {len(boxes)} boxes")
-    yaw = np.zeros(len(boxes)) if box_yaw is None else np.asarray(box_yaw, dtype=np.float64).reshape(-1)
-    if len(yaw) != len(boxes):
-        raise ValueError(f"box_yaw has {len(yaw)} entries for {len(boxes)} boxes")
+    walls = as_array(walls, "walls", np.float64, (4, 3))
+    doors = as_array(doors, "doors", np.float64, (4, 3))
+    windows = as_array(windows, "windows", np.float64, (4, 3))
+    boxes = as_array(boxes, "boxes", np.float64, (6,))
+    labels = as_array(labels, "labels", np.int64, ())
+    yaw = np.zeros(len(boxes)) if box_yaw is None else as_array(box_yaw, "box_yaw", np.float64, ())
+    if len(labels) != len(boxes) or len(yaw) != len(boxes):
+        raise ValueError(f"labels ({len(labels)}) and box_yaw ({len(yaw)}) must match boxes ({len(boxes)})")
     if len(boxes) and class_names is None:
         raise ValueError("class_names is required when boxes are given")
     if (len(doors) or len(windows)) and not len(walls):
