@@ -1,0 +1,363 @@
+"""Procedural indoor scenes with exact ground truth: rooms, furniture, scan-like point clouds.
+
+``generate_scene(seed)`` builds a room (rectangle, L, T or U floor plan, sometimes one slanted
+wall), 2.4-3.2 m high, puts ScanNet-18 furniture in it (against walls or free standing, never
+overlapping), doors, windows, curtains and pictures on its walls, meshes it with textured tiles, and
+samples a point cloud of what a camera walking through the room sees (shadow rays to the cameras
+of a walk; no points inside objects or behind walls), with noise, holes and a dedupe grid.
+"""
+from __future__ import annotations
+
+import numpy as np
+import shapely
+import torch
+from shapely.geometry.polygon import orient
+
+from tun3d.data.synthetic.furniture import (BUILDERS, ROOM_RECIPES, SCANNET18, WALL_COLORS,
+                                            WALL_MOUNTED)
+from tun3d.data.synthetic.mesh import (KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KIND_WALL,
+                                       MeshBuilder)
+from tun3d.data.synthetic.trajectory import trajectory
+from tun3d.data.transforms import orient_walls
+
+__all__ = ["generate_scene", "floor_plan", "SHAPES"]
+
+SHAPES = ("rect", "L", "T", "U")
+ROTATIONS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], float)
+
+
+def floor_plan(rng: np.random.Generator, shape: str | None = None, slanted: bool | None = None):
+    """A rectilinear floor polygon 3-10 m across, centred on the origin, clockwise (the room is on
+    the right of each edge), optionally with one convex corner cut by a slanted wall."""
+    shape = shape or SHAPES[int(rng.integers(len(SHAPES)))]
+    if shape not in SHAPES:
+        raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
+    W, D = rng.uniform(3.0, 9.5), rng.uniform(3.0, 8.0)
+    if shape == "rect":
+        W, D = rng.uniform(3.0, 8.0), rng.uniform(3.0, 6.5)
+        poly = shapely.box(0, 0, W, D)
+    elif shape == "L":
+        W, D = max(W, 4.5), max(D, 4.5)
+        a, b = rng.uniform(0.35, 0.6) * W, rng.uniform(0.35, 0.6) * D
+        poly = shapely.box(0, 0, W, D).difference(shapely.box(W - a, D - b, W + 1, D + 1))
+    elif shape == "T":
+        W, D = max(W, 5.0), max(D, 5.0)
+        bar, stem = rng.uniform(0.4, 0.6) * D, rng.uniform(0.35, 0.55) * W
+        x0 = rng.uniform(0.15, 0.85 - stem / W) * W
+        poly = shapely.union(shapely.box(0, D - bar, W, D), shapely.box(x0, 0, x0 + stem, D - bar + 0.5))
+    else:  # U: a notch in the middle of one side
+        W, D = max(W, 5.5), max(D, 4.5)
+        nw, nd = rng.uniform(0.3, 0.45) * W, rng.uniform(0.3, 0.5) * D
+        x0 = rng.uniform(0.3, 0.7 - nw / W) * W
+        poly = shapely.box(0, 0, W, D).difference(shapely.box(x0, D - nd, x0 + nw, D + 1))
+    poly = shapely.simplify(poly, 1e-6)
+    if slanted if slanted is not None else rng.random() < 0.3:
+        poly = _cut_corner(poly, rng)
+    x0, y0, x1, y1 = poly.bounds
+    poly = shapely.affinity.translate(poly, -(x0 + x1) / 2, -(y0 + y1) / 2)
+    return orient(shapely.simplify(poly, 1e-6), -1.0)
+
+
+def _cut_corner(poly, rng):
+    """Cut a convex corner by a diagonal (legs 0.8-1.6 m, under 40% of the adjacent walls)."""
+    ring = np.asarray(orient(poly, 1.0).exterior.coords)[:-1]
+    n = len(ring)
+    convex = []
+    for i in range(n):
+        p, q, r = ring[i - 1], ring[i], ring[(i + 1) % n]
+        if np.cross(q - p, r - q) > 0:
+            convex.append(i)
+    i = convex[int(rng.integers(len(convex)))]
+    p, q, r = ring[i - 1], ring[i], ring[(i + 1) % n]
+    la, lb = np.linalg.norm(q - p), np.linalg.norm(r - q)
+    leg_a = min(rng.uniform(0.8, 1.6), 0.4 * la)
+    leg_b = min(rng.uniform(0.8, 1.6), 0.4 * lb)
+    a = q + (p - q) / la * leg_a
+    b = q + (r - q) / lb * leg_b
+    return poly.difference(shapely.Polygon([a, q, b]).buffer(1e-9, join_style="mitre"))
+
+
+def _edges(poly):
+    """Clockwise edges: list of (a [2], b [2]); the room is on the right walking a -> b."""
+    ring = np.asarray(poly.exterior.coords)
+    return [(ring[i], ring[i + 1]) for i in range(len(ring) - 1)]
+
+
+class _Room:
+    """Placement state: floor polygon, height, placed objects and occupied space."""
+
+    def __init__(self, poly, height, rng):
+        self.poly, self.height, self.rng = poly, height, rng
+        self.objects = []  # dicts: label, parts [(lo, hi, colour)], palette, lo, hi
+        self.occupied = []  # (lo, hi) boxes that nothing may intersect (objects + door clearances)
+        self.axis_edges = []
+        for a, b in _edges(poly):
+            e = b - a
+            length = float(np.linalg.norm(e))
+            if min(abs(e[0]), abs(e[1])) < 1e-9 and length > 0.5:
+                e = e / length
+                self.axis_edges.append((a, e, np.array([e[1], -e[0]]), length))
+
+    def free(self, lo, hi, margin):
+        for olo, ohi in self.occupied:
+            if np.all(lo < ohi + margin) and np.all(hi > olo - margin):
+                return False
+        return True
+
+    def inside(self, lo, hi, clearance):
+        footprint = shapely.box(lo[0], lo[1], hi[0], hi[1])
+        return self.poly.buffer(-clearance + 1e-6, join_style="mitre").contains(footprint)
+
+    def add(self, label, parts, palette, margin, clearance, keepout=None):
+        lo = np.min([p[0] for p in parts], axis=0)
+        hi = np.max([p[1] for p in parts], axis=0)
+        if not self.inside(lo, hi, clearance) or not self.free(lo, hi, margin):
+            return False
+        self.objects.append({"label": label, "parts": parts, "palette": palette, "lo": lo, "hi": hi})
+        self.occupied.append((lo, hi))
+        if keepout is not None:
+            self.occupied.append(keepout)
+        return True
+
+
+def _transform(parts, k, origin):
+    """Rotate local boxes by k * 90 degrees about z, then shift by origin [2] (metres)."""
+    rot = ROTATIONS[k]
+    out = []
+    for lo, hi, c in parts:
+        corners = np.stack([lo[:2], hi[:2]]) @ rot.T + origin
+        out.append((np.r_[corners.min(0), lo[2]], np.r_[corners.max(0), hi[2]], c))
+    return out
+
+
+def _facing(direction):
+    """k such that the local back (+y) rotated by k * 90 degrees points along ``direction`` [2]."""
+    return int(np.argmax(ROTATIONS[:, :, 1] @ direction))
+
+
+def _place_wall_mounted(room, label, s_choice=None, tries=30):
+    rng = room.rng
+    if not room.axis_edges:
+        return None
+    for _ in range(tries):
+        if s_choice is None:
+            a, e, n, length = room.axis_edges[int(rng.integers(len(room.axis_edges)))]
+            w, depth, (z0, z1) = WALL_MOUNTED[label](rng, room.height)
+            if length < w + 0.3:
+                continue
+            s = rng.uniform(0.15 + w / 2, length - 0.15 - w / 2)
+            gap = 0.0
+        else:  # a curtain beside a window
+            (a, e, n, length), s_window, w_window = s_choice
+            w, depth, (z0, z1) = WALL_MOUNTED[label](rng, room.height)
+            s = s_window + rng.choice([-1, 1]) * (w_window / 2 + w / 2 + 0.03)
+            if s - w / 2 < 0.02 or s + w / 2 > length - 0.02:
+                continue
+            gap = 0.02
+        p0, p1 = a + e * (s - w / 2), a + e * (s + w / 2)
+        corners = np.stack([p0 + n * gap, p1 + n * (gap + depth)])
+        lo, hi = np.r_[corners.min(0), z0], np.r_[corners.max(0), z1]
+        keepout = None
+        if label == "door":  # keep the way through the door clear
+            far = np.stack([p0, p1 + n * 0.9])
+            keepout = (np.r_[far.min(0), 0.0], np.r_[far.max(0), z1])
+        palette = [np.clip(np.asarray(WALL_COLORS[label][int(rng.integers(len(WALL_COLORS[label])))], float)
+                           * rng.uniform(0.85, 1.15, 3), 0, 255)]
+        if room.add(label, [(lo, hi, 0)], palette, margin=0.01 if s_choice else 0.05, clearance=-1e-3,
+                    keepout=keepout):
+            return (a, e, n, length), s, w
+    return None
+
+
+def _place_furniture(room, label, mode, anchor, tries=40):
+    rng = room.rng
+    for _ in range(tries):
+        parts, palette = BUILDERS[label](rng)
+        lo = np.min([p[0] for p in parts], axis=0)
+        hi = np.max([p[1] for p in parts], axis=0)
+        w, back = hi[0] - lo[0], hi[1]
+        if mode == "wall" and room.axis_edges:
+            a, e, n, length = room.axis_edges[int(rng.integers(len(room.axis_edges)))]
+            if length < w + 0.1:
+                continue
+            s = rng.uniform(0.03 + w / 2, length - 0.03 - w / 2)
+            k = _facing(-n)
+            origin = a + e * s + n * (rng.uniform(0.02, 0.06) + back)
+            clearance = 0.01
+        elif mode == "table" and anchor is not None:
+            tlo, thi = anchor["lo"], anchor["hi"]
+            side = int(rng.integers(4))
+            m = ROTATIONS[side][:, 1]  # outward direction of a side of the anchor's footprint
+            if anchor["label"] == "desk":
+                m = -anchor["back"]
+            k = _facing(m)
+            centre = (tlo[:2] + thi[:2]) / 2
+            half = (thi[:2] - tlo[:2]) / 2
+            along = np.array([-m[1], m[0]])
+            origin = (centre + m * (np.abs(m) @ half + rng.uniform(0.05, 0.2) - lo[1])
+                      + along * rng.uniform(-0.6, 0.6) * (np.abs(along) @ half))
+            clearance = 0.05
+        else:
+            k = int(rng.integers(4))
+            x0, y0, x1, y1 = room.poly.bounds
+            origin = rng.uniform((x0, y0), (x1, y1))
+            clearance = 0.5
+        world = _transform(parts, k, origin)
+        if room.add(label, world, palette, margin=0.05, clearance=clearance):
+            room.objects[-1]["back"] = ROTATIONS[k][:, 1]
+            return room.objects[-1]
+    return None
+
+
+def _furnish(room, kind):
+    rng = room.rng
+    n_doors = 1 + int(rng.random() < 0.25)
+    for _ in range(n_doors):
+        _place_wall_mounted(room, "door")
+    for _ in range(int(rng.integers(0, 4)) if kind != "bathroom" else int(rng.integers(0, 2))):
+        placed = _place_wall_mounted(room, "window")
+        if placed is not None and rng.random() < 0.4:
+            _place_wall_mounted(room, "curtain", s_choice=placed)
+    anchor = None
+    for label, (lo, hi), mode in ROOM_RECIPES[kind]:
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            obj = _place_furniture(room, label, mode, anchor)
+            if obj is not None and label in ("table", "desk"):
+                anchor = obj
+    for _ in range(int(rng.integers(0, 4))):
+        _place_wall_mounted(room, "picture")
+
+
+def _structure_colors(rng):
+    wall = np.array([rng.uniform(170, 240), rng.uniform(160, 235), rng.uniform(150, 230)])
+    floor = [np.array([150, 110, 70]), np.array([180, 175, 170]), np.array([110, 90, 80]),
+             np.array([200, 190, 160])][int(rng.integers(4))] * rng.uniform(0.8, 1.2)
+    ceiling = np.full(3, rng.uniform(215, 250))
+    return wall, np.clip(floor, 0, 255), ceiling
+
+
+def _build_mesh(room, rng):
+    builder = MeshBuilder(rng)
+    wall_c, floor_c, ceil_c = _structure_colors(rng)
+    h = room.height
+    for w, (a, b) in enumerate(_edges(room.poly)):
+        builder.add_rect((a[0], a[1], 0.0), (b[0] - a[0], b[1] - a[1], 0.0), (0.0, 0.0, h),
+                         wall_c * rng.uniform(0.93, 1.07), 0.15, KIND_WALL, wall=w)
+    builder.add_horizontal(room.poly, 0.0, True, floor_c, 0.15, KIND_FLOOR, texture=0.12)
+    builder.add_horizontal(room.poly, h, False, ceil_c, 0.2, KIND_CEILING, texture=0.05)
+    for i, obj in enumerate(room.objects):
+        for lo, hi, c in obj["parts"]:
+            builder.add_box(lo, hi, obj["palette"][c], 0.06, i, bottom=lo[2] > 1e-6)
+    return builder.build()
+
+
+def _sample_surface(mesh, n, rng):
+    """n points uniformly on the mesh surface -> (xyz [n,3] float64, face index [n])."""
+    area = mesh.area_faces
+    face = rng.choice(len(area), size=n, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    tri = mesh.vertices[mesh.faces[face]].astype(np.float64)
+    xyz = (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
+    return xyz, face
+
+
+def generate_scene(seed: int, shape: str | None = None, room_type: str | None = None,
+                   slanted: bool | None = None, points_spacing: float = 0.01, max_points: int = 100_000,
+                   noise: float = 0.003, holes: float = 5.0, n_views: int = 24, min_object_points: int = 30,
+                   with_points: bool = True, name: str | None = None) -> dict:
+    """One reproducible synthetic room -> scene dict (common rules), numpy arrays, metres, z up, floor z=0.
+
+    Args:
+        seed: everything (plan, furniture, colours, points) follows from it.
+        shape: "rect" | "L" | "T" | "U" (default random); room_type: one of ``ROOM_RECIPES``
+            (default random); slanted: cut one corner by a slanted wall (default: 30 %).
+        points_spacing: dedupe grid (m): at most one point per cell; also the target sampling density.
+        max_points: cap on the point count (random subset after dedupe).
+        noise: std (m) of the gaussian position noise, clipped at 3 std.
+        holes: mean number of scan holes (0.1-0.4 m radius) in walls, floor and ceiling.
+        n_views: camera positions of a walk used as viewpoints for visibility.
+        min_object_points: objects with fewer visible points are removed (box and points).
+        with_points: False skips the point cloud (mesh and ground truth only, fast).
+    Returns:
+        the common keys plus ``mesh`` (trimesh.Trimesh, face colours), ``face_kind`` [F] (0 wall,
+        1 floor, 2 ceiling, 3 object), ``face_instance`` [F] (box index, -1 structure), ``face_wall``
+        [F] (index into ``walls``, -1 otherwise), ``floor_polygon`` [P,2] (clockwise), ``height``,
+        ``room_type``, and with points ``instance_mask`` [N] (box index, -1 structure),
+        ``semantic_mask`` [N] (class index, -1 structure), ``point_face`` [N] (mesh face).
+    """
+    rng = np.random.default_rng(seed)
+    poly = floor_plan(rng, shape, slanted)
+    height = float(rng.uniform(2.4, 3.2))
+    room_type = room_type or sorted(ROOM_RECIPES)[int(rng.integers(len(ROOM_RECIPES)))]
+    if room_type not in ROOM_RECIPES:
+        raise ValueError(f"room_type must be one of {sorted(ROOM_RECIPES)}, got {room_type!r}")
+    room = _Room(poly, height, rng)
+    _furnish(room, room_type)
+    mesh, face_kind, face_instance, face_wall = _build_mesh(room, rng)
+    edges = _edges(poly)
+    walls = np.array([[(a[0], a[1], 0.0), (b[0], b[1], 0.0), (a[0], a[1], height), (b[0], b[1], height)]
+                      for a, b in edges], dtype=np.float32)
+    x0, y0, x1, y1 = poly.bounds
+    rect = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    horizontal = np.array([[(x, y, z) for x, y in rect] for z in (0.0, height)], dtype=np.float32)
+    labels = np.array([SCANNET18.index(o["label"]) for o in room.objects], dtype=np.int64)
+    boxes = np.array([np.r_[(o["lo"] + o["hi"]) / 2, o["hi"] - o["lo"]] for o in room.objects],
+                     dtype=np.float32).reshape(-1, 6)
+    scene = {"name": name or f"synthetic{seed:06d}", "points": np.zeros((0, 6), np.float32),
+             "boxes": boxes, "labels": labels, "walls": walls, "horizontal": horizontal,
+             "n_quads_eval": len(walls) + 2, "classes": SCANNET18, "mesh": mesh,
+             "face_kind": face_kind, "face_instance": face_instance, "face_wall": face_wall,
+             "floor_polygon": np.asarray(poly.exterior.coords, np.float32)[:-1],
+             "height": height, "room_type": room_type}
+    if not with_points:
+        return scene
+    eyes = trajectory(scene, n_views, seed=int(rng.integers(2**31)))[:, :3, 3]
+    points, face = _scan_points(mesh, face_kind, eyes, rng, points_spacing, max_points, noise, holes)
+    inst = face_instance[face]
+    # objects the walk barely sees are dropped with their points; box indices are compacted
+    counts = np.bincount(inst[inst >= 0], minlength=len(boxes))
+    keep_obj = counts >= min_object_points
+    keep_pt = (inst < 0) | keep_obj[np.maximum(inst, 0)]
+    points, face, inst = points[keep_pt], face[keep_pt], inst[keep_pt]
+    remap = np.full(len(boxes) + 1, -1, np.int64)
+    remap[:-1][keep_obj] = np.arange(int(keep_obj.sum()))
+    scene["face_instance"] = np.where(face_instance >= 0, remap[face_instance], -1)
+    scene["boxes"], scene["labels"] = boxes[keep_obj], labels[keep_obj]
+    scene["points"] = points
+    scene["instance_mask"] = np.where(inst >= 0, remap[inst], -1)
+    scene["semantic_mask"] = np.r_[labels, -1][np.where(inst >= 0, inst, len(labels))]
+    scene["point_face"] = face.astype(np.int64)
+    scene["walls"] = orient_walls(walls, points[:, :2].mean(axis=0))
+    return scene
+
+
+def _scan_points(mesh, face_kind, eyes, rng, spacing, max_points, noise, holes):
+    """Visible surface samples -> (points float32 [N,6] xyzrgb, face [N])."""
+    from kernels.raycast import RayCaster
+
+    n_candidates = int(min(np.ceil(mesh.area / spacing**2), 2.0 * max_points))
+    xyz, face = _sample_surface(mesh, n_candidates, rng)
+    caster = RayCaster(torch.from_numpy(np.asarray(mesh.vertices, np.float32)),
+                       torch.from_numpy(np.asarray(mesh.faces, np.int32)))
+    normals = np.asarray(mesh.face_normals, np.float32)[face]
+    seen = caster.visible(torch.from_numpy(xyz.astype(np.float32)), torch.from_numpy(eyes.astype(np.float32)),
+                          torch.from_numpy(normals), eps=2e-3).numpy()
+    xyz, face = xyz[seen], face[seen]
+    structure = face_kind[face] != KIND_OBJECT
+    n_holes = rng.poisson(holes)
+    if n_holes and structure.any():
+        centres = xyz[rng.choice(np.flatnonzero(structure), size=n_holes)]
+        radii = rng.uniform(0.1, 0.4, n_holes)
+        hole = np.zeros(len(xyz), bool)
+        for c, r in zip(centres, radii):
+            hole |= np.sum((xyz - c) ** 2, axis=1) < r * r
+        keep = ~(hole & structure)
+        xyz, face = xyz[keep], face[keep]
+    _, first = np.unique(np.floor(xyz / spacing).astype(np.int64), axis=0, return_index=True)
+    first = np.sort(first)
+    if len(first) > max_points:
+        first = np.sort(rng.choice(first, size=max_points, replace=False))
+    xyz, face = xyz[first], face[first]
+    xyz = xyz + np.clip(rng.standard_normal(xyz.shape), -3, 3) * noise
+    rgb = np.asarray(mesh.visual.face_colors[face, :3], np.float64) + 3.0 * rng.standard_normal((len(face), 3))
+    return np.c_[xyz, np.clip(rgb, 0, 255)].astype(np.float32), face

@@ -1,0 +1,119 @@
+"""Camera walks through a synthetic room (ScanNet-like capture) and RGB-D frames rendered along them.
+
+Poses are camera-to-world [4,4] in the OpenCV camera convention (x right, y down, z forward), as
+ScanNet's ``pose/<i>.txt``; cameras stay at head height (~1.5 m) in the free floor space and look
+around while they walk.
+"""
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+__all__ = ["SCANNET_K", "SCANNET_SIZE", "trajectory", "look_pose", "render_frames"]
+
+# ScanNet's depth/colour-at-depth-resolution intrinsics (fx = fy ~ 577.9 at 640x480)
+SCANNET_K = np.array([[577.87, 0.0, 319.5], [0.0, 577.87, 239.5], [0.0, 0.0, 1.0]])
+SCANNET_SIZE = (640, 480)  # width, height
+
+
+def look_pose(eye, yaw, pitch) -> np.ndarray:
+    """cam2world [4,4] float64 of a camera at ``eye`` [3] looking along heading ``yaw`` (radians,
+    about z from +x) tilted up by ``pitch`` (radians, negative looks down), no roll."""
+    forward = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, down, forward], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def _free_space(scene) -> shapely.Polygon:
+    """Largest piece of floor at least 0.4 m from walls and 0.25 m from anything standing below
+    head height (falls back to less clearance in crowded rooms)."""
+    room = shapely.Polygon(scene["floor_polygon"])
+    boxes = np.asarray(scene["boxes"], dtype=np.float64).reshape(-1, 6)
+    low = boxes[boxes[:, 2] - boxes[:, 5] / 2 < 1.8]
+    obstacles = shapely.union_all(shapely.box(low[:, 0] - low[:, 3] / 2, low[:, 1] - low[:, 4] / 2,
+                                              low[:, 0] + low[:, 3] / 2, low[:, 1] + low[:, 4] / 2)
+                                  .tolist() if len(low) else [])
+    for wall_gap, object_gap in ((0.4, 0.25), (0.3, 0.1), (0.2, 0.0)):
+        free = room.buffer(-wall_gap).difference(obstacles.buffer(object_gap))
+        if free.area > 0.05:
+            break
+    else:
+        free = room.buffer(-0.1)
+    if free.geom_type != "Polygon":
+        free = max(free.geoms, key=lambda g: g.area)
+    return free
+
+
+def _sample_in(region, rng, n) -> np.ndarray:
+    x0, y0, x1, y1 = region.bounds
+    out = np.empty((0, 2))
+    while len(out) < n:
+        xy = rng.uniform((x0, y0), (x1, y1), size=(4 * n + 16, 2))
+        out = np.concatenate([out, xy[shapely.contains_xy(region, xy[:, 0], xy[:, 1])]])
+    return out[:n]
+
+
+def trajectory(scene: dict, n_frames: int = 60, seed: int = 0, height: float = 1.5) -> np.ndarray:
+    """A walk through ``scene`` -> cam2world float32 [n_frames,4,4].
+
+    The path joins 3-6 waypoints of the free floor by straight, unobstructed legs, sampled evenly by
+    arc length; the camera heads along the path, sways its view left/right by up to ~70 degrees and
+    looks 5-30 degrees down, at ``height`` (m) +- a few cm.
+    Needs ``scene["floor_polygon"]`` [P,2] and ``scene["boxes"]`` [G,6] (to walk around furniture).
+    """
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    rng = np.random.default_rng(seed)
+    free = _free_space(scene)
+    path = [_sample_in(free, rng, 1)[0]]
+    for _ in range(int(rng.integers(3, 7)) - 1):
+        cands = _sample_in(free, rng, 48)
+        ok = [c for c in cands if np.linalg.norm(c - path[-1]) > 0.8
+              and free.buffer(1e-6).contains(shapely.LineString([path[-1], c]))]
+        if ok:
+            path.append(ok[int(rng.integers(len(ok)))])
+    path = np.asarray(path)
+    if len(path) == 1:  # nowhere to walk: turn on the spot
+        path = np.stack([path[0], path[0] + 1e-3])
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.linspace(0.0, arc[-1], n_frames)
+    xy = np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=1)
+    # heading: direction of the leg being walked, smoothed over about a tenth of the walk
+    leg = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(seg) - 1)
+    d = np.diff(path, axis=0)[leg]
+    heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    win = max(1, n_frames // 10)
+    heading = np.convolve(np.pad(heading, (win, win), mode="edge"), np.ones(2 * win + 1) / (2 * win + 1),
+                          mode="valid")
+    phase = np.linspace(0.0, 1.0, n_frames)
+    yaw = heading + np.deg2rad(70) * np.sin(2 * np.pi * rng.uniform(1.0, 2.5) * phase + rng.uniform(0, 2 * np.pi))
+    pitch = np.deg2rad(-17.5 + 12.5 * np.sin(2 * np.pi * rng.uniform(0.5, 2.0) * phase + rng.uniform(0, 2 * np.pi)))
+    ceiling = float(np.max(scene["walls"][..., 2])) if len(scene.get("walls", [])) else 3.0
+    z = np.minimum(height + 0.04 * np.sin(2 * np.pi * 3 * phase) + 0.01 * rng.standard_normal(n_frames),
+                   ceiling - 0.3)
+    poses = [look_pose((x, y, zz), a, b) for (x, y), zz, a, b in zip(xy, z, yaw, pitch)]
+    return np.asarray(poses, dtype=np.float32)
+
+
+def render_frames(scene: dict, cam2world, K=SCANNET_K, size=SCANNET_SIZE, max_depth: float = 10.0,
+                  device="cpu") -> dict:
+    """Render RGB-D frames of ``scene["mesh"]`` -> numpy dict ``depth`` float32 [T,H,W] (m, 0 = none),
+    ``color`` uint8 [T,H,W,3], ``face_id`` int32 [T,H,W]."""
+    from kernels.raycast import RayCaster
+
+    mesh = scene["mesh"]
+    caster = RayCaster(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32),
+                       np.asarray(mesh.visual.face_colors[:, :3]), device=device)
+    out = {"depth": [], "color": [], "face_id": []}
+    for pose in np.asarray(cam2world):
+        frame = caster.render(K, pose, size[0], size[1], max_depth)
+        for key in out:
+            out[key].append(frame[key].cpu().numpy())
+    return {k: np.stack(v) if v else np.zeros((0, size[1], size[0]) + ((3,) if k == "color" else ()))
+            for k, v in out.items()}
