@@ -1,0 +1,175 @@
+"""Warp kernels for sparse coordinates: int64 key packing and an open-addressing hash table.
+
+A coordinate row ``(batch, x[, y[, z]])`` (int32) is packed into one int64 key:
+``batch << 51 | (x + 2^16) << 34 | (y + 2^16) << 17 | (z + 2^16)`` (a 2D row has z = 0), so
+spatial coordinates must lie in ``[-65536, 65535]`` and the batch index in ``[0, 4095]``.
+A row outside that range packs to -2 and is never found. The table is linear probing over a power-of-two capacity (at least twice the number of keys),
+slots claimed with ``atomic_cas``; empty slots hold -1. Every kernel runs on CPU and CUDA.
+"""
+from __future__ import annotations
+
+import torch
+
+from ..runtime import launch, warp
+
+wp = warp()
+
+COORD_MIN = -(1 << 16)
+COORD_MAX = (1 << 16) - 1
+BATCH_MAX = (1 << 12) - 1
+_EMPTY = -1
+
+
+@wp.func
+def _pack(coords: wp.array2d(dtype=wp.int32), row: wp.int32, dx: wp.int32, dy: wp.int32,
+          dz: wp.int32) -> wp.int64:
+    off = wp.int64(65536)
+    b = wp.int64(coords[row, 0])
+    x = wp.int64(coords[row, 1] + dx) + off
+    y = off
+    z = off
+    if coords.shape[1] > 2:
+        y = wp.int64(coords[row, 2] + dy) + off
+    if coords.shape[1] > 3:
+        z = wp.int64(coords[row, 3] + dz) + off
+    limit = wp.int64(131071)
+    if x < wp.int64(0) or x > limit or y < wp.int64(0) or y > limit or z < wp.int64(0) or z > limit:
+        return wp.int64(-2)  # outside the key layout: matches nothing
+    return (b << wp.int64(51)) | (x << wp.int64(34)) | (y << wp.int64(17)) | z
+
+
+@wp.func
+def _slot(key: wp.int64, mask: wp.int64) -> wp.int64:
+    # splitmix64 finaliser
+    h = wp.uint64(key)
+    h = h ^ (h >> wp.uint64(31))
+    h = h * wp.uint64(0x7FB5D329728EA185)
+    h = h ^ (h >> wp.uint64(27))
+    h = h * wp.uint64(0x81DADEF4BC2DD44D)
+    h = h ^ (h >> wp.uint64(33))
+    return wp.int64(h & wp.uint64(mask))
+
+
+@wp.kernel
+def _insert(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+            vals: wp.array(dtype=wp.int32), duplicates: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    mask = wp.int64(keys.shape[0] - 1)
+    key = _pack(coords, i, 0, 0, 0)
+    s = _slot(key, mask)
+    while True:
+        prev = wp.atomic_cas(keys, wp.int32(s), wp.int64(-1), key)
+        if prev == wp.int64(-1):
+            vals[wp.int32(s)] = i
+            break
+        if prev == key:
+            wp.atomic_add(duplicates, 0, 1)
+            break
+        s = (s + wp.int64(1)) & mask
+
+
+@wp.kernel
+def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.int32),
+            keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
+            out: wp.array2d(dtype=wp.int32)):
+    k, m = wp.tid()
+    mask = wp.int64(keys.shape[0] - 1)
+    dy = wp.int32(0)
+    dz = wp.int32(0)
+    if offsets.shape[1] > 1:
+        dy = offsets[k, 1]
+    if offsets.shape[1] > 2:
+        dz = offsets[k, 2]
+    key = _pack(centres, m, offsets[k, 0], dy, dz)
+    s = _slot(key, mask)
+    result = wp.int32(-1)
+    while key != wp.int64(-2):
+        cur = keys[wp.int32(s)]
+        if cur == key:
+            result = vals[wp.int32(s)]
+            break
+        if cur == wp.int64(-1):
+            break
+        s = (s + wp.int64(1)) & mask
+    out[k, m] = result
+
+
+@wp.kernel
+def _pack_rows(coords: wp.array2d(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
+    i = wp.tid()
+    out[i] = _pack(coords, i, 0, 0, 0)
+
+
+@wp.kernel
+def _unpack_rows(keys: wp.array(dtype=wp.int64), out: wp.array2d(dtype=wp.int32)):
+    i = wp.tid()
+    key = keys[i]
+    field = wp.int64(0x1FFFF)
+    out[i, 0] = wp.int32(key >> wp.int64(51))
+    out[i, 1] = wp.int32(((key >> wp.int64(34)) & field) - wp.int64(65536))
+    if out.shape[1] > 2:
+        out[i, 2] = wp.int32(((key >> wp.int64(17)) & field) - wp.int64(65536))
+    if out.shape[1] > 3:
+        out[i, 3] = wp.int32((key & field) - wp.int64(65536))
+
+
+def check_coordinate_range(coords: torch.Tensor, margin: int = 0) -> None:
+    """Raise ``ValueError`` unless ``coords`` (int32 [N, 1+D]) fits the key layout, with ``margin``
+    voxels spare on each side for kernel offsets."""
+    if coords.shape[0] == 0:
+        return
+    lo = coords.amin(0).tolist()
+    hi = coords.amax(0).tolist()
+    if lo[0] < 0 or hi[0] > BATCH_MAX:
+        raise ValueError(f"coords: batch index must lie in [0, {BATCH_MAX}], got [{lo[0]}, {hi[0]}]")
+    if min(lo[1:]) < COORD_MIN + margin or max(hi[1:]) > COORD_MAX - margin:
+        raise ValueError(f"coords: spatial coordinates must lie in [{COORD_MIN + margin}, "
+                         f"{COORD_MAX - margin}], got [{min(lo[1:])}, {max(hi[1:])}]")
+
+
+def pack(coords: torch.Tensor) -> torch.Tensor:
+    """int32 [N, 1+D] coordinate rows -> int64 [N] keys (same order)."""
+    out = torch.empty(coords.shape[0], dtype=torch.int64, device=coords.device)
+    if coords.shape[0]:
+        launch(_pack_rows, coords.shape[0], [coords, out], coords.device)
+    return out
+
+
+def unpack(keys: torch.Tensor, ncols: int) -> torch.Tensor:
+    """int64 [N] keys -> int32 [N, ncols] coordinate rows (inverse of :func:`pack`)."""
+    out = torch.empty(keys.shape[0], ncols, dtype=torch.int32, device=keys.device)
+    if keys.shape[0]:
+        launch(_unpack_rows, keys.shape[0], [keys, out], keys.device)
+    return out
+
+
+class HashTable:
+    """Hash table of the rows of ``coords`` (int32 [N, 1+D], unique rows): key -> row index."""
+
+    def __init__(self, coords: torch.Tensor):
+        n = coords.shape[0]
+        capacity = 1 << max(4, (2 * n - 1).bit_length())
+        device = coords.device
+        self.keys = torch.full((capacity,), _EMPTY, dtype=torch.int64, device=device)
+        self.vals = torch.full((capacity,), -1, dtype=torch.int32, device=device)
+        self.ncols = coords.shape[1]
+        duplicates = torch.zeros(1, dtype=torch.int32, device=device)
+        if n:
+            launch(_insert, n, [coords, self.keys, self.vals, duplicates], device)
+            if int(duplicates.item()):
+                raise ValueError(f"coords contain {int(duplicates.item())} duplicate rows; "
+                                 "voxelize (merge duplicates) first")
+
+    def lookup(self, centres: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """Row index of ``centres[m] + offsets[k]`` for every pair, -1 where absent.
+
+        centres: int32 [M, 1+D]; offsets: int32 [K, D] (spatial only). Returns int32 [K, M].
+        """
+        if centres.shape[1] != self.ncols:
+            raise ValueError(f"centres have {centres.shape[1]} columns, the table {self.ncols}")
+        out = torch.empty(offsets.shape[0], centres.shape[0], dtype=torch.int32,
+                          device=centres.device)
+        if out.numel():
+            launch(_lookup, (offsets.shape[0], centres.shape[0]),
+                   [centres, offsets, self.keys, self.vals, out], centres.device)
+        return out

@@ -1,0 +1,148 @@
+"""Kernel maps: which input voxel feeds which output voxel through which kernel offset.
+
+Offsets follow MinkowskiEngine: per axis ``-(k-1)/2 .. (k-1)/2`` for an odd kernel size and
+``0 .. k-1`` for an even one, times the offset scale (the input tensor stride for a conv, the output
+tensor stride for a transposed conv); offset ``j`` enumerates the kernel with x fastest
+(``j = ix + k*iy + k*k*iz``). A conv computes ``out[o] += in[i] @ W[j]`` for every pair
+``(i, o)`` of offset ``j``: for a conv ``coord_in = coord_out + offset_j`` (cross-correlation), for a
+transposed conv ``coord_out = coord_in + offset_j``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .hashing import HashTable, check_coordinate_range, pack, unpack
+
+
+@dataclass(frozen=True)
+class KernelMap:
+    """Pairs of one sparse conv, grouped by kernel offset.
+
+    ``in_idx`` / ``out_idx``: int64 [P] (offset 0's pairs, then offset 1's, ...); ``counts``:
+    pairs per offset (python ints, length K); ``identity``: the offset whose pairs are
+    ``(i, i)`` for every voxel (kept out of ``in_idx``/``out_idx``, it runs as a plain GEMM), or
+    None; ``n_in`` / ``n_out``: voxel counts of the two coordinate sets.
+    """
+    in_idx: torch.Tensor
+    out_idx: torch.Tensor
+    counts: tuple
+    identity: int | None
+    n_in: int
+    n_out: int
+
+    @property
+    def volume(self) -> int:
+        return len(self.counts)
+
+    def all_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every pair including the identity offset's: (in_idx, out_idx) int64."""
+        if self.identity is None:
+            return self.in_idx, self.out_idx
+        eye = torch.arange(self.n_in, device=self.in_idx.device)
+        return torch.cat([self.in_idx, eye]), torch.cat([self.out_idx, eye])
+
+
+def kernel_offsets(kernel_size: int, dim: int, scale: int, device) -> torch.Tensor:
+    """int32 [k^dim, dim] offsets (x fastest), in finest-voxel units (times ``scale``)."""
+    if kernel_size % 2:
+        r = torch.arange(-(kernel_size // 2), kernel_size // 2 + 1, dtype=torch.int32)
+    else:
+        r = torch.arange(0, kernel_size, dtype=torch.int32)
+    grids = torch.meshgrid(*([r] * dim), indexing="ij")  # grids[0] varies slowest
+    offsets = torch.stack([g.reshape(-1) for g in reversed(grids)], dim=1)
+    return (offsets * scale).to(device)
+
+
+def _zero_offset(kernel_size: int, dim: int) -> int:
+    """Index of the zero offset in :func:`kernel_offsets` order."""
+    c = kernel_size // 2 if kernel_size % 2 else 0
+    return sum(c * kernel_size ** a for a in range(dim))
+
+
+def _from_neighbours(nbr: torch.Tensor, centre_is_out: bool, identity: int | None,
+                     n_in: int, n_out: int) -> KernelMap:
+    """Build a map from ``nbr`` (int32 [K, M]: the partner of centre ``m`` at offset ``k``, or -1)."""
+    valid = nbr >= 0
+    if identity is not None:
+        valid[identity] = False
+    k, m = valid.nonzero(as_tuple=True)  # sorted by offset, then centre
+    partner = nbr[k, m].long()
+    counts = tuple(torch.bincount(k, minlength=nbr.shape[0]).tolist())
+    in_idx, out_idx = (partner, m) if centre_is_out else (m, partner)
+    return KernelMap(in_idx, out_idx, counts, identity, n_in, n_out)
+
+
+def identity_map(n: int, device) -> KernelMap:
+    """Kernel size 1, stride 1: every voxel to itself."""
+    empty = torch.empty(0, dtype=torch.int64, device=device)
+    return KernelMap(empty, empty, (0,), 0, n, n)
+
+
+def submanifold_map(coords: torch.Tensor, table: HashTable, kernel_size: int,
+                    scale: int) -> KernelMap:
+    """Stride-1 conv on one coordinate set (output coords = input coords)."""
+    dim = coords.shape[1] - 1
+    if kernel_size == 1:
+        return identity_map(coords.shape[0], coords.device)
+    nbr = table.lookup(coords, kernel_offsets(kernel_size, dim, scale, coords.device))
+    n = coords.shape[0]
+    return _from_neighbours(nbr, True, _zero_offset(kernel_size, dim), n, n)
+
+
+def strided_map(in_table: HashTable, n_in: int, out_coords: torch.Tensor, kernel_size: int,
+                scale: int) -> KernelMap:
+    """Conv onto ``out_coords`` reading ``in[out + offset * scale]`` (strided conv, max pool)."""
+    dim = out_coords.shape[1] - 1
+    nbr = in_table.lookup(out_coords, kernel_offsets(kernel_size, dim, scale, out_coords.device))
+    return _from_neighbours(nbr, True, None, n_in, out_coords.shape[0])
+
+
+def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, kernel_size: int,
+                   scale: int, same_set: bool) -> KernelMap:
+    """Transposed conv onto a known set: ``out[in + offset * scale] += in @ W``."""
+    dim = in_coords.shape[1] - 1
+    nbr = out_table.lookup(in_coords, kernel_offsets(kernel_size, dim, scale, in_coords.device))
+    identity = _zero_offset(kernel_size, dim) if same_set else None
+    return _from_neighbours(nbr, False, identity, in_coords.shape[0], n_out)
+
+
+def downsample_coords(coords: torch.Tensor, step: int) -> torch.Tensor:
+    """Unique ``floor(c / step) * step`` of the spatial columns, sorted by (batch, x, y, z)."""
+    down = coords.clone()
+    down[:, 1:] = torch.div(coords[:, 1:], step, rounding_mode="floor") * step
+    if step & (step - 1):  # flooring by a non-power of two can leave the key range
+        check_coordinate_range(down)
+    return unpack(torch.unique(pack(down)), coords.shape[1])
+
+
+def generative_map(in_coords: torch.Tensor, kernel_size: int,
+                   scale: int) -> tuple[torch.Tensor, KernelMap]:
+    """Generative transposed conv: every ``in + offset * scale`` becomes an output voxel.
+
+    Returns the output coords (int32, sorted by (batch, x, y, z)) and the map.
+    """
+    n, ncols = in_coords.shape
+    offsets = kernel_offsets(kernel_size, ncols - 1, scale, in_coords.device)
+    check_coordinate_range(in_coords, margin=(kernel_size - 1) * scale)
+    k = offsets.shape[0]
+    cand = in_coords.unsqueeze(0).repeat(k, 1, 1)  # [K, N, 1+D], offset-major
+    cand[:, :, 1:] += offsets.unsqueeze(1)
+    keys, inverse = torch.unique(pack(cand.reshape(-1, ncols)), return_inverse=True)
+    out_coords = unpack(keys, ncols)
+    nbr = inverse.view(k, n).to(torch.int32)
+    return out_coords, _from_neighbours(nbr, False, None, n, out_coords.shape[0])
+
+
+def union_index(a_table: HashTable, n_a: int, b_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Union of coordinate sets A and B (A's rows first, then B's new rows in B's order).
+
+    Returns ``(new_rows int64 [B_new] (indices into B), b_to_out int64 [B])``.
+    """
+    zero = torch.zeros(1, b_coords.shape[1] - 1, dtype=torch.int32, device=b_coords.device)
+    hit = a_table.lookup(b_coords, zero)[0].long()
+    missing = hit < 0
+    new_rows = missing.nonzero(as_tuple=True)[0]
+    b_to_out = torch.where(missing, n_a + torch.cumsum(missing, 0) - 1, hit)
+    return new_rows, b_to_out

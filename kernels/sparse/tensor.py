@@ -1,0 +1,293 @@
+"""SparseTensor and its coordinate manager (MinkowskiEngine semantics).
+
+Coordinates are int32 rows ``(batch, x, y, z)`` (or ``(batch, x, y)`` for a 2D/BEV tensor) in
+units of the finest voxel; the tensor stride says what one step means at a level (coordinates are
+multiples of it). Every tensor derived from one input shares one :class:`CoordinateManager`, which
+holds each distinct coordinate set once (keyed by an int) with its hash table, and caches every
+kernel map, downsampled set, union and BEV projection built on those sets: all convs of a level
+reuse one map, and a second forward over the same tensors builds nothing.
+"""
+from __future__ import annotations
+
+import numbers
+
+import torch
+
+from ..runtime import check_same_device, check_tensor
+from . import kmap as _kmap
+from .hashing import HashTable, check_coordinate_range, pack, unpack
+
+
+class _CoordSet:
+    __slots__ = ("coords", "stride", "table", "batch_size")
+
+    def __init__(self, coords: torch.Tensor, stride: int):
+        self.coords = coords
+        self.stride = stride
+        self.table = None
+        self.batch_size = None
+
+
+class CoordinateManager:
+    """Coordinate sets and the kernel maps between them, for all tensors derived from one input.
+
+    ``hits`` / ``misses`` count cache look-ups of derived structures (kernel maps, downsampled
+    sets, unions, BEV projections); a miss builds and stores the structure.
+    """
+
+    def __init__(self):
+        self._sets: list[_CoordSet] = []
+        self._default: dict[tuple[int, int], int] = {}
+        self._cache: dict[tuple, object] = {}
+        self.hits = 0
+        self.misses = 0
+
+    # ---- coordinate sets
+    def register(self, coords: torch.Tensor, stride: int) -> int:
+        """Add a coordinate set (int32 [N, 1+D], unique rows); returns its key. The first set
+        registered at a (dimension, stride) is that stride's default (see :meth:`default_key`)."""
+        for key, s in enumerate(self._sets):
+            if s.coords is coords and s.stride == stride:
+                return key
+        key = len(self._sets)
+        self._sets.append(_CoordSet(coords, stride))
+        self._default.setdefault((coords.shape[1] - 1, stride), key)
+        return key
+
+    def coords(self, key: int) -> torch.Tensor:
+        return self._sets[key].coords
+
+    def stride(self, key: int) -> int:
+        return self._sets[key].stride
+
+    def table(self, key: int) -> HashTable:
+        """Hash table of a set's coordinates (built on first use)."""
+        s = self._sets[key]
+        if s.table is None:
+            s.table = HashTable(s.coords)
+        return s.table
+
+    def batch_size(self, key: int) -> int:
+        s = self._sets[key]
+        if s.batch_size is None:
+            s.batch_size = int(s.coords[:, 0].max().item()) + 1 if s.coords.shape[0] else 0
+        return s.batch_size
+
+    def default_key(self, dimension: int, stride: int) -> int:
+        """The first coordinate set registered at this stride (the input's own downsampling
+        chain), the target of a non-generative transposed conv."""
+        key = self._default.get((dimension, stride))
+        if key is None:
+            raise ValueError(f"no coordinate set at tensor stride {stride} is known to this "
+                             "manager; use generative=True or pass the target tensor")
+        return key
+
+    def _cached(self, name: tuple, build):
+        value = self._cache.get(name)
+        if value is None:
+            self.misses += 1
+            value = build()
+            self._cache[name] = value
+        else:
+            self.hits += 1
+        return value
+
+    # ---- derived structures (all cached)
+    def submanifold_map(self, key: int, kernel_size: int) -> _kmap.KernelMap:
+        s = self._sets[key]
+        return self._cached(("sub", key, kernel_size), lambda: _kmap.submanifold_map(
+            s.coords, self.table(key) if kernel_size > 1 else None, kernel_size, s.stride))
+
+    def downsample(self, key: int, stride: int) -> int:
+        """Key of ``floor(c / (stride * ts)) * (stride * ts)`` of a set (unique, sorted)."""
+        s = self._sets[key]
+        step = s.stride * stride
+        return self._cached(("down", key, stride), lambda: self.register(
+            _kmap.downsample_coords(s.coords, step), step))
+
+    def strided_map(self, key: int, out_key: int, kernel_size: int) -> _kmap.KernelMap:
+        s = self._sets[key]
+        return self._cached(("strided", key, out_key, kernel_size), lambda: _kmap.strided_map(
+            self.table(key), s.coords.shape[0], self.coords(out_key), kernel_size, s.stride))
+
+    def transposed_map(self, key: int, out_key: int, kernel_size: int) -> _kmap.KernelMap:
+        out = self._sets[out_key]
+        return self._cached(("transposed", key, out_key, kernel_size), lambda: _kmap.transposed_map(
+            self.coords(key), self.table(out_key), out.coords.shape[0], kernel_size, out.stride,
+            key == out_key))
+
+    def generative(self, key: int, kernel_size: int, stride: int) -> tuple[int, _kmap.KernelMap]:
+        s = self._sets[key]
+        out_stride = s.stride // stride
+
+        def build():
+            coords, kernel_map = _kmap.generative_map(s.coords, kernel_size, out_stride)
+            return self.register(coords, out_stride), kernel_map
+        return self._cached(("generative", key, kernel_size, stride), build)
+
+    def union(self, a_key: int, b_key: int) -> tuple[int, torch.Tensor]:
+        """Key of the union of two sets (A's rows first, then B's new rows) and B's row indices
+        in it (int64 [N_B])."""
+        def build():
+            a, b = self._sets[a_key], self._sets[b_key]
+            new_rows, b_to_out = _kmap.union_index(self.table(a_key), a.coords.shape[0], b.coords)
+            coords = torch.cat([a.coords, b.coords.index_select(0, new_rows)])
+            return self.register(coords, a.stride), b_to_out
+        return self._cached(("union", a_key, b_key), build)
+
+    def bev(self, key: int) -> tuple[int, torch.Tensor, torch.Tensor]:
+        """BEV columns of a 3D set: (2D key, inverse int64 [N], voxels per column int64 [M])."""
+        def build():
+            s = self._sets[key]
+            keys, inverse, counts = torch.unique(pack(s.coords[:, :3]), return_inverse=True,
+                                                 return_counts=True)
+            return self.register(unpack(keys, 3), s.stride), inverse, counts
+        return self._cached(("bev", key), build)
+
+
+class SparseTensor:
+    """Features on sparse voxels.
+
+    feats: float [N, C]; coords: int32 [N, 4] ``(batch, x, y, z)`` or [N, 3] ``(batch, x, y)``,
+    unique rows, spatial coordinates multiples of ``stride`` in [-65536, 65535], batch in
+    [0, 4095]; stride: tensor stride in finest-voxel units; manager: the coordinate manager to
+    join (a new one when None). A tensor made by :meth:`to_bev` also has ``inverse`` (int64 [N]
+    of the 3D tensor: the column of each voxel); otherwise ``inverse`` is None.
+    """
+
+    def __init__(self, feats: torch.Tensor, coords: torch.Tensor, stride: int = 1,
+                 manager: CoordinateManager | None = None):
+        check_tensor("feats", feats, ndim=2, floating=True)
+        check_tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
+        if coords.shape[1] not in (3, 4):
+            raise ValueError(f"coords must have 4 columns (batch, x, y, z) or 3 (batch, x, y), "
+                             f"got shape {tuple(coords.shape)}")
+        if feats.shape[0] != coords.shape[0]:
+            raise ValueError(f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}")
+        check_same_device(feats=feats, coords=coords)
+        if isinstance(stride, bool) or not isinstance(stride, numbers.Integral) or stride < 1:
+            raise ValueError(f"stride must be a positive int, got {stride!r}")
+        stride = int(stride)
+        if manager is not None and not isinstance(manager, CoordinateManager):
+            raise TypeError(f"manager must be a CoordinateManager, got {type(manager).__name__}")
+        manager = manager if manager is not None else CoordinateManager()
+        known = any(s.coords is coords and s.stride == stride for s in manager._sets)
+        if not known:
+            coords = coords.contiguous()
+            check_coordinate_range(coords)
+            if stride > 1 and coords.shape[0] and bool((coords[:, 1:] % stride != 0).any()):
+                raise ValueError(f"coords must be multiples of the tensor stride {stride}")
+        key = manager.register(coords, stride)
+        if not known:
+            manager.table(key)  # validates uniqueness now, reused by the first conv
+        self._set(feats, manager, key)
+
+    def _set(self, feats, manager, key, inverse=None):
+        self.feats = feats
+        self.manager = manager
+        self.coord_key = key
+        self.inverse = inverse
+
+    @classmethod
+    def _derived(cls, feats: torch.Tensor, manager: CoordinateManager, key: int,
+                 inverse: torch.Tensor | None = None) -> "SparseTensor":
+        out = cls.__new__(cls)
+        out._set(feats, manager, key, inverse)
+        return out
+
+    # ---- attributes
+    @property
+    def coords(self) -> torch.Tensor:
+        return self.manager.coords(self.coord_key)
+
+    @property
+    def stride(self) -> int:
+        return self.manager.stride(self.coord_key)
+
+    @property
+    def dimension(self) -> int:
+        """Number of spatial dimensions (3, or 2 for a BEV tensor)."""
+        return self.coords.shape[1] - 1
+
+    @property
+    def device(self) -> torch.device:
+        return self.feats.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.feats.dtype
+
+    @property
+    def batch_size(self) -> int:
+        return self.manager.batch_size(self.coord_key)
+
+    def __len__(self) -> int:
+        return self.feats.shape[0]
+
+    def __repr__(self) -> str:
+        return (f"SparseTensor(n={self.feats.shape[0]}, channels={self.feats.shape[1]}, "
+                f"dimension={self.dimension}, stride={self.stride}, dtype={self.dtype}, "
+                f"device={self.device})")
+
+    # ---- derivation
+    def replace(self, feats: torch.Tensor) -> "SparseTensor":
+        """Same coordinates and manager, new feats [N, C']."""
+        check_tensor("feats", feats, ndim=2, floating=True)
+        if feats.shape[0] != self.feats.shape[0]:
+            raise ValueError(f"feats must have {self.feats.shape[0]} rows, got {feats.shape[0]}")
+        check_same_device(feats=feats, coords=self.coords)
+        return SparseTensor._derived(feats, self.manager, self.coord_key, self.inverse)
+
+    def to(self, device) -> "SparseTensor":
+        """Feats and coords on ``device`` (a fresh manager there); ``self`` if already there."""
+        device = torch.device(device)
+        if device == self.device or (device.index is None and device.type == self.device.type):
+            return self
+        return SparseTensor(self.feats.to(device), self.coords.to(device), self.stride)
+
+    def __add__(self, other: "SparseTensor") -> "SparseTensor":
+        """Same coordinates: feats added. Different coordinates at one stride: union-add (the
+        union holds self's voxels first, then other's new ones; absent feats count as 0)."""
+        if not isinstance(other, SparseTensor):
+            return NotImplemented
+        if other.manager is self.manager and other.coord_key == self.coord_key:
+            return self.replace(self.feats + other.feats)
+        if other.stride != self.stride or other.dimension != self.dimension:
+            raise ValueError(f"cannot add sparse tensors of strides {self.stride} / {other.stride} "
+                             f"and dimensions {self.dimension} / {other.dimension}")
+        if other.feats.shape[1] != self.feats.shape[1]:
+            raise ValueError(f"cannot add {self.feats.shape[1]} and {other.feats.shape[1]} channels")
+        check_same_device(self=self.feats, other=other.feats)
+        other_key = self.manager.register(other.coords, other.stride)
+        key, b_to_out = self.manager.union(self.coord_key, other_key)
+        dtype = torch.promote_types(self.feats.dtype, other.feats.dtype)
+        n_out = self.manager.coords(key).shape[0]
+        feats = torch.cat([self.feats.to(dtype), self.feats.new_zeros(
+            n_out - self.feats.shape[0], self.feats.shape[1], dtype=dtype)])
+        return SparseTensor._derived(feats.index_add(0, b_to_out, other.feats.to(dtype)),
+                                     self.manager, key)
+
+    def to_bev(self) -> "SparseTensor":
+        """Project a 3D tensor onto (batch, x, y) columns: a 2D SparseTensor (same stride and
+        manager) whose feats are the mean over z of each column, with ``inverse`` (int64 [N]:
+        the column of each voxel). Differentiable in feats; columns sorted by (batch, x, y)."""
+        if self.dimension != 3:
+            raise ValueError(f"to_bev needs a 3D tensor, got dimension {self.dimension}")
+        key, inverse, counts = self.manager.bev(self.coord_key)
+        sums = self.feats.new_zeros(counts.shape[0], self.feats.shape[1]).index_add(
+            0, inverse, self.feats)
+        return SparseTensor._derived(sums / counts.unsqueeze(1).to(sums.dtype), self.manager, key,
+                                     inverse)
+
+
+def cat(tensors) -> SparseTensor:
+    """Channel concatenation of sparse tensors that share coordinates (same manager and set)."""
+    tensors = list(tensors)
+    if not tensors or not all(isinstance(t, SparseTensor) for t in tensors):
+        raise TypeError("cat expects a non-empty sequence of SparseTensor")
+    first = tensors[0]
+    for t in tensors[1:]:
+        if t.manager is not first.manager or t.coord_key != first.coord_key:
+            raise ValueError("cat needs tensors with the same coordinates (same manager and "
+                             "coordinate set); use a + b for a union")
+    return first.replace(torch.cat([t.feats for t in tensors], dim=1))

@@ -1,0 +1,390 @@
+"""kernels.sparse against dense torch references (conv3d / conv_transpose3d / max_pool3d on a
+small grid holding the sparse voxels of several batch items), python-set / dict / numpy
+references for coordinates, union-add and BEV, and gradcheck in float64."""
+import io
+import itertools
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import kernels.sparse as sp
+
+B, G = 2, 6  # batch items, dense grid cells per axis
+
+
+def random_sparse(device, channels, stride=1, dim=3, occupancy=0.35, seed=0, dtype=torch.float64,
+                  grid=G):
+    """Random voxels of a B x grid^dim grid; coords are grid index * stride."""
+    gen = torch.Generator().manual_seed(seed)
+    occ = torch.rand((B,) + (grid,) * dim, generator=gen) < occupancy
+    idx = occ.nonzero().to(torch.int32)
+    idx[:, 1:] *= stride
+    feats = torch.randn(idx.shape[0], channels, generator=gen, dtype=dtype)
+    return feats.to(device), idx.to(device)
+
+
+def to_dense(feats, coords, stride, size, fill=0.0):
+    """[N, C] at coords -> dense [B, C, size, ...] with grid index coords / stride."""
+    dim = coords.shape[1] - 1
+    dense = torch.full((B, feats.shape[1]) + (size,) * dim, fill, dtype=feats.dtype)
+    dense[index(coords, stride)] = feats.detach().cpu()
+    return dense
+
+
+def index(coords, stride, shift=0):
+    c = coords.cpu().long()
+    cols = [c[:, 0], slice(None)] + [torch.div(c[:, a], stride, rounding_mode="floor") + shift
+                                     for a in range(1, c.shape[1])]
+    return tuple(cols)
+
+
+def expected_down(coords, step):
+    down = {(r[0],) + tuple((v // step) * step for v in r[1:]) for r in coords.cpu().tolist()}
+    return sorted(down)
+
+
+def dense_conv(dim):
+    return F.conv3d if dim == 3 else F.conv2d
+
+
+# ------------------------------------------------------------------ submanifold and strided conv
+
+@pytest.mark.parametrize("dim", [3, 2])
+@pytest.mark.parametrize("kernel_size", [1, 2, 3, 5])
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+def test_submanifold_conv_matches_dense(device, dim, kernel_size, tensor_stride):
+    feats, coords = random_sparse(device, 3, tensor_stride, dim)
+    x = sp.SparseTensor(feats, coords, tensor_stride)
+    conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 4, kernel_size, bias=True).double().to(device)
+    with torch.no_grad():
+        conv.bias.normal_()
+    y = conv(x)
+    assert torch.equal(y.coords, coords) and y.stride == tensor_stride
+    dense = to_dense(feats, coords, tensor_stride, G)
+    if kernel_size % 2:
+        ref = dense_conv(dim)(dense, sp.kernel_to_dense(conv.kernel.cpu().detach(), dim),
+                              conv.bias.cpu().detach().reshape(-1), padding=kernel_size // 2)
+    else:  # even kernels read offsets 0..k-1
+        ref = dense_conv(dim)(F.pad(dense, (0, kernel_size - 1) * dim),
+                              sp.kernel_to_dense(conv.kernel.cpu().detach(), dim),
+                              conv.bias.cpu().detach().reshape(-1))
+    torch.testing.assert_close(y.feats.cpu(), ref[index(coords, tensor_stride)],
+                               rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [3, 2])
+@pytest.mark.parametrize("kernel_size", [1, 2, 3])
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+def test_strided_conv_matches_dense(device, dim, kernel_size, tensor_stride):
+    feats, coords = random_sparse(device, 3, tensor_stride, dim, seed=1)
+    x = sp.SparseTensor(feats, coords, tensor_stride)
+    conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 5, kernel_size, stride=2).double().to(device)
+    y = conv(x)
+    step = 2 * tensor_stride
+    assert y.stride == step
+    assert [tuple(r) for r in y.coords.cpu().tolist()] == expected_down(coords, step)
+    ref = dense_conv(dim)(to_dense(feats, coords, tensor_stride, G),
+                          sp.kernel_to_dense(conv.kernel.cpu().detach(), dim), stride=2,
+                          padding=kernel_size // 2 if kernel_size % 2 else 0)
+    torch.testing.assert_close(y.feats.cpu(), ref[index(y.coords, step)], rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------ transposed convs
+
+@pytest.mark.parametrize("kernel_size", [1, 2, 3])
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+def test_transposed_conv_onto_known_coords_matches_dense(device, kernel_size, tensor_stride):
+    feats, coords = random_sparse(device, 2, tensor_stride, seed=2)
+    fine = sp.SparseTensor(feats, coords, tensor_stride)
+    coarse = sp.Conv3d(2, 3, 3, stride=2).double().to(device)(fine)
+    coarse = coarse.replace(torch.randn_like(coarse.feats))
+    up = sp.ConvTranspose3d(3, 2, kernel_size, stride=2).double().to(device)
+    y = up(coarse)
+    assert y.coord_key == fine.coord_key and torch.equal(y.coords, coords)
+    assert y.stride == tensor_stride
+    ref = F.conv_transpose3d(to_dense(coarse.feats, coarse.coords, 2 * tensor_stride, G // 2),
+                             sp.kernel_to_dense(up.kernel.cpu().detach(), 3, transposed=True),
+                             stride=2)
+    ref = F.pad(ref, (0, G) * 3)  # cells past the dense output hold no contribution
+    shift = kernel_size // 2 if kernel_size % 2 else 0
+    torch.testing.assert_close(y.feats.cpu(), ref[index(coords, tensor_stride, shift)],
+                               rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel_size", [2, 3])
+@pytest.mark.parametrize("out_stride", [1, 2])
+def test_generative_transposed_conv(device, kernel_size, out_stride):
+    in_stride = 2 * out_stride
+    feats, coords = random_sparse(device, 3, in_stride, occupancy=0.2, seed=3, grid=4)
+    x = sp.SparseTensor(feats, coords, in_stride)
+    up = sp.ConvTranspose3d(3, 2, kernel_size, stride=2, generative=True).double().to(device)
+    y = up(x)
+    assert y.stride == out_stride
+    offsets = sp.kernel_offsets(kernel_size, 3, out_stride, "cpu").tolist()
+    expected = sorted({(r[0], r[1] + o[0], r[2] + o[1], r[3] + o[2])
+                       for r in coords.cpu().tolist() for o in offsets})
+    assert [tuple(r) for r in y.coords.cpu().tolist()] == expected
+    ref = F.conv_transpose3d(to_dense(feats, coords, in_stride, 4),
+                             sp.kernel_to_dense(up.kernel.cpu().detach(), 3, transposed=True),
+                             stride=2)
+    shift = kernel_size // 2 if kernel_size % 2 else 0
+    torch.testing.assert_close(y.feats.cpu(), ref[index(y.coords, out_stride, shift)],
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_transposed_conv_target_and_errors(device):
+    feats, coords = random_sparse(device, 2, seed=4)
+    x = sp.SparseTensor(feats, coords)
+    down = sp.Conv3d(2, 2, 2, stride=2).double().to(device)(x)
+    up = sp.ConvTranspose3d(2, 2, 3, stride=2).double().to(device)
+    assert up(down, target=x).coord_key == x.coord_key
+    with pytest.raises(ValueError, match="stride"):
+        up(x)  # tensor stride 1 cannot go to stride 1/2
+    lone = sp.SparseTensor(down.feats.detach(), down.coords.clone(), 2)
+    with pytest.raises(ValueError, match="no coordinate set"):
+        up(lone)
+
+
+# ------------------------------------------------------------------ pooling
+
+@pytest.mark.parametrize("kernel_size,stride", [(2, 2), (3, 2), (3, 1), (1, 2)])
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+def test_max_pool_matches_dense(device, kernel_size, stride, tensor_stride):
+    feats, coords = random_sparse(device, 3, tensor_stride, seed=5)
+    y = sp.MaxPool3d(kernel_size, stride)(sp.SparseTensor(feats, coords, tensor_stride))
+    step = stride * tensor_stride
+    assert [tuple(r) for r in y.coords.cpu().tolist()] == (
+        expected_down(coords, step) if stride > 1 else [tuple(r) for r in coords.cpu().tolist()])
+    dense = to_dense(feats, coords, tensor_stride, G, fill=-float("inf"))
+    pad = kernel_size // 2 if kernel_size % 2 else 0
+    ref = F.max_pool3d(dense, kernel_size, stride, padding=pad)[index(y.coords, step)]
+    ref = torch.where(torch.isinf(ref), torch.zeros_like(ref), ref)  # kernel 1: empty window -> 0
+    torch.testing.assert_close(y.feats.cpu(), ref, rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------ gradients
+
+def _gradcheck(fn, *inputs):
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["sub3", "sub2", "strided3", "strided1", "transposed3",
+                                  "generative3", "generative2"])
+def test_conv_gradcheck(device, kind):
+    feats, coords = random_sparse(device, 3, 2, occupancy=0.2, seed=6, grid=4)
+    x = sp.SparseTensor(feats, coords, 2)
+    k = int(kind[-1])
+    weight = torch.randn(k ** 3, 3, 2, dtype=torch.float64, device=device, requires_grad=True)
+    f = feats.clone().requires_grad_(True)
+    if kind.startswith("sub"):
+        fn = lambda a, w: sp.conv(x.replace(a), w, k).feats
+    elif kind.startswith("strided"):
+        fn = lambda a, w: sp.conv(x.replace(a), w, k, stride=2).feats
+    elif kind.startswith("transposed"):  # back onto x's coords from its stride-4 pooled set
+        coarse = sp.max_pool(x, 2, 2)
+        f = torch.randn(len(coarse), 3, dtype=torch.float64, device=device, requires_grad=True)
+        fn = lambda a, w: sp.conv_transpose(coarse.replace(a), w, k, 2).feats
+    else:
+        fn = lambda a, w: sp.conv_transpose(x.replace(a), w, k, 2, generative=True).feats
+    _gradcheck(fn, f, weight)
+
+
+def test_max_pool_union_bev_gradcheck(device):
+    feats, coords = random_sparse(device, 2, occupancy=0.3, seed=7, grid=4)
+    x = sp.SparseTensor(feats, coords)
+    f = feats.clone().requires_grad_(True)
+    _gradcheck(lambda a: sp.max_pool(x.replace(a), 2, 2).feats, f)
+    _gradcheck(lambda a: x.replace(a).to_bev().feats, f)
+    feats2, coords2 = random_sparse(device, 2, occupancy=0.3, seed=8, grid=4)
+    y = sp.SparseTensor(feats2, coords2, manager=x.manager)
+    g = feats2.clone().requires_grad_(True)
+    _gradcheck(lambda a, b: (x.replace(a) + y.replace(b)).feats, f, g)
+
+
+# ------------------------------------------------------------------ union-add, cat, BEV
+
+def test_union_add_matches_dict(device):
+    fa, ca = random_sparse(device, 3, 2, seed=9)
+    fb, cb = random_sparse(device, 3, 2, seed=10)
+    a = sp.SparseTensor(fa, ca, 2)
+    b = sp.SparseTensor(fb, cb, 2, manager=a.manager)
+    out = a + b
+    ref = {}
+    for c, v in itertools.chain(zip(ca.cpu().tolist(), fa.cpu()), zip(cb.cpu().tolist(), fb.cpu())):
+        ref[tuple(c)] = ref.get(tuple(c), 0) + v
+    got = {tuple(c): v for c, v in zip(out.coords.cpu().tolist(), out.feats.cpu())}
+    assert got.keys() == ref.keys() and len(out) == len(ref)
+    for c in ref:
+        torch.testing.assert_close(got[c], ref[c], rtol=0, atol=1e-15)
+    assert torch.equal(out.coords[:len(ca)], ca)  # a's voxels first
+    assert out.stride == 2 and out.manager is a.manager
+    # same coordinates: plain add, same coordinate set
+    same = a + a.replace(fa * 2)
+    assert same.coord_key == a.coord_key
+    torch.testing.assert_close(same.feats, fa * 3)
+    # tensors of two managers still union-add
+    c = sp.SparseTensor(fb, cb, 2)
+    torch.testing.assert_close((a + c).feats, out.feats)
+    with pytest.raises(ValueError, match="strides"):
+        a + sp.SparseTensor(fb, cb, 1)
+
+
+def test_cat_and_replace(device):
+    feats, coords = random_sparse(device, 3, seed=11)
+    x = sp.SparseTensor(feats, coords)
+    y = sp.Conv3d(3, 2, 3).double().to(device)(x)
+    z = sp.cat([x, y])
+    assert z.feats.shape == (len(x), 5) and z.coord_key == x.coord_key
+    torch.testing.assert_close(z.feats, torch.cat([feats, y.feats], 1))
+    other = sp.SparseTensor(feats, coords.clone())
+    with pytest.raises(ValueError, match="same coordinates"):
+        sp.cat([x, other])
+    with pytest.raises(ValueError, match="rows"):
+        x.replace(feats[:-1])
+
+
+def test_to_bev_matches_numpy_groupby(device):
+    feats, coords = random_sparse(device, 4, 2, seed=12)
+    x = sp.SparseTensor(feats, coords, 2)
+    bev = x.to_bev()
+    c = coords.cpu().numpy()
+    cols, inverse = np.unique(c[:, :3], axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    means = np.stack([feats.cpu().numpy()[inverse == i].mean(0) for i in range(len(cols))])
+    np.testing.assert_array_equal(bev.coords.cpu().numpy(), cols)
+    np.testing.assert_allclose(bev.feats.cpu().numpy(), means, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(bev.inverse.cpu().numpy(), inverse)
+    assert bev.dimension == 2 and bev.stride == 2 and bev.inverse.dtype == torch.int64
+    assert bev.batch_size == B
+    # a 2D conv runs on it
+    assert sp.Conv2d(4, 3, 3).double().to(device)(bev).feats.shape == (len(cols), 3)
+
+
+# ------------------------------------------------------------------ caching, modules, dtypes
+
+def test_kernel_map_cached_and_shared(device):
+    feats, coords = random_sparse(device, 3, seed=13)
+    x = sp.SparseTensor(feats, coords)
+    c1 = sp.Conv3d(3, 3, 3).double().to(device)
+    c2 = sp.Conv3d(3, 3, 3).double().to(device)
+    manager = x.manager
+    y = c1(x)
+    misses = manager.misses
+    c2(y)  # same coordinate set: the map of c1 is reused
+    assert manager.misses == misses and manager.hits == 1
+    kmap = manager.submanifold_map(x.coord_key, 3)
+    assert manager.submanifold_map(y.coord_key, 3) is kmap
+    # a ResNet downsample: k3 s2 and k1 s2 land on one coordinate set, so '+' is a plain add
+    a = sp.Conv3d(3, 4, 3, stride=2).double().to(device)(x)
+    b = sp.Conv3d(3, 4, 1, stride=2).double().to(device)(x)
+    assert a.coord_key == b.coord_key
+    # a second forward builds nothing new
+    misses = manager.misses
+    c1(x), sp.Conv3d(3, 4, 3, stride=2).double().to(device)(x)
+    assert manager.misses == misses
+
+
+def test_state_dict_round_trip(device):
+    torch.manual_seed(0)
+
+    def net():
+        return torch.nn.Sequential(sp.Conv3d(3, 8, 3, stride=2, bias=True), sp.BatchNorm(8),
+                                   sp.ReLU(), sp.ConvTranspose3d(8, 4, 3, 2, generative=True),
+                                   sp.Conv3d(4, 2, 1, bias=True)).double()
+    a = net().to(device)
+    feats, coords = random_sparse(device, 3, seed=14)
+    a.train()
+    a(sp.SparseTensor(feats, coords))  # update BN running stats
+    a.eval()
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = net().to(device)
+    b.load_state_dict(torch.load(buf, map_location=device))
+    b.eval()
+    assert set(a.state_dict()) >= {"0.kernel", "0.bias", "1.bn.running_mean", "3.kernel"}
+    assert a[0].kernel.shape == (27, 3, 8) and a[0].weight is a[0].kernel
+    x = sp.SparseTensor(feats, coords)
+    torch.testing.assert_close(a(x).feats, b(x).feats, rtol=0, atol=0)
+
+
+def test_kaiming_fan_out_init():
+    torch.manual_seed(0)
+    conv = sp.Conv3d(64, 128, 3)
+    std = (2.0 / (27 * 128)) ** 0.5
+    assert abs(conv.kernel.std().item() / std - 1) < 0.02
+
+
+def test_batchnorm_relu_match_torch(device):
+    feats, coords = random_sparse(device, 4, seed=15)
+    x = sp.SparseTensor(feats, coords)
+    bn = sp.BatchNorm(4).double().to(device)
+    ref = torch.nn.BatchNorm1d(4).double().to(device)
+    torch.testing.assert_close(sp.ReLU()(bn(x)).feats, torch.relu(ref(feats)))
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_low_precision_and_autocast(device, dtype):
+    if device.type == "cpu" and dtype == torch.float16:
+        pytest.skip("fp16 GEMM is a GPU feature")
+    feats, coords = random_sparse(device, 16, seed=16, dtype=torch.float32)
+    x = sp.SparseTensor(feats, coords)
+    conv = sp.Conv3d(16, 8, 3, stride=2).to(device)
+    ref = conv(x).feats
+    low = conv(x.replace(feats.to(dtype)))
+    assert low.feats.dtype == dtype
+    with torch.autocast(device.type, dtype=dtype):
+        auto = conv(x)
+    assert auto.feats.dtype == dtype
+    tol = 2e-2 if dtype == torch.bfloat16 else 2e-3
+    scale = ref.abs().max()
+    for out in (low, auto):
+        assert (out.feats.float() - ref).abs().max() <= tol * scale
+    auto.feats.float().sum().backward()
+    assert conv.kernel.grad.dtype == torch.float32 and torch.isfinite(conv.kernel.grad).all()
+
+
+# ------------------------------------------------------------------ adversarial inputs
+
+def test_empty_single_and_huge_coordinates(device):
+    conv = sp.Conv3d(2, 3, 3, stride=2).double().to(device)
+    empty = sp.SparseTensor(torch.zeros(0, 2, dtype=torch.float64, device=device),
+                            torch.zeros(0, 4, dtype=torch.int32, device=device))
+    out = conv(empty)
+    assert out.feats.shape == (0, 3) and out.batch_size == 0
+    assert sp.ConvTranspose3d(3, 2, 3, 2, generative=True).double().to(device)(out).feats.shape == (0, 2)
+    one = torch.tensor([[0, 65534, -65536, 7]], dtype=torch.int32, device=device)
+    f = torch.randn(1, 2, dtype=torch.float64, device=device)
+    y = conv(sp.SparseTensor(f, one))
+    assert y.coords.tolist() == [[0, 65534, -65536, 6]]
+    tap = sp.kernel_offsets(3, 3, 1, "cpu").tolist().index([0, 0, 1])  # 7 = 6 + 1
+    torch.testing.assert_close(y.feats, f @ conv.kernel[tap])
+    # offsets that leave the key range find nothing (no wrap-around into a neighbour field)
+    edge = torch.tensor([[0, 65535, 0, 0], [0, -65536, 1, 0]], dtype=torch.int32, device=device)
+    sub = sp.Conv3d(2, 3, 3).double().to(device)
+    z = sub(sp.SparseTensor(f.repeat(2, 1), edge))
+    centre = sp.kernel_offsets(3, 3, 1, "cpu").tolist().index([0, 0, 0])
+    torch.testing.assert_close(z.feats, f.repeat(2, 1) @ sub.kernel[centre])
+
+
+def test_bad_inputs(device):
+    f = torch.randn(2, 3, device=device)
+    c = torch.tensor([[0, 1, 2, 3], [0, 1, 2, 3]], dtype=torch.int32, device=device)
+    with pytest.raises(ValueError, match="duplicate"):
+        sp.SparseTensor(f, c)
+    with pytest.raises(TypeError, match="coords"):
+        sp.SparseTensor(f, c.long())
+    with pytest.raises(ValueError, match="multiples"):
+        sp.SparseTensor(f, torch.tensor([[0, 1, 2, 3], [0, 2, 2, 2]], dtype=torch.int32,
+                                        device=device), stride=2)
+    with pytest.raises(ValueError, match="spatial"):
+        sp.SparseTensor(f[:1], torch.tensor([[0, 70000, 0, 0]], dtype=torch.int32, device=device))
+    with pytest.raises(ValueError, match="batch"):
+        sp.SparseTensor(f[:1], torch.tensor([[-1, 0, 0, 0]], dtype=torch.int32, device=device))
+    with pytest.raises(ValueError, match="rows"):
+        sp.SparseTensor(f[:1], c)
+    x = sp.SparseTensor(f[:1], c[:1])
+    with pytest.raises(ValueError, match="weight"):
+        sp.Conv3d(4, 2, 3).to(device)(x)
