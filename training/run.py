@@ -1,0 +1,291 @@
+"""Train TUN3D: ``python -m training.run DATASET [--data-root DIR] [options]``.
+
+DATASET is one of scannet, s3dis, scannet_s3dis, structured3d, synthetic. ``synthetic`` needs no
+data root: it generates its scenes (seeded) into ``<out>/synthetic-data`` on first use.
+
+Defaults follow the authors' recipe: AdamW lr 1e-3, weight decay 1e-4, 12 epochs, lr x0.1 at epochs
+8 and 11, gradient clipping at L2 norm 10, batch 16, the dataset repeated (``--repeat``) per epoch.
+Every epoch writes ``<out>/last.pt`` atomically (``--resume`` continues its schedule), logs JSONL to
+``<out>/log.jsonl`` (and TensorBoard when installed) and, every ``--val-every`` epochs, evaluates
+mAP and layout F1 on the validation split. Started by ``torchrun``, it trains with DDP (NCCL on GPU,
+gloo on CPU), shards the data, synchronises BatchNorm and lets rank 0 alone write files.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from eval.run import evaluate_model
+from tun3d.data.dataset import build_dataset
+from tun3d.model import TUN3D
+
+DATASETS = ("scannet", "s3dis", "scannet_s3dis", "structured3d", "synthetic")
+# per dataset: (config name, reader datasets, repeat, val split)
+RECIPES = {
+    "scannet": ("scannet", ("scannet",), 15, "val"),
+    "s3dis": ("s3dis", ("s3dis",), 13, "val"),
+    "scannet_s3dis": ("scannet_s3dis", ("scannet", "s3dis"), 15, "val"),
+    "structured3d": ("structured3d", ("structured3d",), 7, "val"),
+    "synthetic": ("synthetic", ("synthetic",), 1, "val"),
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m training.run", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("dataset", choices=DATASETS, help="what to train on")
+    p.add_argument("--data-root", action="append", default=None,
+                   help="root of a dataset tree (give it twice for scannet_s3dis: scannet first); "
+                        "not needed for synthetic")
+    p.add_argument("--config", default=None, help="model config name (default: the dataset's own)")
+    p.add_argument("--out", default=None, help="run folder (default runs/<dataset>)")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--milestones", type=int, nargs="*", default=[8, 11],
+                   help="epochs at which the learning rate is multiplied by 0.1")
+    p.add_argument("--batch-size", type=int, default=16, help="scenes per step (global, over all ranks)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--clip", type=float, default=10.0, help="gradient clipping, L2 norm")
+    p.add_argument("--repeat", type=int, default=None, help="dataset repeats per epoch (recipe default)")
+    p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="dataloader workers")
+    p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (0: never)")
+    p.add_argument("--val-scenes", type=int, default=None, help="validate on at most N scenes")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps (smoke runs)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop (after checkpointing) when this much wall time has passed")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
+    p.add_argument("--no-amp", action="store_true", help="disable mixed precision on GPU")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--synthetic-train", type=int, default=200, help="synthetic: training scenes")
+    p.add_argument("--synthetic-val", type=int, default=50, help="synthetic: validation scenes")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="model config overrides, e.g. --set n_z_quantiles=5 wall_param=pq")
+    return p.parse_args(argv)
+
+
+# ---------------------------------------------------------------------------------------- setup
+
+class Dist:
+    """Rank, world size and device of this process (one process when not started by torchrun)."""
+
+    def __init__(self, device_arg):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        use_cuda = torch.cuda.is_available() if device_arg is None else device_arg.startswith("cuda")
+        self.device = torch.device(f"cuda:{local}" if use_cuda else "cpu")
+        if use_cuda:
+            torch.cuda.set_device(self.device)
+        if self.world > 1:
+            dist.init_process_group("nccl" if use_cuda else "gloo")
+
+    @property
+    def main(self):
+        return self.rank == 0
+
+    def mean(self, values: dict) -> dict:
+        """Average a dict of floats over ranks."""
+        if self.world == 1:
+            return values
+        t = torch.tensor(list(values.values()), dtype=torch.float64, device=self.device)
+        dist.all_reduce(t)
+        return dict(zip(values, (t / self.world).tolist()))
+
+    def close(self):
+        if self.world > 1:
+            dist.destroy_process_group()
+
+
+def data_roots(args, out):
+    """One root per reader dataset of the recipe; synthetic trees are generated on demand."""
+    readers = RECIPES[args.dataset][1]
+    if args.dataset == "synthetic" and not args.data_root:
+        from tun3d.data.synthetic import ensure_synthetic_tree
+        root = os.path.join(out, "synthetic-data")
+        ensure_synthetic_tree(root, {"train": (args.synthetic_train, args.seed),
+                                     "val": (args.synthetic_val, args.seed + 1_000_000)})
+        return [root]
+    if not args.data_root:
+        sys.exit(f"error: {args.dataset} needs --data-root (one per dataset: {', '.join(readers)})")
+    if len(args.data_root) != len(readers):
+        sys.exit(f"error: {args.dataset} needs {len(readers)} --data-root values "
+                 f"({', '.join(readers)}), got {len(args.data_root)}")
+    for root in args.data_root:
+        if not os.path.isdir(root):
+            sys.exit(f"error: data root {root!r} does not exist")
+    return args.data_root
+
+
+def build_loaders(args, roots, ddp):
+    readers = RECIPES[args.dataset][1]
+    repeat = args.repeat or RECIPES[args.dataset][2]
+    try:
+        train_sets = [build_dataset(name, root, "train", seed=args.seed) for name, root in zip(readers, roots)]
+        val_sets = [build_dataset(name, root, RECIPES[args.dataset][3]) for name, root in zip(readers, roots)]
+    except (FileNotFoundError, ValueError) as err:
+        sys.exit(f"error: {err}")
+    train = torch.utils.data.ConcatDataset([torch.utils.data.ConcatDataset([d] * repeat) for d in train_sets])
+    if ddp.world > 1 and args.batch_size % ddp.world:
+        sys.exit(f"error: --batch-size {args.batch_size} is not divisible by {ddp.world} processes")
+    sampler = torch.utils.data.DistributedSampler(train, ddp.world, ddp.rank, shuffle=True, seed=args.seed)
+    loader = torch.utils.data.DataLoader(
+        train, batch_size=args.batch_size // ddp.world, sampler=sampler, num_workers=args.workers,
+        collate_fn=list, drop_last=len(train) >= args.batch_size, persistent_workers=args.workers > 0,
+        pin_memory=ddp.device.type == "cuda")
+    return loader, sampler, train_sets, val_sets
+
+
+def set_epoch(loader, sampler, datasets, epoch):
+    sampler.set_epoch(epoch)
+    for d in datasets:
+        d.set_epoch(epoch)
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+
+def save_checkpoint(path, model, optimizer, scheduler, epoch, step):
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+             "scheduler": scheduler.state_dict(), "epoch": epoch, "step": step,
+             "config": model.config.to_dict()}
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a crash leaves the previous checkpoint intact
+
+
+class JsonlLog:
+    def __init__(self, out, enabled):
+        self.enabled = enabled
+        self.file = open(os.path.join(out, "log.jsonl"), "a") if enabled else None
+        self.tb = None
+        if enabled:
+            with contextlib.suppress(ImportError):
+                from torch.utils.tensorboard import SummaryWriter
+                self.tb = SummaryWriter(os.path.join(out, "tb"))
+
+    def write(self, record: dict):
+        if not self.enabled:
+            return
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k not in ("step", "epoch"):
+                    self.tb.add_scalar(k, v, record.get("step", 0))
+
+
+# ------------------------------------------------------------------------------------------ train
+
+def main(argv=None):
+    args = parse_args(argv)
+    ddp = Dist(args.device)
+    torch.manual_seed(args.seed + ddp.rank)
+    out = args.out or os.path.join("runs", args.dataset)
+    os.makedirs(out, exist_ok=True)
+    if ddp.main:
+        roots = data_roots(args, out)
+    if ddp.world > 1:
+        dist.barrier()
+    roots = data_roots(args, out) if not ddp.main else roots
+
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key] = json.loads(value) if value[:1] in "[{0123456789-tf" else value
+    model = TUN3D.from_config(args.config or RECIPES[args.dataset][0], **overrides).to(ddp.device)
+    loader, sampler, train_sets, val_sets = build_loaders(args, roots, ddp)
+
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, args.milestones, gamma=0.1)
+    start_epoch, step = 0, 0
+    last = os.path.join(out, "last.pt")
+    if args.resume:
+        if not os.path.isfile(last):
+            sys.exit(f"error: --resume but {last} does not exist")
+        state = torch.load(last, map_location=ddp.device, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, step = state["epoch"], state["step"]
+
+    net = model
+    if ddp.world > 1:
+        net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        net = torch.nn.parallel.DistributedDataParallel(
+            net, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None,
+            find_unused_parameters=True)
+    use_amp = ddp.device.type == "cuda" and not args.no_amp
+    log = JsonlLog(out, ddp.main)
+    if ddp.main:
+        n_params = sum(p.numel() for p in model.parameters())
+        print(f"training {args.dataset}: {len(loader.dataset)} samples/epoch, {n_params / 1e6:.2f} M "
+              f"parameters, {ddp.world} process(es) on {ddp.device}, amp={use_amp}", flush=True)
+
+    started = time.time()
+    stop = False
+    for epoch in range(start_epoch, args.epochs):
+        set_epoch(loader, sampler, train_sets, epoch)
+        net.train()
+        sums, count = {}, 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{args.epochs}", disable=not ddp.main,
+                   dynamic_ncols=True, file=sys.stdout)
+        for scenes in bar:
+            tick = time.time()
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                losses = net(scenes)
+            total = sum(losses.values())
+            if not torch.isfinite(total):
+                names = ", ".join(s["name"] for s in scenes)
+                raise FloatingPointError(f"non-finite loss {float(total)} at step {step} (scenes {names})")
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+            optimizer.step()
+            step += 1
+            values = {k: float(v) for k, v in losses.items()}
+            for k, v in values.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += 1
+            bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in values.items()}
+                            | {"scenes/s": f"{len(scenes) * ddp.world / (time.time() - tick):.1f}"})
+            log.write({"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
+                       "loss": float(total), "grad_norm": float(grad_norm), **values})
+            if args.max_steps and step >= args.max_steps:
+                stop = True
+            if args.max_minutes and (time.time() - started) / 60 > args.max_minutes:
+                stop = True
+            if stop:
+                break
+        completed = count == len(loader)
+        if completed:
+            scheduler.step()
+        epoch_means = ddp.mean({k: v / max(count, 1) for k, v in sums.items()})
+        finished_epoch = epoch + 1 if completed else epoch  # a cut epoch is redone on --resume
+        record = {"epoch_end": epoch + 1, "step": step, "minutes": (time.time() - started) / 60,
+                  **{f"mean_{k}": v for k, v in epoch_means.items()}}
+        if args.val_every and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs or stop):
+            metrics = evaluate_model(model, val_sets, max_scenes=args.val_scenes,
+                                     rank=ddp.rank, world=ddp.world, progress=ddp.main)
+            record.update(metrics)
+        if ddp.main:
+            save_checkpoint(last, model, optimizer, scheduler, finished_epoch, step)
+            model.save(os.path.join(out, "model.safetensors"))
+            print(json.dumps(record), flush=True)
+        log.write(record)
+        if stop:
+            break
+    ddp.close()
+
+
+if __name__ == "__main__":
+    main()
