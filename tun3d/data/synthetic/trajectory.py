@@ -29,24 +29,28 @@ def look_pose(eye, yaw, pitch) -> np.ndarray:
     return pose
 
 
-def _free_space(scene) -> shapely.Polygon:
-    """Largest piece of floor at least 0.4 m from walls and 0.25 m from anything standing below
-    head height (falls back to less clearance in crowded rooms)."""
+def _footprints(boxes):
+    return shapely.union_all(shapely.box(boxes[:, 0] - boxes[:, 3] / 2, boxes[:, 1] - boxes[:, 4] / 2,
+                                         boxes[:, 0] + boxes[:, 3] / 2, boxes[:, 1] + boxes[:, 4] / 2)
+                             .tolist() if len(boxes) else [])
+
+
+def _free_space(scene):
+    """-> (floor, passable): ``floor`` is where a camera may stand (0.4 m from walls, 0.25 m from
+    anything below head height; less clearance in crowded rooms), ``passable`` where it may move at
+    head height (0.3 m from walls, 0.2 m from things taller than 1.3 m; it may pass over a table)."""
     room = shapely.Polygon(scene["floor_polygon"])
     boxes = np.asarray(scene["boxes"], dtype=np.float64).reshape(-1, 6)
-    low = boxes[boxes[:, 2] - boxes[:, 5] / 2 < 1.8]
-    obstacles = shapely.union_all(shapely.box(low[:, 0] - low[:, 3] / 2, low[:, 1] - low[:, 4] / 2,
-                                              low[:, 0] + low[:, 3] / 2, low[:, 1] + low[:, 4] / 2)
-                                  .tolist() if len(low) else [])
+    bottom, top = boxes[:, 2] - boxes[:, 5] / 2, boxes[:, 2] + boxes[:, 5] / 2
+    low, tall = _footprints(boxes[bottom < 1.8]), _footprints(boxes[(bottom < 1.8) & (top > 1.3)])
     for wall_gap, object_gap in ((0.4, 0.25), (0.3, 0.1), (0.2, 0.0)):
-        free = room.buffer(-wall_gap).difference(obstacles.buffer(object_gap))
-        if free.area > 0.05:
+        floor = room.buffer(-wall_gap).difference(low.buffer(object_gap))
+        if floor.area > 0.05:
             break
     else:
-        free = room.buffer(-0.1)
-    if free.geom_type != "Polygon":
-        free = max(free.geoms, key=lambda g: g.area)
-    return free
+        floor = room.buffer(-0.1)
+    passable = room.buffer(-0.3).difference(tall.buffer(0.2)).union(floor).buffer(1e-6)
+    return floor, passable
 
 
 def _sample_in(region, rng, n) -> np.ndarray:
@@ -61,22 +65,25 @@ def _sample_in(region, rng, n) -> np.ndarray:
 def trajectory(scene: dict, n_frames: int = 60, seed: int = 0, height: float = 1.5) -> np.ndarray:
     """A walk through ``scene`` -> cam2world float32 [n_frames,4,4].
 
-    The path joins 3-6 waypoints of the free floor by straight, unobstructed legs, sampled evenly by
-    arc length; the camera heads along the path, sways its view left/right by up to ~70 degrees and
+    The path joins 4-7 waypoints of the free floor by straight, unobstructed legs, sampled evenly by
+    arc length (legs may pass over low furniture, never through tall
+    furniture or walls); the camera heads along the path, sways its view left/right by up to ~70 degrees and
     looks 5-30 degrees down, at ``height`` (m) +- a few cm.
     Needs ``scene["floor_polygon"]`` [P,2] and ``scene["boxes"]`` [G,6] (to walk around furniture).
     """
     if n_frames < 1:
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
     rng = np.random.default_rng(seed)
-    free = _free_space(scene)
-    path = [_sample_in(free, rng, 1)[0]]
-    for _ in range(int(rng.integers(3, 7)) - 1):
-        cands = _sample_in(free, rng, 48)
-        ok = [c for c in cands if np.linalg.norm(c - path[-1]) > 0.8
-              and free.buffer(1e-6).contains(shapely.LineString([path[-1], c]))]
-        if ok:
-            path.append(ok[int(rng.integers(len(ok)))])
+    floor, passable = _free_space(scene)
+    # waypoints: each next one is, among 48 random free points reachable in a straight line from the
+    # last one, the farthest from all waypoints so far, so the walk covers the room (around corners)
+    path = [_sample_in(floor, rng, 1)[0]]
+    for _ in range(int(rng.integers(4, 8)) - 1):
+        cands = _sample_in(floor, rng, 48)
+        ok = cands[[passable.contains(shapely.LineString([path[-1], c])) for c in cands]]
+        if len(ok):
+            gap = np.min(np.linalg.norm(ok[:, None] - np.asarray(path)[None], axis=2), axis=1)
+            path.append(ok[int(np.argmax(gap))])
     path = np.asarray(path)
     if len(path) == 1:  # nowhere to walk: turn on the spot
         path = np.stack([path[0], path[0] + 1e-3])
