@@ -1,0 +1,139 @@
+"""Write synthetic scenes as a ScanNet tree in the mmdet3d v1.1 / TUN3D layout (and read it back).
+
+Layout under ``out_dir`` (as mmdet3d's preprocessed ScanNet plus TUN3D's layout keys):
+- ``points/<scene>.bin``: float32 [N,6] xyzrgb raw bytes (rgb 0-255; the synthetic frame is
+  already aligned, so ``axis_align_matrix`` is the identity)
+- ``instance_mask/<scene>.bin``: int64 [N], box index + 1 (0 = wall, floor, ceiling), as ScanNet
+- ``semantic_mask/<scene>.bin``: int64 [N], raw nyu40 ids (ScanNet's; wall 1, floor 2, ceiling 22)
+- ``synthetic_infos_<split>.pkl``: ``{"metainfo": {...}, "data_list": [...]}`` with per scene
+  ``lidar_points``, ``pts_instance_mask_path``, ``pts_semantic_mask_path``, ``axis_align_matrix``,
+  ``instances`` (``bbox_3d`` [cx,cy,cz,dx,dy,dz], ``bbox_label_3d``), ``layout_verts`` (walls, each
+  4 x [x,y,z] = a_bottom, b_bottom, a_top, b_top), ``horizontal_quads``, ``n_quads_eval``
+- ``posed_images/<scene>/<i>.jpg`` colour, ``<i>.png`` uint16 depth in mm (0 = none), ``<i>.txt``
+  cam2world 4x4, ``intrinsic.txt`` 4x4 (when frames are asked for)
+"""
+from __future__ import annotations
+
+import os
+import pickle
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from tun3d.data.synthetic.furniture import NYU40_CEILING, NYU40_FLOOR, NYU40_IDS, NYU40_WALL, SCANNET18
+from tun3d.data.synthetic.mesh import KIND_CEILING, KIND_FLOOR, KIND_WALL
+from tun3d.data.synthetic.trajectory import SCANNET_K, render_frames, trajectory
+
+__all__ = ["write_scannet_tree", "write_posed_images", "read_scannet_tree", "infos_name"]
+
+
+def infos_name(split: str) -> str:
+    return f"synthetic_infos_{split}.pkl"
+
+
+def _nyu40(scene) -> np.ndarray:
+    """Per-point raw nyu40 ids: objects by class, structure by the kind of face it lies on."""
+    sem = np.asarray(scene["semantic_mask"], np.int64)
+    out = np.asarray(NYU40_IDS, np.int64)[np.maximum(sem, 0)]
+    kind = scene["face_kind"][scene["point_face"]]
+    for k, nyu in ((KIND_WALL, NYU40_WALL), (KIND_FLOOR, NYU40_FLOOR), (KIND_CEILING, NYU40_CEILING)):
+        out[(sem < 0) & (kind == k)] = nyu
+    return out
+
+
+def write_posed_images(folder: str, colors, depths, cam2world, K=SCANNET_K) -> None:
+    """Frames -> ``folder/<i>.jpg|.png|.txt`` + ``intrinsic.txt``.
+
+    colors uint8 [T,H,W,3] RGB, depths float [T,H,W] metres (0 = none), cam2world [T,4,4], K [3,3].
+    """
+    os.makedirs(folder, exist_ok=True)
+    K4 = np.eye(4)
+    K4[:3, :3] = K
+    np.savetxt(os.path.join(folder, "intrinsic.txt"), K4, fmt="%.6f")
+    for i, (color, depth, pose) in enumerate(zip(colors, depths, cam2world)):
+        cv2.imwrite(os.path.join(folder, f"{i}.jpg"), np.ascontiguousarray(color[:, :, ::-1]),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+        mm = np.clip(np.rint(np.asarray(depth, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+        cv2.imwrite(os.path.join(folder, f"{i}.png"), mm)
+        np.savetxt(os.path.join(folder, f"{i}.txt"), np.asarray(pose, np.float64), fmt="%.8f")
+
+
+def write_scannet_tree(scenes: Iterable[dict], out_dir: str, split: str = "train", with_frames: int = 0,
+                       frame_seed: int = 0, device="cpu") -> str:
+    """Write scenes (from ``generate_scene``) into ``out_dir``; returns the infos pkl path.
+
+    with_frames: number of RGB-D frames per scene rendered along ``trajectory`` (0 = none).
+    """
+    for sub in ("points", "instance_mask", "semantic_mask"):
+        os.makedirs(os.path.join(out_dir, sub), exist_ok=True)
+    data_list = []
+    for scene in scenes:
+        name = scene["name"]
+        points = np.ascontiguousarray(scene["points"], np.float32)
+        points.tofile(os.path.join(out_dir, "points", f"{name}.bin"))
+        (np.asarray(scene["instance_mask"], np.int64) + 1).tofile(
+            os.path.join(out_dir, "instance_mask", f"{name}.bin"))
+        _nyu40(scene).tofile(os.path.join(out_dir, "semantic_mask", f"{name}.bin"))
+        data_list.append({
+            "sample_idx": name,
+            "lidar_points": {"num_pts_feats": 6, "lidar_path": f"{name}.bin"},
+            "pts_instance_mask_path": f"{name}.bin",
+            "pts_semantic_mask_path": f"{name}.bin",
+            "axis_align_matrix": np.eye(4).tolist(),
+            "instances": [{"bbox_3d": [float(x) for x in box], "bbox_label_3d": int(label)}
+                          for box, label in zip(scene["boxes"], scene["labels"])],
+            "layout_verts": np.asarray(scene["walls"], np.float64).tolist(),
+            "horizontal_quads": np.asarray(scene["horizontal"], np.float64).tolist(),
+            "n_quads_eval": int(scene["n_quads_eval"]),
+        })
+        if with_frames:
+            poses = trajectory(scene, with_frames, seed=frame_seed)
+            frames = render_frames(scene, poses, device=device)
+            write_posed_images(os.path.join(out_dir, "posed_images", name), frames["color"],
+                               frames["depth"], poses)
+    infos = {"metainfo": {"categories": {c: i for i, c in enumerate(SCANNET18)}, "dataset": "synthetic",
+                          "info_version": "1.1"}, "data_list": data_list}
+    path = os.path.join(out_dir, infos_name(split))
+    with open(path, "wb") as f:
+        pickle.dump(infos, f)
+    return path
+
+
+def read_scannet_tree(data_root: str, split: str = "train") -> list[dict]:
+    """Minimal reader of a tree written by `write_scannet_tree` -> scene dicts (axis alignment
+    applied; ``instance_mask`` box index or -1, ``semantic_mask`` class index or -1)."""
+    path = os.path.join(data_root, infos_name(split))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no {infos_name(split)} in {data_root}: expected a tree written by "
+                                "write_scannet_tree (points/, instance_mask/, semantic_mask/, infos pkl)")
+    with open(path, "rb") as f:
+        infos = pickle.load(f)
+    classes = tuple(sorted(infos["metainfo"]["categories"], key=infos["metainfo"]["categories"].get))
+    nyu_to_class = np.full(41, -1, np.int64)
+    nyu_to_class[list(NYU40_IDS)] = np.arange(len(NYU40_IDS))
+    scenes = []
+    for item in infos["data_list"]:
+        name = item["sample_idx"]
+        points = np.fromfile(os.path.join(data_root, "points", item["lidar_points"]["lidar_path"]),
+                             np.float32).reshape(-1, item["lidar_points"]["num_pts_feats"])
+        align = np.asarray(item["axis_align_matrix"], np.float64)
+        xyz = points[:, :3].astype(np.float64) @ align[:3, :3].T + align[:3, 3]
+        points = np.c_[xyz, points[:, 3:]].astype(np.float32)
+        inst = np.fromfile(os.path.join(data_root, "instance_mask", item["pts_instance_mask_path"]), np.int64)
+        sem = np.fromfile(os.path.join(data_root, "semantic_mask", item["pts_semantic_mask_path"]), np.int64)
+        scene = {
+            "name": name, "points": points,
+            "boxes": np.array([x["bbox_3d"] for x in item["instances"]], np.float32).reshape(-1, 6),
+            "labels": np.array([x["bbox_label_3d"] for x in item["instances"]], np.int64),
+            "walls": np.array(item["layout_verts"], np.float32).reshape(-1, 4, 3),
+            "horizontal": np.array(item["horizontal_quads"], np.float32).reshape(-1, 4, 3),
+            "n_quads_eval": int(item["n_quads_eval"]), "classes": classes,
+            "instance_mask": inst - 1,
+            "semantic_mask": nyu_to_class[np.clip(sem, 0, 40)],
+        }
+        frames = os.path.join(data_root, "posed_images", name)
+        if os.path.isdir(frames):
+            scene["frames_dir"] = frames
+        scenes.append(scene)
+    return scenes
