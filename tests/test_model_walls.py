@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from tun3d.model.walls import WALL_PARAMETERIZATIONS, get_wall_param, orient_walls
+from tun3d.model.walls import WALL_PARAMETERIZATIONS, get_wall_param
 
 
 def _room_walls(x0, y0, x1, y1, h):
@@ -12,53 +12,6 @@ def _room_walls(x0, y0, x1, y1, h):
     for (ax, ay), (bx, by) in zip(corners, corners[1:] + corners[:1]):
         walls.append([[ax, ay, 0], [bx, by, 0], [ax, ay, h], [bx, by, h]])
     return torch.tensor(walls, dtype=torch.float64)
-
-
-def test_orient_hand_case():
-    # wall on y=0 of the room [0,3]x[0,3]: the room is at +y, so walking a->b must go -x
-    quad = torch.tensor([[[0, 0, 2.5], [3, 0, 0], [0, 0, 0], [3, 0, 2.5]]], dtype=torch.float64)
-    out = orient_walls(quad, torch.tensor([1.5, 1.5, 1.0], dtype=torch.float64))
-    expected = torch.tensor([[[3, 0, 0], [0, 0, 0], [3, 0, 2.5], [0, 0, 2.5]]], dtype=torch.float64)
-    torch.testing.assert_close(out, expected)
-
-
-def test_orient_matches_reference_rule_on_random_quads():
-    g = torch.Generator().manual_seed(0)
-    centroid = torch.tensor([0.3, -0.2, 1.2], dtype=torch.float64)
-    walls = []
-    for _ in range(50):
-        a = torch.rand(2, generator=g, dtype=torch.float64) * 8 - 4
-        b = torch.rand(2, generator=g, dtype=torch.float64) * 8 - 4
-        z0, h = float(torch.rand(1, generator=g)) * 0.1, 2 + float(torch.rand(1, generator=g))
-        walls.append([[*a, z0], [*b, z0], [*a, z0 + h], [*b, z0 + h]])
-    walls = torch.tensor(walls, dtype=torch.float64)
-    shuffled = torch.stack([w[torch.randperm(4, generator=g)] for w in walls])
-    out = orient_walls(shuffled, centroid).numpy()
-    m = centroid.numpy()
-    for w, src in zip(out, walls.numpy()):
-        # same set of corners
-        assert sorted(map(tuple, w.round(9))) == sorted(map(tuple, src.round(9)))
-        assert w[0, 2] <= w[2, 2] and w[1, 2] <= w[3, 2]
-        np.testing.assert_allclose(w[2, :2], w[0, :2])
-        np.testing.assert_allclose(w[3, :2], w[1, :2])
-        # the reference's test: cross(f0 - c, f1 - c) . (m - c) >= 0 with c the quad centre
-        c = w.mean(axis=0)
-        assert np.dot(np.cross(w[0] - c, w[1] - c), m - c) >= -1e-12
-
-
-def test_orient_keeps_convention_walls_and_fixes_mirrored_ones():
-    walls = _room_walls(-1, 0, 4, 3, 2.7)
-    centroid = torch.tensor([1.5, 1.5, 1.0], dtype=torch.float64)
-    torch.testing.assert_close(orient_walls(walls, centroid), walls)
-    # mirror x -> -x (a flip augmentation) reverses handedness; orientation must be restored
-    mirrored = walls * torch.tensor([-1.0, 1, 1], dtype=torch.float64)
-    fixed = orient_walls(mirrored, centroid * torch.tensor([-1.0, 1, 1], dtype=torch.float64))
-    torch.testing.assert_close(fixed, mirrored[:, [1, 0, 3, 2]])
-
-
-def test_orient_rejects_bad_shape():
-    with pytest.raises(ValueError, match="quads"):
-        orient_walls(torch.zeros(3, 3, 3), torch.zeros(3))
 
 
 def _random_vertical_walls(n, g, floor_at_zero):

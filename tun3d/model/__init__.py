@@ -12,7 +12,6 @@ _EXPORTS = {
     "DatasetSpec": "tun3d.model.configs",
     "InferenceConfig": "tun3d.model.configs",
     "get_config": "tun3d.model.configs",
-    "orient_walls": "tun3d.model.walls",
     "get_wall_param": "tun3d.model.walls",
 }
 

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 import kernels
+from tun3d.data.transforms import orient_walls
 
 __all__ = ["Batch", "collate"]
 
@@ -39,20 +39,32 @@ class Batch:
 
 
 def _tensor(value, dtype, device, shape_tail):
-    t = torch.as_tensor(np.asarray(value) if value is not None else np.zeros((0,) + shape_tail),
-                        dtype=dtype, device=device)
-    return t.reshape((-1,) + shape_tail) if shape_tail else t.reshape(-1)
+    if value is None:
+        return torch.zeros((0,) + shape_tail, dtype=dtype, device=device)
+    return torch.as_tensor(value).to(device=device, dtype=dtype).reshape((-1,) + shape_tail)
 
 
-def collate(scenes: list, voxel_size: float, color_mean: float = 0.0, reduce: str = "first",
+def _as_scene_list(scenes) -> list:
+    """A list of scene dicts, or ``tun3d.data.collate``'s dict of per-scene lists -> list of dicts."""
+    if isinstance(scenes, dict):
+        lists = {k: v for k, v in scenes.items() if isinstance(v, (list, tuple))}
+        n = len(lists.get("points", ()))
+        return [{k: v[i] for k, v in lists.items() if len(v) == n} for i in range(n)]
+    return list(scenes)
+
+
+def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "first",
             device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> Batch:
-    """Voxelize a list of scene dicts (see the project's scene-dict convention) into a ``Batch``.
+    """Voxelize scenes into a ``Batch``: a list of scene dicts (the project's convention) or the
+    dict of per-scene lists made by ``tun3d.data.collate``.
 
     ``points`` [N,6] xyzrgb with rgb in 0-255 (a torch tensor or numpy array). One feature vector
     per voxel: ``reduce="first"`` (deterministic) or ``"random"`` (one random point's colour, like
     MinkowskiEngine's default RANDOM_SUBSAMPLE, used in training). Missing "boxes"/"labels"/"walls"
-    are empty.
+    are empty. Walls are put in the orientation convention (``tun3d.data.transforms.orient_walls``
+    around the points' x-y mean), as the reference's LayoutOrientation at the end of its pipeline.
     """
+    scenes = _as_scene_list(scenes)
     if not scenes:
         raise ValueError("collate needs at least one scene")
     device = torch.device(device)
@@ -71,7 +83,10 @@ def collate(scenes: list, voxel_size: float, color_mean: float = 0.0, reduce: st
         points.append(pts[:, :3].contiguous())
         boxes.append(_tensor(scene.get("boxes"), torch.float32, device, (6,)))
         labels.append(_tensor(scene.get("labels"), torch.int64, device, ()))
-        walls.append(_tensor(scene.get("walls"), torch.float32, device, (4, 3)))
+        scene_walls = _tensor(scene.get("walls"), torch.float32, "cpu", (4, 3))
+        if scene_walls.shape[0]:
+            scene_walls = orient_walls(scene_walls.numpy(), pts[:, :2].mean(0).cpu().numpy())
+        walls.append(_tensor(scene_walls, torch.float32, device, (4, 3)))
         if boxes[-1].shape[0] != labels[-1].shape[0]:
             raise ValueError(f"scene {b}: {boxes[-1].shape[0]} boxes but {labels[-1].shape[0]} labels")
     coords, feats, _ = kernels.voxelize(torch.cat(xyz).contiguous(), voxel_size,

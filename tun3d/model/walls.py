@@ -1,7 +1,8 @@
-"""Wall quads: the corner-orientation rule and the four wall parameterizations of the paper.
+"""The four wall parameterizations of the paper.
 
 A wall is a quad ``(4, 3)`` ``[a_bottom, b_bottom, a_top, b_top]`` (metres, z up, floor z=0);
-walking a -> b, the scene's centroid is on the right.
+walking a -> b, the scene's centroid is on the right (the orientation rule lives in
+``tun3d.data.transforms.orient_walls``; ``tun3d.model.collate`` applies it to every batch).
 
 A parameterization maps a wall and a location ``p`` (the BEV cell ``(x, y)`` or the 3D voxel
 ``(x, y, z)`` that predicts it) to a parameter vector and back:
@@ -27,40 +28,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["orient_walls", "WallParameterization", "WALL_PARAMETERIZATIONS", "get_wall_param",
+__all__ = ["WallParameterization", "WALL_PARAMETERIZATIONS", "get_wall_param",
            "wall_centres"]
-
-
-def orient_walls(quads: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:
-    """Reorder every quad's corners to ``[a_bottom, b_bottom, a_top, b_top]`` with ``centroid`` on
-    the right of a -> b (TUN3D's ``LayoutOrientation``).
-
-    The two lowest corners (by z) are the bottom, the two others the top; each top corner is paired
-    with the bottom corner nearer in x-y. If the centroid is strictly left of a -> b, a and b swap.
-
-    Args:
-        quads: float [W,4,3] corners in any order.
-        centroid: float [3] or [2], e.g. the mean of the scene's points.
-    Returns:
-        float [W,4,3].
-    """
-    if quads.dim() != 3 or quads.shape[1:] != (4, 3):
-        raise ValueError(f"quads must have shape [W,4,3], got {tuple(quads.shape)}")
-    if quads.shape[0] == 0:
-        return quads.clone()
-    order = torch.argsort(quads[..., 2], dim=1, stable=True)
-    q = torch.gather(quads, 1, order[..., None].expand(-1, -1, 3))
-    bottom, top = q[:, :2], q[:, 2:]
-    straight = (top[:, 0, :2] - bottom[:, 0, :2]).norm(dim=-1) + (top[:, 1, :2] - bottom[:, 1, :2]).norm(dim=-1)
-    crossed = (top[:, 1, :2] - bottom[:, 0, :2]).norm(dim=-1) + (top[:, 0, :2] - bottom[:, 1, :2]).norm(dim=-1)
-    top = torch.where((crossed < straight)[:, None, None], top.flip(1), top)
-    a, b = bottom[:, 0, :2], bottom[:, 1, :2]
-    m = centroid.to(quads)[:2]
-    d, r = b - a, m[None] - a
-    left = d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0] > 0
-    bottom = torch.where(left[:, None, None], bottom.flip(1), bottom)
-    top = torch.where(left[:, None, None], top.flip(1), top)
-    return torch.cat([bottom, top], dim=1)
 
 
 def wall_centres(quads: torch.Tensor, dim: int) -> torch.Tensor:

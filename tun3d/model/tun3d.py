@@ -1,0 +1,207 @@
+"""The TUN3D network: MinkResNet backbone + TR3D neck + detection head + layout head."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from torch import nn
+
+from kernels.sparse import SparseTensor
+
+from .assign import assign_boxes, assign_walls
+from .backbone import MinkResNet
+from .batch import Batch, collate
+from .boxes import decode_boxes
+from .configs import ModelConfig, get_config
+from .heads import DetectionHead, LayoutHead
+from .losses import SceneLossTerms, diou_loss, reduce_losses, sigmoid_focal_loss, wall_l1_loss
+from .neck import TR3DNeck
+from .postprocess import postprocess_detections, postprocess_walls
+from .walls import get_wall_param
+
+__all__ = ["TUN3D"]
+
+_FORMAT = "tun3d-checkpoint"
+_LEVEL_STRIDES = (16, 32)  # the head levels in input-voxel units (0.16 m, 0.32 m at 1 cm)
+_LAYOUT_LEVEL = 1
+
+
+class TUN3D(nn.Module):
+    """Joint 3D object detection and wall estimation from a point cloud.
+
+    Build with ``TUN3D.from_config(name)`` (see ``tun3d.model.configs.get_config``) or
+    ``TUN3D(ModelConfig)``; load with ``TUN3D.from_checkpoint(path)``.
+
+    - ``forward(batch)`` -> training loss dict (``cls_bbox_loss``, ``bbox_loss``,
+      ``cls_layout_loss``, ``layout_loss``, ``loss``); ``batch`` is a list of scene dicts, the dict
+      made by ``tun3d.data.collate`` or a ``tun3d.model.Batch``. Scenes need ``boxes``, ``labels``
+      (indices into their dataset's classes), ``walls``; the dataset is ``scene["dataset"]`` or the
+      one whose class list equals ``scene["classes"]``.
+    - ``predict(points)`` -> dict for one scene; ``predict_batch(batch)`` -> list of dicts.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        if not isinstance(config, ModelConfig):
+            raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
+        self.config = config
+        self.wall_param = get_wall_param(config.wall_param)
+        self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
+        self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
+        self.det_head = DetectionHead(config.neck_channels, len(config.classes))
+        self.layout_head = LayoutHead(
+            config.neck_channels, self.wall_param.n_params, config.voxel_size,
+            bev=self.wall_param.location_dim == 2, n_convs=config.n_layout_convs,
+            n_quantiles=config.n_z_quantiles, z_hidden=config.z_hidden)
+
+    # ---- construction and checkpoints ------------------------------------------------------
+    @classmethod
+    def from_config(cls, name: str | ModelConfig, **changes) -> "TUN3D":
+        """A freshly initialised model of a named config (``changes`` override config fields)."""
+        config = name if isinstance(name, ModelConfig) else get_config(name)
+        return cls(config.replace(**changes) if changes else config)
+
+    def save(self, path) -> None:
+        """One safetensors file: the state dict, and the config as JSON in the metadata."""
+        from safetensors.torch import save_file
+
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        save_file(state, str(path), metadata={"format": _FORMAT,
+                                              "config": json.dumps(self.config.to_dict())})
+
+    @classmethod
+    def from_checkpoint(cls, path, map_location: str | torch.device = "cpu") -> "TUN3D":
+        """Load a file written by :meth:`save` (no pickle)."""
+        from safetensors import safe_open
+        from safetensors.torch import load_file
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        if meta.get("format") != _FORMAT or "config" not in meta:
+            raise ValueError(f"{path} is not a TUN3D checkpoint (no '{_FORMAT}' metadata)")
+        model = cls(ModelConfig.from_dict(json.loads(meta["config"])))
+        model.load_state_dict(load_file(str(path), device=str(torch.device(map_location))))
+        return model.to(map_location)
+
+    # ---- the network -----------------------------------------------------------------------
+    def _batch(self, batch) -> Batch:
+        if isinstance(batch, Batch):
+            return batch
+        device = next(self.parameters()).device
+        return collate(batch, self.config.voxel_size, self.config.color_mean,
+                       reduce="random" if self.training else "first", device=device)
+
+    def _run(self, batch: Batch):
+        """Network outputs: per level (locations [N,3] m, batch [N], reg [N,6], cls [N,C]) and the
+        layout head's (locations [M,D], batch [M], cls [M,1], reg [M,n])."""
+        x = SparseTensor(batch.feats, batch.coords)
+        levels = self.neck(self.backbone(x))
+        for level, stride in zip(levels, _LEVEL_STRIDES):
+            if level.stride != stride:
+                raise RuntimeError(f"head level has tensor stride {level.stride}, expected {stride}")
+        det = []
+        for level in levels:
+            reg, cls = self.det_head(level)
+            det.append((level.coords[:, 1:].float() * self.config.voxel_size,
+                        level.coords[:, 0].long(), reg, cls))
+        quantiles = (self.layout_head.scene_quantiles(batch.points)
+                     if self.config.n_z_quantiles > 0 else None)
+        layout = self.layout_head(levels[_LAYOUT_LEVEL], quantiles)
+        return det, layout
+
+    def _scene_det(self, det, b, columns):
+        """Scene b's detection outputs over both levels: locations, level ids, reg, cls (its
+        dataset's class columns only)."""
+        locs, lvls, regs, clss = [], [], [], []
+        for level_id, (loc, batch, reg, cls) in enumerate(det):
+            mask = batch == b
+            locs.append(loc[mask])
+            lvls.append(torch.full((int(mask.sum()),), level_id, dtype=torch.int64, device=loc.device))
+            regs.append(reg[mask])
+            clss.append(cls[mask][:, columns])
+        return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
+
+    def forward(self, batch) -> dict:
+        """Training losses of a batch (see the class docstring and ``tun3d.model.losses``)."""
+        batch = self._batch(batch)
+        det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
+        terms = []
+        for b, scene in enumerate(batch.scenes):
+            spec = self.config.dataset_of(scene)
+            det_w = spec.det_weight * spec.dataset_weight
+            layout_w = spec.layout_weight * spec.dataset_weight
+            columns = self.config.class_columns(spec.name)
+            loc, lvl, reg, cls = self._scene_det(det, b, columns)
+            boxes, labels = batch.boxes[b], batch.labels[b]
+            if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= len(columns)):
+                raise ValueError(f"scene {scene.get('name', b)}: labels outside 0..{len(columns) - 1}")
+            assigned = assign_boxes(loc, lvl, boxes, labels, spec.label2level, self.config.center_k)
+            pos = assigned >= 0
+            cls_target = torch.where(pos, labels[assigned.clamp(min=0)], len(columns))
+            det_cls = det_w * sigmoid_focal_loss(cls, cls_target).sum()
+            det_reg = det_w * diou_loss(decode_boxes(loc[pos], reg[pos].float()), boxes[assigned[pos]])
+
+            mask = wall_batch == b
+            w_loc, w_cls, w_reg = wall_loc[mask], wall_cls[mask], wall_reg[mask]
+            walls = batch.walls[b]
+            w_assigned = assign_walls(w_loc, walls, self.config.layout_k)
+            w_pos = w_assigned >= 0
+            layout_cls = layout_w * sigmoid_focal_loss(w_cls, (~w_pos).long()).sum()
+            target = self.wall_param.encode(walls[w_assigned[w_pos]], w_loc[w_pos])
+            layout_reg = layout_w * wall_l1_loss(self.wall_param.activate(w_reg[w_pos].float()), target)
+            terms.append(SceneLossTerms(det_cls, int(pos.sum()), det_reg,
+                                        layout_cls, int(w_pos.sum()), layout_reg))
+        anchor = sum(t.sum() for _, _, r, c in det for t in (r, c)) + wall_cls.sum() + wall_reg.sum()
+        return reduce_losses(terms, anchor)
+
+    # ---- inference -------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_batch(self, batch) -> list:
+        """Predictions for every scene of a batch (list of scene dicts, ``tun3d.data.collate``
+        output or ``Batch``), in eval mode. Returns one dict per scene, see :meth:`predict`."""
+        was_training = self.training
+        self.eval()
+        try:
+            batch = self._batch(batch)
+            det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
+            out = []
+            for b, scene in enumerate(batch.scenes):
+                spec = self.config.dataset_of(scene)
+                loc, _, reg, cls = self._scene_det(det, b, self.config.class_columns(spec.name))
+                boxes, scores, labels = postprocess_detections(loc, reg, cls, self.config.test)
+                mask = wall_batch == b
+                walls, wall_scores = postprocess_walls(wall_loc[mask], wall_reg[mask], wall_cls[mask],
+                                                       self.wall_param, self.config.test)
+                out.append({"boxes": boxes, "scores": scores, "labels": labels, "walls": walls,
+                            "wall_scores": wall_scores, "class_names": spec.classes})
+            return out
+        finally:
+            self.train(was_training)
+
+    def predict(self, points, dataset: str | None = None) -> dict:
+        """Detect objects and walls in one point cloud.
+
+        Args:
+            points: [N,6] xyzrgb (torch tensor or numpy), metres, z up, floor at z=0. Colours in
+                0-255, or in 0-1: if no colour value exceeds 1.0 the colours are taken as 0-1 and
+                scaled by 255 (a 0-255 cloud whose colours are all <= 1 is therefore misread).
+            dataset: which of the config's datasets' class lists to use (default: the first).
+        Returns:
+            dict of float32 ``boxes`` [K,6] (cx,cy,cz,dx,dy,dz), ``scores`` [K], int64 ``labels`` [K]
+            (indices into ``class_names``), ``walls`` [W,4,3] ``[a_bottom, b_bottom, a_top, b_top]``,
+            ``wall_scores`` [W], and ``class_names``; tensors on the model's device, by score.
+        """
+        pts = torch.as_tensor(np.asarray(points) if not isinstance(points, torch.Tensor) else points)
+        if pts.dim() != 2 or pts.shape[1] != 6:
+            raise ValueError(f"points must be [N,6] xyzrgb, got shape {tuple(pts.shape)}")
+        if pts.shape[0] == 0:
+            raise ValueError("points is empty")
+        pts = pts.float()
+        if not bool(torch.isfinite(pts).all()):
+            raise ValueError("points contains NaN or infinite values")
+        if float(pts[:, 3:].max()) <= 1.0:
+            pts = torch.cat([pts[:, :3], pts[:, 3:] * 255.0], dim=1)
+        name = dataset if dataset is not None else self.config.datasets[0].name
+        self.config.dataset(name)
+        return self.predict_batch([{"name": "input", "points": pts, "dataset": name}])[0]
