@@ -1,7 +1,20 @@
-"""Outputs of TUN3D: JSON, SpatialLM layout text, PLY point clouds, GLB scenes, headless pictures."""
-from tun3d.io.export import from_json, to_json, write_ply, write_scene_glb
-from tun3d.io.plots import bev_png, render_png
-from tun3d.io.spatiallm import format_layout, parse_layout
+"""Outputs of TUN3D: JSON, SpatialLM layout text, PLY point clouds, GLB scenes, headless pictures.
 
-__all__ = ["bev_png", "format_layout", "from_json", "parse_layout", "render_png", "to_json", "write_ply",
-           "write_scene_glb"]
+Names are imported lazily, so `tun3d.io.spatiallm` or `tun3d.io.arrays` do not pull in trimesh/OpenCV.
+"""
+from importlib import import_module
+
+_EXPORTS = {
+    "to_json": "tun3d.io.export", "from_json": "tun3d.io.export", "write_ply": "tun3d.io.export",
+    "write_scene_glb": "tun3d.io.export", "bev_png": "tun3d.io.plots", "render_png": "tun3d.io.plots",
+    "format_layout": "tun3d.io.spatiallm", "parse_layout": "tun3d.io.spatiallm",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'tun3d.io' has no attribute {name!r}")
+    return getattr(import_module(module), name)
