@@ -266,3 +266,32 @@ def test_converter_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="scannetv2_train.txt"):
         main(["convert", "--scans", str(tmp_path), "--planes", str(tmp_path), "--out", str(tmp_path / "o"),
               "--label-map", str(tmp_path / "labels.tsv"), "--split-dir", str(tmp_path)])
+
+
+def test_reads_synthetic_writer_tree(tmp_path):
+    """Round trip through the synthetic helper's ScanNet-layout writer (prefix 'synthetic')."""
+    from tun3d.data.synthetic import generate_scene
+    from tun3d.data.synthetic.writer import write_scannet_tree
+
+    scenes = [generate_scene(3, max_points=5000, n_views=6)]
+    write_scannet_tree(scenes, str(tmp_path), split="val")
+    ds = build_dataset("synthetic", str(tmp_path), "val", augment=False)
+    assert ds.names == [s["name"] for s in scenes] and ds.classes == CLASSES
+    for src, i in zip(scenes, range(len(ds))):
+        got = ds.load(i)
+        np.testing.assert_array_equal(got["points"], src["points"])
+        np.testing.assert_allclose(got["boxes"], src["boxes"], atol=1e-6)
+        assert got["labels"].tolist() == src["labels"].tolist()
+        assert got["n_quads_eval"] == src["n_quads_eval"]
+        assert len(got["walls"]) == len(src["walls"])
+        for w in src["walls"]:
+            assert sum(_same_vertices(g, w) for g in got["walls"]) == 1
+        assert _right_of_walk(got["walls"], got["points"][:, :2].mean(0)).all()
+        np.testing.assert_allclose(got["horizontal"], src["horizontal"], atol=1e-6)
+        # masks: writer stores box index + 1 and nyu40 ids; the reader gives ids and class indices
+        assert (got["instance_mask"] - 1).tolist() == np.asarray(src["instance_mask"]).tolist()
+        sem = np.asarray(src["semantic_mask"])
+        assert got["semantic_mask"].tolist() == np.where(sem < 0, len(CLASSES), sem).tolist()
+        for k, box in enumerate(got["boxes"]):  # each box holds its object's points, up to the
+            # generator's position noise (std 3 mm clipped at 3 std)
+            assert _inside(got["points"][got["instance_mask"] == k + 1, :3], box, 0.0095).all()
