@@ -290,3 +290,51 @@ def test_thin_boxes_to_quads():
     quads = thin_boxes_to_quads(np.array([[1, 2, 1, 0.1, 0.8, 2], [0, 0, 1.5, 1.2, 0.2, 1]]))
     np.testing.assert_allclose(quads[0], [[1, 1.6, 0], [1, 2.4, 0], [1, 1.6, 2], [1, 2.4, 2]])
     np.testing.assert_allclose(quads[1], [[-0.6, 0, 1], [0.6, 0, 1], [-0.6, 0, 2], [0.6, 0, 2]])
+
+
+def _iou_numpy(a, b):
+    lo = np.maximum(a[:3] - a[3:] / 2, b[:3] - b[3:] / 2)
+    hi = np.minimum(a[:3] + a[3:] / 2, b[:3] + b[3:] / 2)
+    inter = np.prod(np.clip(hi - lo, 0, None))
+    return inter / (np.prod(a[3:]) + np.prod(b[3:]) - inter)
+
+
+def _reference_ap(preds, gts, c, thr):
+    """Slow per-class AP: AP = sum over TP ranks k of (1/npos) * max precision at ranks >= k."""
+    dets = sorted(((p["scores"][k], s, p["boxes"][k]) for s, p in enumerate(preds)
+                   for k in range(len(p["labels"])) if p["labels"][k] == c), key=lambda d: -d[0])
+    npos = sum(int((g["labels"] == c).sum()) for g in gts)
+    taken, hits = set(), []
+    for _, s, b in dets:
+        gt_c = gts[s]["boxes"][gts[s]["labels"] == c]
+        ious = [_iou_numpy(b, g) for g in gt_c]
+        j = int(np.argmax(ious)) if ious else -1
+        hit = j >= 0 and ious[j] > thr and (s, j) not in taken
+        taken |= {(s, j)} if hit else set()
+        hits.append(hit)
+    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    return sum(precision[k:].max() / npos for k in range(len(hits)) if hits[k])
+
+
+def test_detection_matches_slow_reference_on_random_scenes():
+    rng = np.random.default_rng(3)
+    preds, gts = [], []
+    for _ in range(4):
+        g = rng.integers(1, 7)
+        gb = np.c_[rng.uniform(0, 5, (g, 3)), rng.uniform(0.3, 1.5, (g, 3))]
+        gl = rng.integers(0, 3, g)
+        keep = rng.uniform(size=g) < 0.8
+        jitter = np.c_[rng.normal(0, 0.15, (g, 3)), rng.normal(0, 0.1, (g, 3))]
+        extra = rng.integers(0, 4)
+        pb = np.concatenate([(gb + jitter)[keep], gb[:1] + 0.05, np.c_[rng.uniform(0, 5, (extra, 3)), rng.uniform(0.3, 1.5, (extra, 3))]])
+        pb[:, 3:] = np.abs(pb[:, 3:]) + 0.05
+        pl = np.concatenate([gl[keep], gl[:1], rng.integers(0, 3, extra)])
+        preds.append({"boxes": pb, "scores": rng.uniform(size=len(pb)), "labels": pl})
+        gts.append({"boxes": gb, "labels": gl})
+    out = detection_map(preds, gts, iou_thresholds=(0.25, 0.5))
+    classes = sorted(set(np.concatenate([g["labels"] for g in gts])))
+    assert sorted(out["AP@0.5"]) == classes
+    for thr in (0.25, 0.5):
+        for c in classes:
+            assert out[f"AP@{thr:g}"][c] == pytest.approx(_reference_ap(preds, gts, c, thr), abs=1e-12)
+    assert 0.0 < out["mAP@0.5"] < out["mAP@0.25"] <= 1.0
