@@ -143,7 +143,8 @@ def small_scene(seed=0):
 def test_json_round_trip(tmp_path):
     _, boxes, labels, walls = small_scene()
     pred = {"boxes": torch.tensor(boxes, dtype=torch.float32), "labels": torch.tensor(labels),
-            "scores": torch.tensor([0.9, 0.4]), "walls": walls.astype(np.float32), "wall_scores": np.array([1, .8, .7, .6])}
+            "scores": torch.tensor([0.9, 0.4]), "walls": walls.astype(np.float32),
+            "wall_scores": np.array([1, .8, .7, .6])}
     out = to_json(pred, NAMES, path=tmp_path / "p.json")
     assert out["frame"] == FRAME and len(out["boxes"]) == 2 and len(out["walls"]) == 4
     assert out["boxes"][1] == {"center": pytest.approx([3.0, 1.0, 0.38]), "size": pytest.approx([1.2, 0.8, 0.76]),

@@ -250,7 +250,8 @@ def test_structured3d_perfect_and_partial():
     for thr in ("0.25", "0.5"):
         assert out[f"F1@{thr}"] == {"wall": 1.0, "door": 1.0, "window": 1.0, "overall": 1.0}
     # pred window shifted 2/3 of its width: IoU (1/3)/(5/3) = 0.2 -> missed at both; wall shifted by 2: IoU 1/3
-    pred = {"walls": np.stack([wall_x(2, 6), walls[1]]), "doors": doors, "windows": wall_x(3 + 1 / 6, 4 + 1 / 6, z0=1.0)[None]}
+    pred = {"walls": np.stack([wall_x(2, 6), walls[1]]), "doors": doors,
+            "windows": wall_x(3 + 1 / 6, 4 + 1 / 6, z0=1.0)[None]}
     out = structured3d_f1([pred], [gt])
     assert out["F1@0.25"] == pytest.approx({"wall": 1.0, "door": 1.0, "window": 0.0, "overall": 2 / 3})
     # at 0.5 the shifted wall misses: P = R = 1/2
@@ -326,7 +327,8 @@ def test_detection_matches_slow_reference_on_random_scenes():
         keep = rng.uniform(size=g) < 0.8
         jitter = np.c_[rng.normal(0, 0.15, (g, 3)), rng.normal(0, 0.1, (g, 3))]
         extra = rng.integers(0, 4)
-        pb = np.concatenate([(gb + jitter)[keep], gb[:1] + 0.05, np.c_[rng.uniform(0, 5, (extra, 3)), rng.uniform(0.3, 1.5, (extra, 3))]])
+        noise = np.c_[rng.uniform(0, 5, (extra, 3)), rng.uniform(0.3, 1.5, (extra, 3))]
+        pb = np.concatenate([(gb + jitter)[keep], gb[:1] + 0.05, noise])
         pb[:, 3:] = np.abs(pb[:, 3:]) + 0.05
         pl = np.concatenate([gl[keep], gl[:1], rng.integers(0, 3, extra)])
         preds.append({"boxes": pb, "scores": rng.uniform(size=len(pb)), "labels": pl})
