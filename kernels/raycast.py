@@ -84,9 +84,12 @@ def _visible_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), normals: w
     for k in range(eyes.shape[0]):
         to_eye = eyes[k] - p
         dist = wp.length(to_eye)
-        if dist > eps:
+        if dist > 2.0 * eps:
             if use_normals == 0 or wp.dot(n, to_eye) > 0.0:
-                start = p + n * eps
+                # leave the point's own surface: along its normal, or towards the eye without one
+                start = p + to_eye * (eps / dist)
+                if use_normals != 0:
+                    start = p + n * eps
                 ray = eyes[k] - start
                 # t is in units of |ray|: the eye sits at t = 1
                 q = wp.mesh_query_ray(mesh, start, ray, 1.0)
@@ -210,9 +213,11 @@ class RayCaster:
 
         Args:
             points: [N,3] float32 (surface points); eyes: [K,3] float32 viewpoints.
-            normals: optional [N,3] float32 surface normals; a point only counts as seen by an eye
-                in front of its surface, and its shadow ray starts ``eps`` off the surface.
-            eps: offset (m) that keeps a shadow ray from hitting its own surface.
+            normals: optional [N,3] float32 unit surface normals; a point only counts as seen by an
+                eye in front of its surface, and its shadow ray starts ``eps`` off the surface along
+                the normal (without normals: ``eps`` towards the eye).
+            eps: offset (m) that keeps a shadow ray from hitting its own surface; an eye within
+                ``2 eps`` of the point does not count.
         Returns: bool [N] on the caster's device.
         """
         check_tensor("points", points, ndim=2, last_dim=3, dtypes=(torch.float32,))
