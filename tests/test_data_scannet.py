@@ -161,7 +161,7 @@ def _write_scan(root, scene, rng, with_agg=True, matrix=_MATRIX):
     seg_arr = np.array(segs)
     for g in groups:
         obj[np.isin(seg_arr, g["segments"])] = g["objectId"] + 1
-    return verts, colors, obj
+    return verts, colors, obj, np.array(segs)
 
 
 # SceneCAD polygons, z-up coordinates before the Y-up storage swap
@@ -225,7 +225,8 @@ def test_converter_cli_round_trip(raw_tree, capsys):
 
     for ds, approx in ((train, True), (val, False)):
         scene = ds[0]
-        verts, colors, obj = scans[scene["name"]]
+        verts, colors, obj, segs = scans[scene["name"]]
+        assert scene["superpoints"].tolist() == segs.tolist()
         aligned = _homogeneous(verts, _MATRIX)
         np.testing.assert_allclose(scene["points"][:, :3], aligned, atol=1e-5)
         np.testing.assert_array_equal(scene["points"][:, 3:], colors[:, :3])

@@ -4,8 +4,8 @@ A scene dict (numpy arrays; metres, z up, floor at z = 0) holds ``name``, ``poin
 (xyz + rgb 0-255), ``boxes`` float32 [G,6] (cx,cy,cz,dx,dy,dz), ``labels`` int64 [G] (index into
 ``classes``), ``walls`` float32 [W,4,3] ([a_bottom, b_bottom, a_top, b_top], centroid on the right
 walking a -> b), ``horizontal`` float32 [H,4,3], ``n_quads_eval`` int, ``classes`` tuple[str],
-``dataset`` str, and optional ``instance_mask`` / ``semantic_mask`` int64 [N] (semantic values index
-``classes``; ``len(classes)`` = ignore).
+``dataset`` str, and optional ``instance_mask`` / ``semantic_mask`` / ``superpoints`` int64 [N]
+(semantic values index ``classes``, ``len(classes)`` = other; superpoints = mesh segment ids).
 """
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def make_scene(name, points, boxes, labels, walls, horizontal, n_quads_eval, cla
         "classes": tuple(classes), "dataset": dataset,
     }
     for key, value in extra.items():
-        if key in ("instance_mask", "semantic_mask"):
+        if key in ("instance_mask", "semantic_mask", "superpoints"):
             value = np.asarray(value, dtype=np.int64).reshape(-1)
             if len(value) != len(points):
                 raise CorruptSceneError(f"scene {name!r}: {key} has {len(value)} entries for "
@@ -153,7 +153,7 @@ def build_dataset(name, data_root, split, augment=None, seed=0, **kwargs):
 
 
 _TENSOR_KEYS = ("points", "boxes", "labels", "walls", "horizontal", "instance_mask",
-                "semantic_mask", "doors", "windows")
+                "semantic_mask", "superpoints", "doors", "windows")
 
 
 def collate(scenes):

@@ -6,9 +6,11 @@ Preprocessed tree (what `convert` writes and `ScanNetDataset` reads)::
     <root>/points/<scene>.bin          float32 [N,6] x y z r g b (rgb 0-255), UNALIGNED raw frame
     <root>/instance_mask/<scene>.bin   int64 [N], 0 = unannotated, objects from 1
     <root>/semantic_mask/<scene>.bin   int64 [N], raw nyu40 ids (0 = unannotated)
+    <root>/super_points/<scene>.bin    int64 [N], mesh segment ids (segIndices; optional)
     <root>/<prefix>_infos_<split>.pkl  mmdet3d v1.1: {"metainfo": {...}, "data_list": [item, ...]}
 
 item: ``lidar_points.lidar_path``, ``pts_instance_mask_path``, ``pts_semantic_mask_path``,
+``super_pts_path`` (optional),
 ``axis_align_matrix`` (4x4, p' = M [p, 1]), ``instances`` [{bbox_3d: (cx,cy,cz,dx,dy,dz) in the
 ALIGNED frame, bbox_label_3d: 0..17}], and TUN3D's ``layout_verts`` (walls, 4x[x,y,z], aligned,
 sorted by z), ``horizontal_quads`` and ``n_quads_eval``.
@@ -81,9 +83,9 @@ class ScanNetDataset(SceneDataset):
     """Scenes of a ScanNet-layout tree (ScanNet, or the synthetic writer's trees with
     prefix='synthetic'), brought to the aligned frame (floor at z = 0).
 
-    Scene dict as `tun3d.data.dataset.make_scene`, plus ``instance_mask`` (int64 [N]) and
-    ``semantic_mask`` (class index into ``classes``, ``len(classes)`` = other) when the mask files
-    exist, and ``axis_align_matrix`` float64 [4,4].
+    Scene dict as `tun3d.data.dataset.make_scene`, plus ``instance_mask`` (int64 [N], 0 =
+    unannotated), ``semantic_mask`` (class index into ``classes``, ``len(classes)`` = other) and
+    ``superpoints`` (int64 [N]) when their files exist, and ``axis_align_matrix`` float64 [4,4].
     """
 
     def __init__(self, data_root, split="train", prefix="scannet", info_file=None, transform=None,
@@ -118,8 +120,10 @@ class ScanNetDataset(SceneDataset):
         points[:, :3] = align_points(raw[:, :3], matrix)
         instances = item.get("instances", [])
         extra = {"axis_align_matrix": matrix}
-        for key, folder in (("instance_mask", "instance_mask"), ("semantic_mask", "semantic_mask")):
-            rel = item.get(f"pts_{key}_path")
+        for key, folder, field in (("instance_mask", "instance_mask", "pts_instance_mask_path"),
+                                   ("semantic_mask", "semantic_mask", "pts_semantic_mask_path"),
+                                   ("superpoints", "super_points", "super_pts_path")):
+            rel = item.get(field)
             if rel is not None and os.path.isfile(self._path(folder, rel)):
                 extra[key] = read_bin(self._path(folder, rel), np.int64, None, name)
         if "semantic_mask" in extra:
@@ -221,20 +225,21 @@ def scenecad_layout(planes_json, axis_align, approximate_non_quads=False):
 
 
 def convert_scene(scene, scans_dir, planes_dir, label_map, approximate_non_quads=False):
-    """One raw scan -> (points float32 [V,6] unaligned, instance_mask int64 [V], semantic_mask int64
-    [V] (nyu40), info item). Scans without an aggregation (test) get zero masks and no boxes;
-    scans without a SceneCAD json get an empty layout."""
+    """One raw scan -> (points float32 [V,6] unaligned, {folder: int64 [V]} for instance_mask,
+    semantic_mask (nyu40) and super_points (segIndices), info item). Scans without an
+    aggregation (test) get zero masks and no boxes; scans without a SceneCAD json get an empty
+    layout."""
     base = os.path.join(scans_dir, scene)
     points = read_mesh_vertices(os.path.join(base, f"{scene}_vh_clean_2.ply"))
     matrix = read_axis_alignment(os.path.join(base, f"{scene}.txt"))
     instance = np.zeros(len(points), dtype=np.int64)
     semantic = np.zeros(len(points), dtype=np.int64)
+    with open(os.path.join(base, f"{scene}_vh_clean_2.0.010000.segs.json")) as f:
+        seg_of_vertex = np.asarray(json.load(f)["segIndices"], dtype=np.int64)
+    if len(seg_of_vertex) != len(points):
+        raise ValueError(f"segIndices has {len(seg_of_vertex)} entries for {len(points)} vertices")
     agg_path = os.path.join(base, f"{scene}.aggregation.json")
     if os.path.isfile(agg_path):
-        with open(os.path.join(base, f"{scene}_vh_clean_2.0.010000.segs.json")) as f:
-            seg_of_vertex = np.asarray(json.load(f)["segIndices"], dtype=np.int64)
-        if len(seg_of_vertex) != len(points):
-            raise ValueError(f"segIndices has {len(seg_of_vertex)} entries for {len(points)} vertices")
         with open(agg_path) as f:
             groups = json.load(f)["segGroups"]
         for group in groups:
@@ -258,11 +263,12 @@ def convert_scene(scene, scans_dir, planes_dir, label_map, approximate_non_quads
     info = {
         "lidar_points": {"num_pts_feats": 6, "lidar_path": f"{scene}.bin"},
         "pts_instance_mask_path": f"{scene}.bin", "pts_semantic_mask_path": f"{scene}.bin",
-        "axis_align_matrix": matrix.tolist(), "instances": instances,
+        "super_pts_path": f"{scene}.bin", "axis_align_matrix": matrix.tolist(), "instances": instances,
         "layout_verts": walls.tolist(), "horizontal_quads": horizontal.tolist(),
         "n_quads_eval": int(n_quads),
     }
-    return points, instance, semantic, info
+    masks = {"instance_mask": instance, "semantic_mask": semantic, "super_points": seg_of_vertex}
+    return points, masks, info
 
 
 def _read_split_lists(split_dir):
@@ -281,10 +287,10 @@ def _read_split_lists(split_dir):
 def _convert_one(args):
     scene, scans, planes, label_map, approximate, out = args
     try:
-        points, instance, semantic, info = convert_scene(scene, scans, planes, label_map, approximate)
+        points, masks, info = convert_scene(scene, scans, planes, label_map, approximate)
     except Exception as err:  # reported and skipped: one broken scan must not stop the conversion
         return scene, None, f"{type(err).__name__}: {err}"
-    for folder, arr in (("points", points), ("instance_mask", instance), ("semantic_mask", semantic)):
+    for folder, arr in (("points", points), *masks.items()):
         arr.tofile(os.path.join(out, folder, f"{scene}.bin"))
     return scene, info, None
 
@@ -309,7 +315,7 @@ def convert(scans, planes, out, label_map, split_dir=None, workers=1, progress=T
     else:
         present = set(available)
         splits = {k: [s for s in v if s in present] for k, v in _read_split_lists(split_dir).items()}
-    for folder in ("points", "instance_mask", "semantic_mask"):
+    for folder in ("points", "instance_mask", "semantic_mask", "super_points"):
         os.makedirs(os.path.join(out, folder), exist_ok=True)
     jobs = [(s, scans, planes, labels, split == "train", out) for split, names in splits.items()
             for s in names]

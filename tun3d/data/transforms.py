@@ -6,7 +6,7 @@ with the reference settings (TUN3D configs, see notes/reference.md section 1 "Da
 
 Geometry keys: ``points`` [N,6] (xyz + rgb), ``boxes`` [G,6] axis-aligned (cx,cy,cz,dx,dy,dz),
 quads [K,4,3] under ``walls``, ``horizontal``, ``doors``, ``windows``. Per-point keys (indexed
-like ``points``): ``points``, ``instance_mask``, ``semantic_mask``. Units: metres, z up.
+like ``points``): ``points``, ``instance_mask``, ``semantic_mask``, ``superpoints``. Units: metres, z up.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ __all__ = [
     "train_transform", "test_transform",
 ]
 
-POINT_KEYS = ("points", "instance_mask", "semantic_mask")
+POINT_KEYS = ("points", "instance_mask", "semantic_mask", "superpoints")
 QUAD_KEYS = ("walls", "horizontal", "doors", "windows")
 
 
