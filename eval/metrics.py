@@ -194,24 +194,20 @@ def layout_f1(preds, gts, dist_threshold=0.4, rule="tun3d", count_floor_and_ceil
     return {"precision": precision, "recall": recall, "f1": f1, "tp": tp, "fp": fp, "npos": npos}
 
 
-def thin_quad_iou(pred, gt, parallel_deg=5.0, dist_tolerance=0.2):
-    """SpatialLM's 2D IoU of two planar quads [4,3] (project convention [a_b, b_b, a_t, b_t]) -> float.
+def _plane_candidates(pred, gt, parallel_deg, dist_tolerance):
+    """SpatialLM's plane test for all pairs of cyclic quads pred [P,4,3], gt [G,4,3] -> bool [P,G]:
+    parallel within `parallel_deg` and signed distance (g0 - p0) . n_p < `dist_tolerance`."""
+    n1 = np.cross(pred[:, 1] - pred[:, 0], pred[:, 2] - pred[:, 0])
+    n2 = np.cross(gt[:, 1] - gt[:, 0], gt[:, 2] - gt[:, 0])
+    l1, l2 = np.linalg.norm(n1, axis=-1)[:, None], np.linalg.norm(n2, axis=-1)[None]
+    valid = l1 * l2 > 1e-6
+    sine = np.linalg.norm(np.cross(n1[:, None], n2[None]), axis=-1) / np.where(valid, l1 * l2, 1.0)
+    dist = np.einsum("pgk,pk->pg", gt[None, :, 0] - pred[:, None, 0], n1) / np.where(l1 > 0, l1, 1.0)
+    return valid & (sine < math.sin(math.radians(parallel_deg))) & (dist < dist_tolerance)
 
-    0 unless the planes are parallel within `parallel_deg` and the *signed* distance of gt's first
-    corner from pred's plane (along pred's normal (b-a) x (b_top-a)) is < `dist_tolerance` (as in
-    SpatialLM, not absolute); otherwise the IoU of both quads projected onto gt's in-plane basis.
-    Degenerate (zero-area) quads give 0 (SpatialLM asserts instead).
-    """
-    p, g = pred[[0, 1, 3, 2]], gt[[0, 1, 3, 2]]        # cyclic order a_b, b_b, b_t, a_t
-    n1 = np.cross(p[1] - p[0], p[2] - p[0])
-    n2 = np.cross(g[1] - g[0], g[2] - g[0])
-    l1, l2 = np.linalg.norm(n1), np.linalg.norm(n2)
-    if l1 * l2 <= 1e-6:
-        return 0.0
-    if np.linalg.norm(np.cross(n1, n2)) / (l1 * l2) >= math.sin(math.radians(parallel_deg)):
-        return 0.0
-    if np.dot(g[0] - p[0], n1) / l1 >= dist_tolerance:
-        return 0.0
+
+def _projected_iou(p, g):
+    """IoU of cyclic quads p, g [4,3] projected onto g's in-plane basis (shapely polygons)."""
     u = (g[1] - g[0]) / np.linalg.norm(g[1] - g[0])
     v = (g[3] - g[0]) - np.dot(g[3] - g[0], u) * u
     basis = np.stack([u, v / np.linalg.norm(v)], axis=1)  # [3,2]
@@ -222,11 +218,28 @@ def thin_quad_iou(pred, gt, parallel_deg=5.0, dist_tolerance=0.2):
     return poly_p.intersection(poly_g).area / union if union > 0 else 0.0
 
 
+def thin_quad_ious(pred, gt, parallel_deg=5.0, dist_tolerance=0.2):
+    """SpatialLM's 2D IoU between quads pred [P,4,3] and gt [G,4,3] (project convention
+    [a_b, b_b, a_t, b_t]) -> float [P,G].
+
+    0 unless the planes are parallel within `parallel_deg` and the *signed* distance of gt's first
+    corner from pred's plane (along pred's normal (b-a) x (b_top-a)) is < `dist_tolerance` (as in
+    SpatialLM, not absolute); otherwise the IoU of both quads projected onto gt's in-plane basis.
+    Degenerate (zero-area) quads give 0 (SpatialLM asserts instead).
+    """
+    p = np.asarray(pred, dtype=np.float64).reshape(-1, 4, 3)[:, [0, 1, 3, 2]]   # cyclic order
+    g = np.asarray(gt, dtype=np.float64).reshape(-1, 4, 3)[:, [0, 1, 3, 2]]
+    iou = np.zeros((len(p), len(g)))
+    for i, j in zip(*np.nonzero(_plane_candidates(p, g, parallel_deg, dist_tolerance))):
+        iou[i, j] = _projected_iou(p[i], g[j])
+    return iou
+
+
 def structured3d_f1(preds, gts, thresholds=(0.25, 0.5), parallel_deg=5.0, dist_tolerance=0.2):
     """Structured3D layout F1 (SpatialLM ``eval.py``) for walls, doors and windows.
 
     preds, gts: lists of dicts with ``walls``, ``doors``, ``windows`` quads [K,4,3] (missing = none).
-    Per scene and class, pred/GT pairs get `thin_quad_iou`; pairs with IoU > thr cost -1, others 1e6;
+    Per scene and class, pred/GT pairs get `thin_quad_ious`; pairs with IoU > thr cost -1, others 1e6;
     a Hungarian assignment (scipy) is made and TP = assigned pairs with IoU >= thr. Per-scene
     P = TP/#pred, R = TP/#GT (0 when the count is 0), F1 = 2PR/(P+R) (0 when P+R = 0); a class's
     score is the mean over scenes that have a prediction or a GT of it (NaN if none), and
@@ -246,8 +259,7 @@ def structured3d_f1(preds, gts, thresholds=(0.25, 0.5), parallel_deg=5.0, dist_t
             gq = as_array(gt.get(name), f"gts[{i}][{name!r}]", np.float64, (4, 3))
             if not len(pq) and not len(gq):
                 continue                                # masked scene for this class
-            iou = np.array([[thin_quad_iou(p, g, parallel_deg, dist_tolerance) for g in gq]
-                            for p in pq]).reshape(len(pq), len(gq))
+            iou = thin_quad_ious(pq, gq, parallel_deg, dist_tolerance)
             for thr in thresholds:
                 tp = 0
                 if iou.size:

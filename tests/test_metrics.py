@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from eval.metrics import (detection_map, layout_f1, structured3d_f1, thin_boxes_to_quads,
-                          thin_quad_iou, voc_ap)
+                          thin_quad_ious, voc_ap)
 
 
 def box(x, y=0.0, z=0.0, dx=1.0, dy=1.0, dz=1.0):
@@ -225,6 +225,10 @@ def rotate_z(q, deg):
     return q @ r.T
 
 
+def thin_quad_iou(p, g):
+    return float(thin_quad_ious(p[None], g[None])[0, 0])
+
+
 def test_thin_quad_iou_hand():
     g = wall_x(0, 4)
     assert thin_quad_iou(g, g) == pytest.approx(1.0)
@@ -239,6 +243,12 @@ def test_thin_quad_iou_hand():
     assert thin_quad_iou(rotate_z(g, 10), g) == 0.0                       # not parallel within 5 deg
     assert thin_quad_iou(rotate_z(g, 3), g) > 0.9
     assert thin_quad_iou(wall_x(1, 1), g) == 0.0                          # degenerate
+    # the batched matrix equals the pairwise values
+    preds = np.stack([wall_x(2, 6), wall_x(0, 4, y=0.3), rotate_z(g, 3), wall_x(1, 1)])
+    gts = np.stack([g, wall_x(1, 5), rotate_z(g, 90)])
+    expected = [[thin_quad_iou(p, q) for q in gts] for p in preds]
+    np.testing.assert_array_equal(thin_quad_ious(preds, gts), expected)
+    assert thin_quad_ious(preds, np.zeros((0, 4, 3))).shape == (4, 0)
 
 
 def test_structured3d_perfect_and_partial():
