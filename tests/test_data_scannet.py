@@ -296,3 +296,18 @@ def test_reads_synthetic_writer_tree(tmp_path):
         for k, box in enumerate(got["boxes"]):  # each box holds its object's points, up to the
             # generator's position noise (std 3 mm clipped at 3 std)
             assert _inside(got["points"][got["instance_mask"] == k + 1, :3], box, 0.0095).all()
+
+
+def test_converter_module_entry_point_with_workers(raw_tree):
+    import subprocess
+    import sys
+
+    root, _ = raw_tree
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = subprocess.run([sys.executable, "-m", "tun3d.data.scannet", "convert", "--scans", str(root / "scans"),
+                          "--planes", str(root / "planes"), "--out", str(root / "out2"),
+                          "--label-map", str(root / "meta/scannetv2-labels.combined.tsv"), "--workers", "2"],
+                         cwd=repo, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "all: 3 scenes" in run.stdout and "scene0002_00" in run.stderr
+    assert ScanNetDataset(str(root / "out2"), "all").names == ["scene0000_00", "scene0001_00", "scene0707_00"]
