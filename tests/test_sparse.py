@@ -10,8 +10,17 @@ import torch
 import torch.nn.functional as F
 
 import kernels.sparse as sp
+import kernels.sparse.functional as spf
 
 B, G = 2, 6  # batch items, dense grid cells per axis
+
+
+@pytest.fixture(params=["pairs", "padded"])
+def path(request, monkeypatch):
+    """Runs a conv test with each feature layout (pair lists / padded neighbour table)."""
+    limit = 0 if request.param == "pairs" else 1 << 62
+    monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": limit, "cuda": limit})
+    return request.param
 
 
 def random_sparse(device, channels, stride=1, dim=3, occupancy=0.35, seed=0, dtype=torch.float64,
@@ -54,7 +63,7 @@ def dense_conv(dim):
 @pytest.mark.parametrize("dim", [3, 2])
 @pytest.mark.parametrize("kernel_size", [1, 2, 3, 5])
 @pytest.mark.parametrize("tensor_stride", [1, 2])
-def test_submanifold_conv_matches_dense(device, dim, kernel_size, tensor_stride):
+def test_submanifold_conv_matches_dense(device, path, dim, kernel_size, tensor_stride):
     feats, coords = random_sparse(device, 3, tensor_stride, dim)
     x = sp.SparseTensor(feats, coords, tensor_stride)
     conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 4, kernel_size, bias=True).double().to(device)
@@ -77,7 +86,7 @@ def test_submanifold_conv_matches_dense(device, dim, kernel_size, tensor_stride)
 @pytest.mark.parametrize("dim", [3, 2])
 @pytest.mark.parametrize("kernel_size", [1, 2, 3])
 @pytest.mark.parametrize("tensor_stride", [1, 2])
-def test_strided_conv_matches_dense(device, dim, kernel_size, tensor_stride):
+def test_strided_conv_matches_dense(device, path, dim, kernel_size, tensor_stride):
     feats, coords = random_sparse(device, 3, tensor_stride, dim, seed=1)
     x = sp.SparseTensor(feats, coords, tensor_stride)
     conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 5, kernel_size, stride=2).double().to(device)
@@ -95,7 +104,7 @@ def test_strided_conv_matches_dense(device, dim, kernel_size, tensor_stride):
 
 @pytest.mark.parametrize("kernel_size", [1, 2, 3])
 @pytest.mark.parametrize("tensor_stride", [1, 2])
-def test_transposed_conv_onto_known_coords_matches_dense(device, kernel_size, tensor_stride):
+def test_transposed_conv_onto_known_coords_matches_dense(device, path, kernel_size, tensor_stride):
     feats, coords = random_sparse(device, 2, tensor_stride, seed=2)
     fine = sp.SparseTensor(feats, coords, tensor_stride)
     coarse = sp.Conv3d(2, 3, 3, stride=2).double().to(device)(fine)
@@ -115,7 +124,7 @@ def test_transposed_conv_onto_known_coords_matches_dense(device, kernel_size, te
 
 @pytest.mark.parametrize("kernel_size", [2, 3])
 @pytest.mark.parametrize("out_stride", [1, 2])
-def test_generative_transposed_conv(device, kernel_size, out_stride):
+def test_generative_transposed_conv(device, path, kernel_size, out_stride):
     in_stride = 2 * out_stride
     feats, coords = random_sparse(device, 3, in_stride, occupancy=0.2, seed=3, grid=4)
     x = sp.SparseTensor(feats, coords, in_stride)
@@ -172,7 +181,7 @@ def _gradcheck(fn, *inputs):
 
 @pytest.mark.parametrize("kind", ["sub3", "sub2", "strided3", "strided1", "transposed3",
                                   "generative3", "generative2"])
-def test_conv_gradcheck(device, kind):
+def test_conv_gradcheck(device, path, kind):
     feats, coords = random_sparse(device, 3, 2, occupancy=0.2, seed=6, grid=4)
     x = sp.SparseTensor(feats, coords, 2)
     k = int(kind[-1])
@@ -326,7 +335,7 @@ def test_batchnorm_relu_match_torch(device):
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-def test_low_precision_and_autocast(device, dtype):
+def test_low_precision_and_autocast(device, path, dtype):
     if device.type == "cpu" and dtype == torch.float16:
         pytest.skip("fp16 GEMM is a GPU feature")
     feats, coords = random_sparse(device, 16, seed=16, dtype=torch.float32)
@@ -348,7 +357,7 @@ def test_low_precision_and_autocast(device, dtype):
 
 # ------------------------------------------------------------------ adversarial inputs
 
-def test_empty_single_and_huge_coordinates(device):
+def test_empty_single_and_huge_coordinates(device, path):
     conv = sp.Conv3d(2, 3, 3, stride=2).double().to(device)
     empty = sp.SparseTensor(torch.zeros(0, 2, dtype=torch.float64, device=device),
                             torch.zeros(0, 4, dtype=torch.int32, device=device))

@@ -1,8 +1,11 @@
 """Sparse conv / transposed conv / max pool as plain functions on SparseTensor (autograd-aware).
 
-Feature math is gather -> GEMM -> scatter: for each group of kernel offsets, one ``index_select``
-of the source rows, one ``mm`` per offset into a shared buffer, one ``index_add_`` into the
-destination; the identity offset (centre tap of a submanifold conv) is a plain GEMM. Everything
+Feature math is gather -> GEMM -> scatter, in one of two layouts of the kernel map (chosen by
+size and device, see ``PADDED_MAX_ELEMENTS``): on the pair lists, for each group of offsets one
+``index_select`` of the source rows, one ``mm`` per offset into a shared buffer, one
+``index_add_`` into the destination, the identity offset (centre tap of a submanifold conv) as a
+plain GEMM; or on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
+(im2col for a conv, its adjoint for a transposed conv). Everything
 runs on the feats' device in the feats' dtype (under autocast: autocast's dtype), with torch's
 accumulation (fp32 inside ``mm``). Weights are ``[K, C_in, C_out]`` with offsets ordered as in
 :mod:`kernels.sparse.kmap` (x fastest).
@@ -17,9 +20,23 @@ from .tensor import SparseTensor
 
 __all__ = ["conv", "conv_transpose", "max_pool", "kernel_from_dense", "kernel_to_dense"]
 
-# rows x channels of one gathered block (bounds the temporary memory of a conv)
+# rows x channels of one gathered block of the pair path (bounds its temporary memory)
 _BLOCK_ELEMENTS = 1 << 24
 
+# Largest K * centres * channels for which a conv runs on the padded neighbour table (one gather
+# and one GEMM over all K offsets, 3-4 launches, but K / neighbours times the FLOPs) instead of
+# the pair lists (one GEMM per offset, about K + 3 launches). Small levels on CUDA are bound by
+# launches; on CPU the extra FLOPs cost more than the calls. Tune with bench/sparse_conv.py.
+PADDED_MAX_ELEMENTS = {"cuda": 1 << 25, "cpu": 0}
+
+
+def _use_padded(kernel_map: KernelMap, channels: int) -> bool:
+    limit = PADDED_MAX_ELEMENTS.get(kernel_map.device.type, 0)
+    return (kernel_map.nbr is not None and limit > 0
+            and kernel_map.volume * kernel_map.n_centres * channels <= limit)
+
+
+# ---- pair path
 
 def _blocks(counts, channels: int):
     """Split offsets into consecutive groups of at most ``_BLOCK_ELEMENTS`` gathered elements.
@@ -54,35 +71,75 @@ def _gather_mm_scatter(dst: torch.Tensor, src: torch.Tensor, weight: torch.Tenso
         dst.index_add_(0, dst_idx[a:b], buf)
 
 
-def _weight_grad(grad_w: torch.Tensor, feats: torch.Tensor, grad_out: torch.Tensor,
-                 kernel_map: KernelMap) -> None:
-    """``grad_W[k] = feats[in_k].T @ grad_out[out_k]`` for every offset k (into ``grad_w``)."""
-    if kernel_map.identity is not None:
-        torch.mm(feats.t(), grad_out, out=grad_w[kernel_map.identity])
-    for a, b, group in _blocks(kernel_map.counts, max(feats.shape[1], grad_out.shape[1])):
-        gathered_in = feats.index_select(0, kernel_map.in_idx[a:b])
-        gathered_out = grad_out.index_select(0, kernel_map.out_idx[a:b])
-        for k, s, e in group:
-            torch.mm(gathered_in[s:e].t(), gathered_out[s:e], out=grad_w[k])
-
-
-def _map_features(feats: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap,
-                  transpose: bool) -> torch.Tensor:
-    """Forward (``transpose=False``: in -> out with W) or input-gradient (in <- out with W^T)
-    feature pass of one kernel map."""
+def _pairs_forward(feats, w, kernel_map: KernelMap, transpose: bool) -> torch.Tensor:
+    """Forward (``transpose=False``: in -> out with W) or input gradient (out -> in with W^T)."""
+    in_idx, out_idx, counts = kernel_map.pairs
     if transpose:
-        n_dst, c_dst, src_idx, dst_idx = (kernel_map.n_in, weight.shape[1], kernel_map.out_idx,
-                                          kernel_map.in_idx)
+        n_dst, c_dst, src_idx, dst_idx = kernel_map.n_in, w.shape[1], out_idx, in_idx
     else:
-        n_dst, c_dst, src_idx, dst_idx = (kernel_map.n_out, weight.shape[2], kernel_map.in_idx,
-                                          kernel_map.out_idx)
+        n_dst, c_dst, src_idx, dst_idx = kernel_map.n_out, w.shape[2], in_idx, out_idx
     if kernel_map.identity is not None:
-        w = weight[kernel_map.identity]
-        dst = feats @ (w.t() if transpose else w)
+        centre = w[kernel_map.identity]
+        dst = feats @ (centre.t() if transpose else centre)
     else:
         dst = feats.new_zeros(n_dst, c_dst)
-    _gather_mm_scatter(dst, feats, weight, src_idx, dst_idx, kernel_map.counts, transpose)
+    _gather_mm_scatter(dst, feats, w, src_idx, dst_idx, counts, transpose)
     return dst
+
+
+def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
+    """``grad_W[k] = feats[in_k].T @ grad_out[out_k]`` for every offset k."""
+    in_idx, out_idx, counts = kernel_map.pairs
+    grad_w = torch.zeros_like(w)
+    if kernel_map.identity is not None:
+        torch.mm(feats.t(), grad_out, out=grad_w[kernel_map.identity])
+    for a, b, group in _blocks(counts, max(feats.shape[1], grad_out.shape[1])):
+        gathered_in = feats.index_select(0, in_idx[a:b])
+        gathered_out = grad_out.index_select(0, out_idx[a:b])
+        for k, s, e in group:
+            torch.mm(gathered_in[s:e].t(), gathered_out[s:e], out=grad_w[k])
+    return grad_w
+
+
+# ---- padded path (``KernelMap.padded``: [M, K] partner indices, misses -> a zero row)
+
+def _padded_gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (zeros for misses)."""
+    src = torch.cat([src, src.new_zeros(1, src.shape[1])])
+    return src.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1] * src.shape[1])
+
+
+def _padded_scatter(vals: torch.Tensor, idx: torch.Tensor, n_dst: int) -> torch.Tensor:
+    """vals [M, K*C] -> [n_dst, C]: row idx[m, k] accumulates vals[m, k*C:(k+1)*C]."""
+    c = vals.shape[1] // idx.shape[1]
+    out = vals.new_zeros(n_dst + 1, c)
+    out.index_add_(0, idx.reshape(-1), vals.reshape(-1, c))
+    return out[:n_dst]
+
+
+def _padded_forward(feats, w, kernel_map: KernelMap) -> torch.Tensor:
+    k, c_in, c_out = w.shape
+    idx = kernel_map.padded
+    if kernel_map.centre_is_out:
+        return _padded_gather(feats, idx) @ w.reshape(k * c_in, c_out)
+    return _padded_scatter(feats @ w.permute(1, 0, 2).reshape(c_in, k * c_out), idx,
+                           kernel_map.n_out)
+
+
+def _padded_input_grad(grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
+    k, c_in, c_out = w.shape
+    idx = kernel_map.padded
+    if kernel_map.centre_is_out:
+        return _padded_scatter(grad_out @ w.reshape(k * c_in, c_out).t(), idx, kernel_map.n_in)
+    return _padded_gather(grad_out, idx) @ w.permute(1, 0, 2).reshape(c_in, k * c_out).t()
+
+
+def _padded_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
+    k, c_in, c_out = w.shape
+    idx = kernel_map.padded
+    if kernel_map.centre_is_out:
+        return (_padded_gather(feats, idx).t() @ grad_out).view(k, c_in, c_out)
+    return (feats.t() @ _padded_gather(grad_out, idx)).view(c_in, k, c_out).permute(1, 0, 2)
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -90,13 +147,15 @@ class _SparseConvFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, feats, weight, kernel_map):
-        device_type = feats.device.type
-        with torch.autocast(device_type, enabled=False):
+        padded = _use_padded(kernel_map, max(weight.shape[1], weight.shape[2]))
+        with torch.autocast(feats.device.type, enabled=False):
             w = weight.to(feats.dtype)
-            out = _map_features(feats, w, kernel_map, transpose=False)
-        ctx.kernel_map = kernel_map
+            if padded:
+                out = _padded_forward(feats, w, kernel_map)
+            else:
+                out = _pairs_forward(feats, w, kernel_map, transpose=False)
+        ctx.kernel_map, ctx.padded, ctx.weight_dtype = kernel_map, padded, weight.dtype
         ctx.save_for_backward(feats, w)
-        ctx.weight_dtype = weight.dtype
         return out
 
     @staticmethod
@@ -107,10 +166,11 @@ class _SparseConvFunction(torch.autograd.Function):
         grad_feats = grad_w = None
         with torch.autocast(grad_out.device.type, enabled=False):
             if ctx.needs_input_grad[0]:
-                grad_feats = _map_features(grad_out, w, kernel_map, transpose=True)
+                grad_feats = (_padded_input_grad(grad_out, w, kernel_map) if ctx.padded
+                              else _pairs_forward(grad_out, w, kernel_map, transpose=True))
             if ctx.needs_input_grad[1]:
-                grad_w = torch.zeros_like(w)
-                _weight_grad(grad_w, feats, grad_out, kernel_map)
+                grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if ctx.padded
+                          else _pairs_weight_grad(feats, grad_out, w, kernel_map))
                 grad_w = grad_w.to(ctx.weight_dtype)
         return grad_feats, grad_w, None
 

@@ -9,39 +9,72 @@ transposed conv ``coord_out = coord_in + offset_j``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from .hashing import HashTable, check_coordinate_range, pack, unpack
 
 
-@dataclass(frozen=True)
 class KernelMap:
-    """Pairs of one sparse conv, grouped by kernel offset.
+    """The voxel pairs of one sparse conv, from a neighbour table.
 
-    ``in_idx`` / ``out_idx``: int64 [P] (offset 0's pairs, then offset 1's, ...); ``counts``:
-    pairs per offset (python ints, length K); ``identity``: the offset whose pairs are
-    ``(i, i)`` for every voxel (kept out of ``in_idx``/``out_idx``, it runs as a plain GEMM), or
-    None; ``n_in`` / ``n_out``: voxel counts of the two coordinate sets.
+    ``nbr`` (int32 [K, M], or None for the 1x1 identity map): for each kernel offset ``k`` and
+    centre ``m`` the partner voxel, or -1. The centres are the output voxels when
+    ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
+    (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
+    ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
+    Two layouts are derived on first use and kept: :attr:`pairs` and :attr:`padded`.
     """
-    in_idx: torch.Tensor
-    out_idx: torch.Tensor
-    counts: tuple
-    identity: int | None
-    n_in: int
-    n_out: int
+
+    def __init__(self, nbr: torch.Tensor | None, centre_is_out: bool, identity: int | None,
+                 n_in: int, n_out: int, device):
+        self.nbr = nbr
+        self.centre_is_out = centre_is_out
+        self.identity = identity
+        self.n_in, self.n_out = n_in, n_out
+        self.volume = 1 if nbr is None else nbr.shape[0]
+        self.device = torch.device(device)
+        self._pairs = None
+        self._padded = None
 
     @property
-    def volume(self) -> int:
-        return len(self.counts)
+    def n_centres(self) -> int:
+        return self.n_out if self.centre_is_out else self.n_in
+
+    @property
+    def pairs(self) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+        """``(in_idx, out_idx, counts)``: int64 [P] pairs grouped by offset (offset 0's, then 1's,
+        ...; the identity offset's left out) and the pairs per offset (python ints, length K)."""
+        if self._pairs is None:
+            if self.nbr is None:
+                empty = torch.empty(0, dtype=torch.int64, device=self.device)
+                self._pairs = (empty, empty, (0,))
+            else:
+                valid = self.nbr >= 0
+                if self.identity is not None:
+                    valid[self.identity] = False
+                k, m = valid.nonzero(as_tuple=True)  # sorted by offset, then centre
+                partner = self.nbr[k, m].long()
+                counts = tuple(torch.bincount(k, minlength=self.volume).tolist())
+                self._pairs = (partner, m, counts) if self.centre_is_out else (m, partner, counts)
+        return self._pairs
+
+    @property
+    def padded(self) -> torch.Tensor:
+        """int64 [M, K]: ``nbr`` transposed with -1 replaced by the partner count (the index of a
+        padding row appended to the partner side)."""
+        if self._padded is None:
+            n_partner = self.n_in if self.centre_is_out else self.n_out
+            nbr = self.nbr.t().long()
+            self._padded = torch.where(nbr < 0, n_partner, nbr).contiguous()
+        return self._padded
 
     def all_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every pair including the identity offset's: (in_idx, out_idx) int64."""
+        in_idx, out_idx, _ = self.pairs
         if self.identity is None:
-            return self.in_idx, self.out_idx
-        eye = torch.arange(self.n_in, device=self.in_idx.device)
-        return torch.cat([self.in_idx, eye]), torch.cat([self.out_idx, eye])
+            return in_idx, out_idx
+        eye = torch.arange(self.n_in, device=self.device)
+        return torch.cat([in_idx, eye]), torch.cat([out_idx, eye])
 
 
 def kernel_offsets(kernel_size: int, dim: int, scale: int, device) -> torch.Tensor:
@@ -61,23 +94,9 @@ def _zero_offset(kernel_size: int, dim: int) -> int:
     return sum(c * kernel_size ** a for a in range(dim))
 
 
-def _from_neighbours(nbr: torch.Tensor, centre_is_out: bool, identity: int | None,
-                     n_in: int, n_out: int) -> KernelMap:
-    """Build a map from ``nbr`` (int32 [K, M]: the partner of centre ``m`` at offset ``k``, or -1)."""
-    valid = nbr >= 0
-    if identity is not None:
-        valid[identity] = False
-    k, m = valid.nonzero(as_tuple=True)  # sorted by offset, then centre
-    partner = nbr[k, m].long()
-    counts = tuple(torch.bincount(k, minlength=nbr.shape[0]).tolist())
-    in_idx, out_idx = (partner, m) if centre_is_out else (m, partner)
-    return KernelMap(in_idx, out_idx, counts, identity, n_in, n_out)
-
-
 def identity_map(n: int, device) -> KernelMap:
     """Kernel size 1, stride 1: every voxel to itself."""
-    empty = torch.empty(0, dtype=torch.int64, device=device)
-    return KernelMap(empty, empty, (0,), 0, n, n)
+    return KernelMap(None, True, 0, n, n, device)
 
 
 def submanifold_map(coords: torch.Tensor, table: HashTable, kernel_size: int,
@@ -88,7 +107,7 @@ def submanifold_map(coords: torch.Tensor, table: HashTable, kernel_size: int,
         return identity_map(coords.shape[0], coords.device)
     nbr = table.lookup(coords, kernel_offsets(kernel_size, dim, scale, coords.device))
     n = coords.shape[0]
-    return _from_neighbours(nbr, True, _zero_offset(kernel_size, dim), n, n)
+    return KernelMap(nbr, True, _zero_offset(kernel_size, dim), n, n, coords.device)
 
 
 def strided_map(in_table: HashTable, n_in: int, out_coords: torch.Tensor, kernel_size: int,
@@ -96,7 +115,7 @@ def strided_map(in_table: HashTable, n_in: int, out_coords: torch.Tensor, kernel
     """Conv onto ``out_coords`` reading ``in[out + offset * scale]`` (strided conv, max pool)."""
     dim = out_coords.shape[1] - 1
     nbr = in_table.lookup(out_coords, kernel_offsets(kernel_size, dim, scale, out_coords.device))
-    return _from_neighbours(nbr, True, None, n_in, out_coords.shape[0])
+    return KernelMap(nbr, True, None, n_in, out_coords.shape[0], out_coords.device)
 
 
 def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, kernel_size: int,
@@ -105,7 +124,7 @@ def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, ke
     dim = in_coords.shape[1] - 1
     nbr = out_table.lookup(in_coords, kernel_offsets(kernel_size, dim, scale, in_coords.device))
     identity = _zero_offset(kernel_size, dim) if same_set else None
-    return _from_neighbours(nbr, False, identity, in_coords.shape[0], n_out)
+    return KernelMap(nbr, False, identity, in_coords.shape[0], n_out, in_coords.device)
 
 
 def downsample_coords(coords: torch.Tensor, step: int) -> torch.Tensor:
@@ -132,7 +151,7 @@ def generative_map(in_coords: torch.Tensor, kernel_size: int,
     keys, inverse = torch.unique(pack(cand.reshape(-1, ncols)), return_inverse=True)
     out_coords = unpack(keys, ncols)
     nbr = inverse.view(k, n).to(torch.int32)
-    return out_coords, _from_neighbours(nbr, False, None, n, out_coords.shape[0])
+    return out_coords, KernelMap(nbr, False, None, n, out_coords.shape[0], in_coords.device)
 
 
 def union_index(a_table: HashTable, n_a: int, b_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
