@@ -1,7 +1,15 @@
 """tun3d.io: SpatialLM text, JSON, PLY/GLB and bird's-eye-view exports."""
+import json
+
+import cv2
 import numpy as np
 import pytest
+import torch
+import trimesh
 
+from tun3d.io.export import (FRAME, WALL_COLOR, Z_UP_TO_Y_UP, box_wireframe, class_color, from_json,
+                             quad_mesh, to_json, write_ply, write_scene_glb)
+from tun3d.io.plots import bev_png, render_png
 from tun3d.io.spatiallm import format_layout, parse_layout
 
 # Verbatim from the SpatialLM-Testset (HF manycore-research/SpatialLM-Testset, layout/scene0004_01.txt).
@@ -115,16 +123,6 @@ def test_format_rejects_bad_input():
 
 
 # ----------------------------------------------------------------------------- JSON, PLY, GLB, pictures
-
-import json  # noqa: E402
-
-import cv2  # noqa: E402
-import torch  # noqa: E402
-import trimesh  # noqa: E402
-
-from tun3d.io.export import (FRAME, WALL_COLOR, Z_UP_TO_Y_UP, box_wireframe, class_color, from_json,  # noqa: E402
-                             quad_mesh, to_json, write_ply, write_scene_glb)
-from tun3d.io.plots import bev_png, render_png  # noqa: E402
 
 NAMES = ("chair", "table")
 
