@@ -215,6 +215,7 @@ def test_converter_cli_round_trip(raw_tree, capsys):
                "--out", str(root / "out"), "--label-map", str(root / "meta/scannetv2-labels.combined.tsv"),
                "--split-dir", str(root / "meta")])
     assert rc == 0
+    (root / "out" / "posed_images" / "scene0000_00").mkdir(parents=True)
     err = capsys.readouterr().err
     assert "scene0002_00" in err and "broken" in err
     train = ScanNetDataset(str(root / "out"), "train")
@@ -223,6 +224,8 @@ def test_converter_cli_round_trip(raw_tree, capsys):
     assert train.names == ["scene0000_00"] and val.names == ["scene0001_00"]
     assert test.names == ["scene0707_00"]
 
+    assert train[0]["frames_dir"] == str(root / "out" / "posed_images" / "scene0000_00")
+    assert "frames_dir" not in val[0]
     for ds, approx in ((train, True), (val, False)):
         scene = ds[0]
         verts, colors, obj, segs = scans[scene["name"]]

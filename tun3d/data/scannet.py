@@ -7,6 +7,8 @@ Preprocessed tree (what `convert` writes and `ScanNetDataset` reads)::
     <root>/instance_mask/<scene>.bin   int64 [N], 0 = unannotated, objects from 1
     <root>/semantic_mask/<scene>.bin   int64 [N], raw nyu40 ids (0 = unannotated)
     <root>/super_points/<scene>.bin    int64 [N], mesh segment ids (segIndices; optional)
+    <root>/posed_images/<scene>/       (optional) <i>.jpg, <i>.png depth mm, <i>.txt cam2world
+                                       (raw frame), intrinsic.txt
     <root>/<prefix>_infos_<split>.pkl  mmdet3d v1.1: {"metainfo": {...}, "data_list": [item, ...]}
 
 item: ``lidar_points.lidar_path``, ``pts_instance_mask_path``, ``pts_semantic_mask_path``,
@@ -85,7 +87,9 @@ class ScanNetDataset(SceneDataset):
 
     Scene dict as `tun3d.data.dataset.make_scene`, plus ``instance_mask`` (int64 [N], 0 =
     unannotated), ``semantic_mask`` (class index into ``classes``, ``len(classes)`` = other) and
-    ``superpoints`` (int64 [N]) when their files exist, and ``axis_align_matrix`` float64 [4,4].
+    ``superpoints`` (int64 [N]) when their files exist, ``frames_dir`` (the scene's posed_images
+    folder) when it exists, and ``axis_align_matrix`` float64 [4,4] (aligned = M @ raw, so a
+    raw-frame pose maps to the scene as M @ cam2world).
     """
 
     def __init__(self, data_root, split="train", prefix="scannet", info_file=None, transform=None,
@@ -128,6 +132,9 @@ class ScanNetDataset(SceneDataset):
                 extra[key] = read_bin(self._path(folder, rel), np.int64, None, name)
         if "semantic_mask" in extra:
             extra["semantic_mask"] = nyu40_to_class(extra["semantic_mask"])
+        frames = os.path.join(self.data_root, "posed_images", name)
+        if os.path.isdir(frames):
+            extra["frames_dir"] = frames
         return make_scene(
             name, points,
             boxes=[inst["bbox_3d"] for inst in instances],
