@@ -100,7 +100,6 @@ def sample_count(scene, rng, count=100000):
 
 def _apply_affine(scene, fn_xyz, fn_boxes):
     out = _copy(scene)
-    out["points"] = out["points"].copy()
     out["points"][:, :3] = fn_xyz(out["points"][:, :3].astype(np.float64))
     for key in QUAD_KEYS:
         if key in out and len(out[key]):
