@@ -65,7 +65,7 @@ def evaluate_scenes(model, scenes, class_names, rank=0, world=1, progress=True, 
                     "horizontal": scene["horizontal"], "n_quads_eval": scene["n_quads_eval"]})
         times.append(seconds)
     preds, gts, times = _gather(preds, world), _gather(gts, world), _gather(times, world)
-    det = detection_map(preds, gts)
+    det = detection_map(preds, gts, nan_mean=True)  # TUN3D averages over classes with nanmean
     result = {
         "n_scenes": len(preds),
         "mAP@0.25": float(det["mAP@0.25"]), "mAP@0.5": float(det["mAP@0.5"]),
