@@ -81,7 +81,9 @@ def _visible_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), normals: w
     if use_normals != 0:
         n = normals[i]
     out[i] = wp.uint8(0)
-    for k in range(eyes.shape[0]):
+    n_eyes = eyes.shape[0]
+    for j in range(n_eyes):
+        k = (i + j) % n_eyes  # each point starts at another eye: seen points stop early
         to_eye = eyes[k] - p
         dist = wp.length(to_eye)
         if dist > 2.0 * eps:

@@ -48,7 +48,7 @@ def floor_plan(rng: np.random.Generator, shape: str | None = None, slanted: bool
     else:  # U: a notch in the middle of one side
         W, D = max(W, 5.5), max(D, 4.5)
         nw, nd = rng.uniform(0.3, 0.45) * W, rng.uniform(0.3, 0.5) * D
-        x0 = rng.uniform(0.3, 0.7 - nw / W) * W
+        x0 = rng.uniform(0.2, 0.8 - nw / W) * W
         poly = shapely.box(0, 0, W, D).difference(shapely.box(x0, D - nd, x0 + nw, D + 1))
     poly = shapely.simplify(poly, 1e-6)
     if slanted if slanted is not None else rng.random() < 0.3:
@@ -64,8 +64,8 @@ def _cut_corner(poly, rng):
     n = len(ring)
     convex = []
     for i in range(n):
-        p, q, r = ring[i - 1], ring[i], ring[(i + 1) % n]
-        if np.cross(q - p, r - q) > 0:
+        (px, py), (qx, qy), (rx, ry) = ring[i - 1], ring[i], ring[(i + 1) % n]
+        if (qx - px) * (ry - qy) - (qy - py) * (rx - qx) > 0:
             convex.append(i)
     i = convex[int(rng.integers(len(convex)))]
     p, q, r = ring[i - 1], ring[i], ring[(i + 1) % n]
@@ -253,8 +253,8 @@ def _build_mesh(room, rng):
 
 def _sample_surface(mesh, n, rng):
     """n points uniformly on the mesh surface -> (xyz [n,3] float64, face index [n])."""
-    area = mesh.area_faces
-    face = rng.choice(len(area), size=n, p=area / area.sum())
+    cdf = np.cumsum(mesh.area_faces)
+    face = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(cdf) - 1)
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     tri = mesh.vertices[mesh.faces[face]].astype(np.float64)
     xyz = (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
@@ -263,7 +263,7 @@ def _sample_surface(mesh, n, rng):
 
 def generate_scene(seed: int, shape: str | None = None, room_type: str | None = None,
                    slanted: bool | None = None, points_spacing: float = 0.01, max_points: int = 100_000,
-                   noise: float = 0.003, holes: float = 5.0, n_views: int = 24, min_object_points: int = 30,
+                   noise: float = 0.003, holes: float = 5.0, n_views: int = 16, min_object_points: int = 30,
                    with_points: bool = True, name: str | None = None) -> dict:
     """One reproducible synthetic room -> scene dict (common rules), numpy arrays, metres, z up, floor z=0.
 
@@ -273,7 +273,7 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
             (default random); slanted: cut one corner by a slanted wall (default: 30 %).
         points_spacing: dedupe grid (m): at most one point per cell; also the target sampling density.
         max_points: cap on the point count (random subset after dedupe).
-        noise: std (m) of the gaussian position noise, clipped at 3 std.
+        noise: std (m) of the gaussian position noise; a point moves 3 std at most.
         holes: mean number of scan holes (0.1-0.4 m radius) in walls, floor and ceiling.
         n_views: camera positions of a walk used as viewpoints for visibility.
         min_object_points: objects with fewer visible points are removed (box and points).
@@ -335,7 +335,7 @@ def _scan_points(mesh, face_kind, eyes, rng, spacing, max_points, noise, holes):
     """Visible surface samples -> (points float32 [N,6] xyzrgb, face [N])."""
     from kernels.raycast import RayCaster
 
-    n_candidates = int(min(np.ceil(mesh.area / spacing**2), 2.0 * max_points))
+    n_candidates = int(min(np.ceil(mesh.area / spacing**2), 1.5 * max_points))
     xyz, face = _sample_surface(mesh, n_candidates, rng)
     caster = RayCaster(torch.from_numpy(np.asarray(mesh.vertices, np.float32)),
                        torch.from_numpy(np.asarray(mesh.faces, np.int32)))
@@ -353,11 +353,16 @@ def _scan_points(mesh, face_kind, eyes, rng, spacing, max_points, noise, holes):
             hole |= np.sum((xyz - c) ** 2, axis=1) < r * r
         keep = ~(hole & structure)
         xyz, face = xyz[keep], face[keep]
-    _, first = np.unique(np.floor(xyz / spacing).astype(np.int64), axis=0, return_index=True)
+    cell = np.floor(xyz / spacing).astype(np.int64)
+    cell -= cell.min(axis=0)
+    dims = cell.max(axis=0) + 1
+    _, first = np.unique((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2], return_index=True)
     first = np.sort(first)
     if len(first) > max_points:
         first = np.sort(rng.choice(first, size=max_points, replace=False))
     xyz, face = xyz[first], face[first]
-    xyz = xyz + np.clip(rng.standard_normal(xyz.shape), -3, 3) * noise
+    jitter = rng.standard_normal(xyz.shape)
+    jitter *= np.minimum(1.0, 3.0 / np.maximum(np.linalg.norm(jitter, axis=1, keepdims=True), 1e-12))
+    xyz = xyz + jitter * noise
     rgb = np.asarray(mesh.visual.face_colors[face, :3], np.float64) + 3.0 * rng.standard_normal((len(face), 3))
     return np.c_[xyz, np.clip(rgb, 0, 255)].astype(np.float32), face

@@ -84,40 +84,41 @@ class MeshBuilder:
     def add_horizontal(self, polygon: shapely.Polygon, z, up, color, tile, kind, texture=0.1):
         """A horizontal polygon at height ``z`` tiled on a grid through its vertices' x and y (so
         an axis-aligned polygon gives whole cells); seen from above when ``up`` else from below."""
-        x0, y0, x1, y1 = polygon.bounds
         xs = _grid(np.asarray(polygon.exterior.coords)[:, 0], tile)
         ys = _grid(np.asarray(polygon.exterior.coords)[:, 1], tile)
         gx0, gy0 = np.meshgrid(xs[:-1], ys[:-1], indexing="ij")
         gx1, gy1 = np.meshgrid(xs[1:], ys[1:], indexing="ij")
         cells = shapely.box(gx0.ravel(), gy0.ravel(), gx1.ravel(), gy1.ravel())
         parts = shapely.intersection(cells, polygon)
-        full = np.isclose(shapely.area(parts), shapely.area(cells), rtol=1e-9, atol=1e-12)
         ix, iy = np.meshgrid(np.arange(len(xs) - 1), np.arange(len(ys) - 1), indexing="ij")
         checker = ((ix + iy) % 2 == 0).ravel()
-        vertices, faces, keep_checker, counts = [], [], [], []
-        n = 0
-        for k, part in enumerate(parts):
-            if part.is_empty or part.area < 1e-10:
-                continue
-            if full[k]:
-                ring = np.array([[gx0.flat[k], gy0.flat[k]], [gx1.flat[k], gy0.flat[k]],
-                                 [gx1.flat[k], gy1.flat[k]], [gx0.flat[k], gy1.flat[k]]])
-            else:  # a cell cut by a slanted edge: convex, fan-triangulated
-                part = part if part.geom_type == "Polygon" else part.convex_hull
-                ring = np.asarray(orient(part, 1.0).exterior.coords)[:-1]
-            tris = [(0, a, a + 1) for a in range(1, len(ring) - 1)]
-            counts.append(len(tris))
-            vertices.append(np.c_[ring, np.full(len(ring), z)])
-            faces.append(np.asarray(tris) + n)
-            keep_checker.append(checker[k])
-            n += len(ring)
-        vertices = np.concatenate(vertices)
-        faces = np.concatenate(faces).reshape(-1, 3)
+        area = shapely.area(parts)
+        full = np.isclose(area, shapely.area(cells), rtol=1e-9, atol=1e-12)
+        # whole cells: two triangles each, vectorised
+        k = np.flatnonzero(full)
+        x0, y0, x1, y1 = gx0.flat[k], gy0.flat[k], gx1.flat[k], gy1.flat[k]
+        ring = np.stack([np.stack([x0, y0], 1), np.stack([x1, y0], 1), np.stack([x1, y1], 1),
+                         np.stack([x0, y1], 1)], 1)  # [C,4,2], counter-clockwise
+        vertices = [np.c_[ring.reshape(-1, 2), np.full(4 * len(k), z)]]
+        base = 4 * np.arange(len(k))[:, None]
+        faces = [np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], 1).reshape(-1, 3)]
+        keep_checker, counts = [checker[k]], [np.full(len(k), 2)]
+        n = 4 * len(k)
+        # cells cut by a slanted edge: convex pieces, fan-triangulated
+        for c in np.flatnonzero(~full & (area > 1e-10)):
+            part = parts[c] if parts[c].geom_type == "Polygon" else parts[c].convex_hull
+            piece = np.asarray(orient(part, 1.0).exterior.coords)[:-1]
+            vertices.append(np.c_[piece, np.full(len(piece), z)])
+            faces.append(np.array([(0, a, a + 1) for a in range(1, len(piece) - 1)]) + n)
+            keep_checker.append(checker[c:c + 1])
+            counts.append([len(piece) - 2])
+            n += len(piece)
+        faces = np.concatenate(faces)
         if not up:  # counter-clockwise rings face +z; flip for the ceiling
             faces = faces[:, ::-1]
-        colors = self._tile_colors(color, len(keep_checker), np.asarray(keep_checker), texture,
-                                   np.asarray(counts))
-        self._append(vertices, faces, colors, kind, -1, -1)
+        keep_checker = np.concatenate(keep_checker)
+        colors = self._tile_colors(color, len(keep_checker), keep_checker, texture, np.concatenate(counts))
+        self._append(np.concatenate(vertices), faces, colors, kind, -1, -1)
 
     def build(self):
         """-> (trimesh.Trimesh with face colours, face_kind [F], face_instance [F], face_wall [F])."""

@@ -1,0 +1,262 @@
+"""tun3d.data.synthetic: ground truth consistent with the geometry, trajectories, writer round trip, CLI."""
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import shapely
+
+from tun3d.data.synthetic import (SCANNET18, SCANNET_K, generate_scene, render_frames, trajectory)
+from tun3d.data.synthetic.__main__ import main as cli_main
+from tun3d.data.synthetic.mesh import KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KIND_WALL
+from tun3d.data.synthetic.writer import read_scannet_tree, write_scannet_tree
+
+NOISE = 0.003
+TOL = 3 * NOISE + 1e-4  # a point moves 3 std at most
+CASES = [(0, "rect", False), (1, "L", True), (2, "T", False), (3, "U", True), (4, None, None)]
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [generate_scene(seed, shape=shape, slanted=slanted, max_points=40_000, noise=NOISE)
+            for seed, shape, slanted in CASES]
+
+
+def test_keys_types_and_counts(scenes):
+    for s in scenes:
+        n, g = len(s["points"]), len(s["boxes"])
+        assert s["points"].dtype == np.float32 and s["points"].shape == (n, 6) and 1000 < n <= 40_000
+        assert s["boxes"].dtype == np.float32 and s["boxes"].shape == (g, 6) and g >= 3
+        assert s["labels"].dtype == np.int64 and s["labels"].shape == (g,)
+        assert s["walls"].dtype == np.float32 and s["walls"].shape[1:] == (4, 3)
+        assert s["horizontal"].shape == (2, 4, 3)
+        assert s["n_quads_eval"] == len(s["walls"]) + 2
+        assert s["classes"] == SCANNET18 and np.all((0 <= s["labels"]) & (s["labels"] < 18))
+        assert s["instance_mask"].shape == (n,) and s["semantic_mask"].shape == (n,)
+        assert np.all((s["points"][:, 3:] >= 0) & (s["points"][:, 3:] <= 255))
+        assert len(s["mesh"].faces) == len(s["face_kind"]) == len(s["face_instance"])
+        # every box keeps enough points and every point's labels agree with its box
+        inst = s["instance_mask"]
+        assert set(np.unique(inst[inst >= 0])) == set(range(g))
+        np.testing.assert_array_equal(s["semantic_mask"][inst >= 0], s["labels"][inst[inst >= 0]])
+        assert np.all(s["semantic_mask"][inst < 0] == -1)
+        assert np.all(s["face_kind"][s["point_face"]][inst >= 0] == KIND_OBJECT)
+    shapes = [len(s["floor_polygon"]) for s in scenes]
+    assert shapes[0] == 4 and shapes[1] == 7 and shapes[2] == 8 and shapes[3] == 9  # rect, L+cut, T, U+cut
+
+
+def test_boxes_hold_their_points_and_only_those(scenes):
+    for s in scenes:
+        xyz, inst = s["points"][:, :3], s["instance_mask"]
+        lo, hi = s["boxes"][:, :3] - s["boxes"][:, 3:] / 2, s["boxes"][:, :3] + s["boxes"][:, 3:] / 2
+        for i in range(len(s["boxes"])):
+            own = xyz[inst == i]
+            assert np.all(own >= lo[i] - TOL) and np.all(own <= hi[i] + TOL), (s["name"], i)
+            # the box is tight: its points reach every face (within noise + sampling gaps)
+            assert np.all(own.min(0) - lo[i] < 0.1) and np.all(hi[i] - own.max(0) < 0.1)
+            inside = np.all((xyz > lo[i] + TOL) & (xyz < hi[i] - TOL), axis=1)
+            assert np.all(inst[inside] == i), (s["name"], SCANNET18[s["labels"][i]],
+                                               np.unique(inst[inside]))
+
+
+def test_walls_floor_ceiling_lie_on_their_points(scenes):
+    for s in scenes:
+        xyz = s["points"][:, :3].astype(np.float64)
+        kind = s["face_kind"][s["point_face"]]
+        wall = s["face_wall"][s["point_face"]]
+        height = s["height"]
+        assert np.all(np.abs(xyz[kind == KIND_FLOOR, 2]) <= TOL)  # the floor at z = 0
+        assert np.all(np.abs(xyz[kind == KIND_CEILING, 2] - height) <= TOL)
+        assert xyz[:, 2].min() >= -TOL and xyz[:, 2].max() <= height + TOL
+        np.testing.assert_allclose(s["horizontal"][0, :, 2], 0.0)
+        np.testing.assert_allclose(s["horizontal"][1, :, 2], height, rtol=1e-6)
+        seen = 0
+        for w, quad in enumerate(s["walls"].astype(np.float64)):
+            pts = xyz[wall == w]
+            if len(pts) < 20:
+                continue
+            seen += 1
+            a, b = quad[0], quad[1]
+            t = (b - a)[:2] / np.linalg.norm((b - a)[:2])
+            normal = np.array([t[1], -t[0]])
+            dist = (pts[:, :2] - a[:2]) @ normal
+            assert np.all(np.abs(dist) < 0.01), (s["name"], w, np.abs(dist).max())
+            along = (pts[:, :2] - a[:2]) @ t
+            assert along.min() > -TOL and along.max() < np.linalg.norm((b - a)[:2]) + TOL
+            assert pts[:, 2].min() > -TOL and pts[:, 2].max() < quad[2, 2] + TOL
+        assert seen >= len(s["walls"]) - 1
+        # no point outside the room
+        room = shapely.Polygon(s["floor_polygon"]).buffer(TOL)
+        assert shapely.contains_xy(room, xyz[:, 0], xyz[:, 1]).all()
+
+
+def test_wall_quads_follow_the_conventions(scenes):
+    for s in scenes:
+        walls = s["walls"].astype(np.float64)
+        c = s["points"][:, :2].mean(0)
+        # [a_bottom, b_bottom, a_top, b_top]: bottoms on the floor, tops straight above them
+        np.testing.assert_allclose(walls[:, :2, 2], 0.0)
+        np.testing.assert_allclose(walls[:, 2:, 2], s["height"], rtol=1e-6)
+        np.testing.assert_allclose(walls[:, 2, :2], walls[:, 0, :2], atol=1e-6)
+        np.testing.assert_allclose(walls[:, 3, :2], walls[:, 1, :2], atol=1e-6)
+        # walking a -> b the points' centroid is on the right (or on the line)
+        d, r = walls[:, 1, :2] - walls[:, 0, :2], c - walls[:, 0, :2]
+        assert np.all(d[:, 0] * r[:, 1] - d[:, 1] * r[:, 0] <= 1e-9)
+        # the quads are the room's outline: their total length is the polygon's perimeter
+        room = shapely.Polygon(s["floor_polygon"])
+        assert np.isclose(np.linalg.norm(d, axis=1).sum(), room.length, rtol=1e-5)
+        # rectilinear apart from at most one slanted wall
+        axis = np.minimum(np.abs(d[:, 0]), np.abs(d[:, 1])) < 1e-5
+        assert (~axis).sum() <= 1
+
+
+def test_sizes_and_placement_are_plausible(scenes):
+    for s in scenes:
+        room = shapely.Polygon(s["floor_polygon"])
+        x0, y0, x1, y1 = room.bounds
+        assert 3.0 <= max(x1 - x0, y1 - y0) <= 10.0 and min(x1 - x0, y1 - y0) >= 2.9
+        assert 2.4 <= s["height"] <= 3.2
+        lo, hi = s["boxes"][:, :3] - s["boxes"][:, 3:] / 2, s["boxes"][:, :3] + s["boxes"][:, 3:] / 2
+        assert np.all(lo[:, 2] >= -1e-6) and np.all(hi[:, 2] <= s["height"])
+        assert np.all(s["boxes"][:, 3:] >= 0.02) and np.all(s["boxes"][:, 3:] <= 3.1)
+        footprints = shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1])
+        assert np.all(shapely.contains(room.buffer(1e-3), footprints))
+        # no two boxes intersect
+        for i in range(len(lo)):
+            overlap = np.all((lo[i] < hi - 1e-6) & (hi[i] > lo + 1e-6), axis=1)
+            assert overlap.sum() == 1
+        names = [SCANNET18[k] for k in s["labels"]]
+        assert "door" in names
+        for name, box in zip(names, s["boxes"]):
+            if name == "bed":
+                assert 1.9 <= max(box[3], box[4]) <= 2.25 and 0.9 <= box[5] <= 1.25
+            if name == "chair":
+                assert 0.7 <= box[5] <= 1.0
+            if name in ("table", "desk"):
+                assert 0.69 <= box[5] <= 0.79
+            if name == "door":
+                assert 1.99 <= box[5] <= 2.16 and min(box[3], box[4]) <= 0.051
+
+
+def test_reproducible_and_knobs():
+    a = generate_scene(11, max_points=5000)
+    b = generate_scene(11, max_points=5000)
+    c = generate_scene(12, max_points=5000)
+    for key in ("points", "boxes", "labels", "walls", "instance_mask"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert a["points"].shape != c["points"].shape or not np.array_equal(a["points"], c["points"])
+    assert len(a["points"]) == 5000
+    coarse = generate_scene(11, points_spacing=0.1, max_points=10**6, noise=0.0)
+    cells = np.floor(coarse["points"][:, :3] / 0.1).astype(np.int64)
+    # without noise, at most one point per 10 cm cell (up to float32 rounding of the cell border)
+    assert len(np.unique(cells, axis=0)) >= 0.999 * len(cells)
+    bare = generate_scene(11, with_points=False)
+    np.testing.assert_array_equal(bare["floor_polygon"], a["floor_polygon"])
+    assert len(bare["points"]) == 0 and len(bare["boxes"]) >= len(a["boxes"])
+    with pytest.raises(ValueError, match="shape"):
+        generate_scene(0, shape="O")
+    with pytest.raises(ValueError, match="room_type"):
+        generate_scene(0, room_type="garage")
+
+
+def test_trajectory_walks_the_room(scenes):
+    s = scenes[3]
+    poses = trajectory(s, 30, seed=5)
+    assert poses.shape == (30, 4, 4) and poses.dtype == np.float32
+    R = poses[:, :3, :3].astype(np.float64)
+    np.testing.assert_allclose(R.transpose(0, 2, 1) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+    np.testing.assert_allclose(poses[:, 3], np.broadcast_to([0, 0, 0, 1], (30, 4)))
+    eye = poses[:, :3, 3]
+    assert np.all(np.abs(eye[:, 2] - 1.5) < 0.1)
+    room = shapely.Polygon(s["floor_polygon"]).buffer(-0.15)
+    assert shapely.contains_xy(room, eye[:, 0], eye[:, 1]).all()
+    # no roll (camera x horizontal), image y points down, looking somewhat down
+    assert np.all(np.abs(R[:, 2, 0]) < 1e-6) and np.all(R[:, 2, 1] < 0) and np.all(R[:, 2, 2] < 0.1)
+    # it walks: the path is longer than a metre and the camera turns
+    assert np.linalg.norm(np.diff(eye[:, :2], axis=0), axis=1).sum() > 1.0
+    assert np.ptp(np.arctan2(R[:, 1, 2], R[:, 0, 2])) > 0.5
+    np.testing.assert_array_equal(poses, trajectory(s, 30, seed=5))
+
+
+def test_rendered_frames_project_back_onto_the_scene(scenes):
+    s = scenes[1]
+    poses = trajectory(s, 3, seed=2)
+    K = SCANNET_K / 8.0
+    K[2, 2] = 1.0
+    frames = render_frames(s, poses, K=K, size=(80, 60))
+    assert frames["depth"].shape == (3, 60, 80) and frames["color"].shape == (3, 60, 80, 3)
+    room = shapely.Polygon(s["floor_polygon"]).buffer(1e-3)
+    mesh = s["mesh"]
+    for depth, face, pose in zip(frames["depth"], frames["face_id"], poses.astype(np.float64)):
+        assert (depth > 0).mean() > 0.99  # a closed room
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u]
+        cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+        world = cam @ pose[:3, :3].T + pose[:3, 3]
+        assert shapely.contains_xy(room, world[:, 0], world[:, 1]).all()
+        assert world[:, 2].min() > -1e-3 and world[:, 2].max() < s["height"] + 1e-3
+        normal, tri = mesh.face_normals[face[v, u]], mesh.triangles[face[v, u]]
+        np.testing.assert_array_less(np.abs(np.einsum("ij,ij->i", world - tri[:, 0], normal)), 1e-3)
+        # the camera sees the front of every surface it hits
+        assert np.all(np.einsum("ij,ij->i", world - pose[:3, 3], normal) < 1e-6)
+
+
+def test_tree_round_trip(scenes, tmp_path):
+    written = scenes[:2]
+    path = write_scannet_tree(written, str(tmp_path), split="val", with_frames=2, frame_seed=3)
+    assert os.path.basename(path) == "synthetic_infos_val.pkl"
+    back = read_scannet_tree(str(tmp_path), "val")
+    assert [b["name"] for b in back] == [s["name"] for s in written]
+    for s, b in zip(written, back):
+        for key in ("points", "boxes", "labels", "walls", "horizontal", "instance_mask", "semantic_mask"):
+            np.testing.assert_array_equal(b[key], s[key], err_msg=key)
+        assert b["n_quads_eval"] == s["n_quads_eval"] and b["classes"] == SCANNET18
+        # ScanNet conventions in the files: raw nyu40 ids, instance ids from 1
+        sem = np.fromfile(tmp_path / "semantic_mask" / f"{s['name']}.bin", np.int64)
+        kind = s["face_kind"][s["point_face"]]
+        assert np.all(sem[kind == KIND_WALL] == 1) and np.all(sem[kind == KIND_FLOOR] == 2)
+        assert np.all(sem[kind == KIND_CEILING] == 22)
+        inst = np.fromfile(tmp_path / "instance_mask" / f"{s['name']}.bin", np.int64)
+        assert inst.min() == 0 and inst.max() == len(s["boxes"])
+        # frames: pose, intrinsics and depth in mm as rendered
+        folder = b["frames_dir"]
+        poses = trajectory(s, 2, seed=3)
+        frames = render_frames(s, poses)
+        np.testing.assert_allclose(np.loadtxt(os.path.join(folder, "intrinsic.txt"))[:3, :3], SCANNET_K)
+        for i in range(2):
+            np.testing.assert_allclose(np.loadtxt(os.path.join(folder, f"{i}.txt")), poses[i], atol=1e-7)
+            depth = cv2.imread(os.path.join(folder, f"{i}.png"), cv2.IMREAD_UNCHANGED)
+            assert depth.dtype == np.uint16 and depth.shape == (480, 640)
+            assert np.abs(depth / 1000.0 - frames["depth"][i]).max() <= 0.0005 + 1e-7
+            color = cv2.imread(os.path.join(folder, f"{i}.jpg"))[:, :, ::-1]
+            assert np.abs(color.astype(float) - frames["color"][i]).mean() < 6  # jpeg
+    with pytest.raises(FileNotFoundError, match="synthetic_infos_test.pkl"):
+        read_scannet_tree(str(tmp_path), "test")
+
+
+def test_cli(tmp_path, capsys):
+    with pytest.raises(SystemExit) as done:
+        cli_main(["--help"])
+    assert done.value.code == 0
+    help_text = capsys.readouterr().out
+    assert "--frames" in help_text and "posed_images" in help_text and "--seed" in help_text
+    out = tmp_path / "tree"
+    cli_main(["--out", str(out), "--scenes", "1", "--seed", "7", "--frames", "1", "--max-points", "3000"])
+    assert "wrote 1 scenes" in capsys.readouterr().out
+    scene = read_scannet_tree(str(out), "train")[0]
+    ref = generate_scene(7, max_points=3000)
+    np.testing.assert_array_equal(scene["points"], ref["points"])
+    assert sorted(os.listdir(out / "posed_images" / ref["name"])) == ["0.jpg", "0.png", "0.txt", "intrinsic.txt"]
+    with pytest.raises(SystemExit):
+        cli_main(["--out", str(out), "--scenes", "0"])
+
+
+def test_cli_module_runs():
+    """`python -m tun3d.data.synthetic` is wired to main()."""
+    run = subprocess.run([sys.executable, "-m", "tun3d.data.synthetic", "--help"], cwd=REPO,
+                         env=dict(os.environ, PYTHONPATH=REPO), capture_output=True, text=True)
+    assert run.returncode == 0 and "usage: python -m tun3d.data.synthetic" in run.stdout
