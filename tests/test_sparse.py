@@ -25,10 +25,11 @@ def path(request, monkeypatch):
 
 def random_sparse(device, channels, stride=1, dim=3, occupancy=0.35, seed=0, dtype=torch.float64,
                   grid=G):
-    """Random voxels of a B x grid^dim grid; coords are grid index * stride."""
+    """Random voxels of a B x grid^dim grid, in random order; coords are grid index * stride."""
     gen = torch.Generator().manual_seed(seed)
     occ = torch.rand((B,) + (grid,) * dim, generator=gen) < occupancy
     idx = occ.nonzero().to(torch.int32)
+    idx = idx[torch.randperm(idx.shape[0], generator=gen)]
     idx[:, 1:] *= stride
     feats = torch.randn(idx.shape[0], channels, generator=gen, dtype=dtype)
     return feats.to(device), idx.to(device)

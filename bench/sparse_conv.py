@@ -1,0 +1,155 @@
+"""Time one 3x3x3 submanifold kernels.sparse conv on surface-like clouds, CPU and (if present) GPU.
+
+    python -m bench.sparse_conv [--sizes 1e4 1e5 1e6] [--channels 64 128] [--devices cpu cuda]
+                                [--paths pairs padded] [--repeats 5]
+
+Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per voxel in 3x3x3.
+Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
+forward+backward given the cached map, fp32 (and fp16 on GPU), for each feature path ("pairs":
+one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
+gathered elements; the library picks by ``functional.PADDED_MAX_ELEMENTS``). Peers measured in
+the same run:
+``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
+``fwd/mm`` = forward time over one dense ``mm`` of the same FLOPs ([pairs, C] @ [C, C]), i.e. how
+far the gather/scatter is from GEMM-bound.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import time
+
+import torch
+
+import kernels.sparse as sp
+import kernels.sparse.functional as spf
+from kernels.sparse.hashing import pack
+
+_PADDED_CAP = 1 << 27
+
+
+def shell_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
+    """About ``n`` unique int32 (b, x, y, z) voxels on two sphere shells (batch 0 and 1)."""
+    def shell(radius):
+        m = int(40 * radius * radius) + 1000
+        d = torch.randn(m, 3, generator=generator, dtype=torch.float64)
+        pts = torch.floor(d / d.norm(dim=1, keepdim=True) * radius).to(torch.int32)
+        return torch.unique(pts, dim=0)
+
+    radius = math.sqrt(n / 2 / (4 * math.pi * 1.2))
+    count = shell(radius).shape[0]
+    radius *= math.sqrt(n / 2 / count)
+    parts = []
+    for b in range(2):
+        vox = shell(radius)
+        parts.append(torch.cat([torch.full((vox.shape[0], 1), b, dtype=torch.int32), vox], 1))
+    return torch.cat(parts)
+
+
+def timed(fn, device, repeats):
+    """Best of ``repeats`` wall times in ms (the minimum is the robust statistic on a shared box)."""
+    fn()  # warm-up (JIT, caches, allocator)
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append((time.perf_counter() - start) * 1e3)
+    return min(times)
+
+
+def torch_kernel_map(coords: torch.Tensor) -> torch.Tensor:
+    """Peer: nbr [27, N] with torch only (sorted keys + searchsorted)."""
+    keys = pack(coords)
+    sorted_keys, order = torch.sort(keys)
+    offsets = sp.kernel_offsets(3, 3, 1, coords.device)
+    out = []
+    for off in offsets:
+        shifted = coords.clone()
+        shifted[:, 1:] += off
+        q = pack(shifted)
+        pos = torch.searchsorted(sorted_keys, q).clamp_max(len(keys) - 1)
+        out.append(torch.where(sorted_keys[pos] == q, order[pos], -1))
+    return torch.stack(out)
+
+
+def bench_one(coords, channels, device, dtype, path, repeats):
+    limit = 0 if path == "pairs" else _PADDED_CAP
+    spf.PADDED_MAX_ELEMENTS = {"cpu": limit, "cuda": limit}
+    coords = coords.to(device)
+    feats = torch.randn(coords.shape[0], channels, device=device, dtype=dtype)
+    conv = sp.Conv3d(channels, channels, 3).to(device)
+
+    def build():
+        x = sp.SparseTensor(feats, coords)
+        kernel_map = x.manager.submanifold_map(x.coord_key, 3)
+        return kernel_map.pairs if path == "pairs" else kernel_map.padded
+
+    build()
+    pairs = int((sp.SparseTensor(feats, coords).manager.submanifold_map(0, 3).nbr >= 0).sum())
+    x = sp.SparseTensor(feats, coords)
+    x.manager.submanifold_map(x.coord_key, 3)
+    leaf = feats.clone().requires_grad_(True)
+
+    def fwd():
+        with torch.no_grad():
+            conv(x)
+
+    def fwd_bwd():
+        conv(x.replace(leaf)).feats.float().sum().backward()
+
+    a = torch.randn(pairs, channels, device=device, dtype=dtype)
+    w = torch.randn(channels, channels, device=device, dtype=dtype)
+    t_mm = timed(lambda: a @ w, device, repeats)
+    t_fwd = timed(fwd, device, repeats)
+    return {
+        "pairs/voxel": pairs / coords.shape[0],
+        "map": timed(build, device, repeats),
+        "map/torch": timed(lambda: torch_kernel_map(coords), device, repeats) if dtype == torch.float32 else float("nan"),
+        "fwd": t_fwd,
+        "fwd+bwd": timed(fwd_bwd, device, repeats),
+        "fwd/mm": t_fwd / t_mm,
+        "GFLOP/s": 2 * pairs * channels * channels / t_fwd / 1e6,
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", nargs="+", type=float, default=[1e4, 1e5, 1e6])
+    parser.add_argument("--channels", nargs="+", type=int, default=[64, 128])
+    parser.add_argument("--devices", nargs="+",
+                        default=["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
+    parser.add_argument("--paths", nargs="+", default=["pairs", "padded"],
+                        choices=["pairs", "padded"])
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    gen = torch.Generator().manual_seed(0)
+    clouds = {int(n): shell_cloud(int(n), gen) for n in args.sizes}
+    header = ["device", "dtype", "path", "voxels", "C", "pairs/voxel", "map", "map/torch", "fwd",
+              "fwd+bwd", "fwd/mm", "GFLOP/s"]
+    print("times in ms (best of --repeats)")
+    print(" | ".join(header))
+    for name in args.devices:
+        device = torch.device(name)
+        label = (torch.cuda.get_device_name(device) if device.type == "cuda"
+                 else f"CPU ({torch.get_num_threads()} threads)")
+        dtypes = [torch.float32] + ([torch.float16] if device.type == "cuda" else [])
+        for n, coords in clouds.items():
+            for channels in args.channels:
+                for dtype, path in itertools.product(dtypes, args.paths):
+                    if path == "padded" and 27 * coords.shape[0] * channels > _PADDED_CAP:
+                        continue
+                    r = bench_one(coords, channels, device, dtype, path, args.repeats)
+                    cells = [label, str(dtype).replace("torch.", ""), path, str(coords.shape[0]),
+                             str(channels)] + [f"{r[h]:.2f}" if h in ("pairs/voxel", "fwd/mm")
+                                               else f"{r[h]:.1f}" for h in header[5:]]
+                    print(" | ".join(cells), flush=True)
+
+
+if __name__ == "__main__":
+    main()
