@@ -1,0 +1,87 @@
+"""A small TR3D-shaped network on kernels.sparse: stem conv k3 s2, max pool k2 s2, residual
+stages with stride-2 1x1 downsample convs, a generative transposed neck with union-add, 1x1
+heads and a BEV projection. Checks the coordinate sets level by level against python sets, the
+union, gradients reaching every parameter, and that a second forward builds no kernel map."""
+import torch
+from torch import nn
+
+import kernels.sparse as sp
+
+
+class Block(nn.Module):
+    def __init__(self, cin, cout, stride):
+        super().__init__()
+        self.conv1 = sp.Conv3d(cin, cout, 3, stride)
+        self.bn1 = sp.BatchNorm(cout)
+        self.conv2 = sp.Conv3d(cout, cout, 3)
+        self.bn2 = sp.BatchNorm(cout)
+        self.relu = sp.ReLU()
+        self.down = nn.Sequential(sp.Conv3d(cin, cout, 1, stride), sp.BatchNorm(cout)) \
+            if stride != 1 or cin != cout else None
+
+    def forward(self, x):
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + (self.down(x) if self.down is not None else x))
+
+
+class TinyTR3D(nn.Module):
+    def __init__(self, c=8):
+        super().__init__()
+        self.stem = nn.Sequential(sp.Conv3d(3, c, 3, 2), sp.BatchNorm(c), sp.ReLU(), sp.MaxPool3d(2, 2))
+        self.stages = nn.ModuleList([nn.Sequential(Block(c, c, 2), Block(c, c, 1)) for _ in range(4)])
+        self.up = nn.Sequential(sp.ConvTranspose3d(c, c, 3, 2, generative=True), sp.BatchNorm(c), sp.ReLU())
+        self.lateral = nn.Sequential(sp.Conv3d(c, c, 3), sp.BatchNorm(c), sp.ReLU())
+        self.head = sp.Conv3d(c, 4, 1, bias=True)
+
+    def forward(self, x):
+        levels = []
+        x = self.stem(x)
+        for stage in self.stages:
+            x = stage(x)
+            levels.append(x)
+        top = self.up(levels[3])
+        merged = self.lateral(levels[2] + top)
+        return levels, top, merged, self.head(merged), merged.to_bev()
+
+
+def down_set(coords, step):
+    return {(r[0],) + tuple(v // step * step for v in r[1:]) for r in coords}
+
+
+def test_tiny_tr3d_levels_union_and_cache(device):
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(3000, 3, generator=gen) * torch.tensor([300.0, 250.0, 120.0])
+    pts[:1500, 2] = 0  # a floor
+    coords = torch.cat([torch.randint(0, 2, (3000, 1), generator=gen), pts.floor().long()], 1)
+    coords = torch.unique(coords, dim=0).to(torch.int32)
+    feats = torch.rand(coords.shape[0], 3, generator=gen)
+    x = sp.SparseTensor(feats.to(device), coords.to(device))
+    net = TinyTR3D().to(device)
+    levels, top, merged, head, bev = net(x)
+    rows = coords.tolist()
+    assert [lv.stride for lv in levels] == [8, 16, 32, 64]
+    for lv in levels:
+        assert {tuple(r) for r in lv.coords.tolist()} == down_set(rows, lv.stride)
+        assert len(lv) == len(down_set(rows, lv.stride))  # unique rows
+    assert top.stride == 32
+    top_set = {(r[0], r[1] + dx, r[2] + dy, r[3] + dz) for r in levels[3].coords.tolist()
+               for dx in (-32, 0, 32) for dy in (-32, 0, 32) for dz in (-32, 0, 32)}
+    assert {tuple(r) for r in top.coords.tolist()} == top_set
+    l2_set = {tuple(r) for r in levels[2].coords.tolist()}
+    assert {tuple(r) for r in merged.coords.tolist()} == l2_set | top_set
+    assert head.feats.shape == (len(merged), 4) and head.coord_key == merged.coord_key
+    assert bev.coords.shape[1] == 3 and bev.stride == 32
+    assert {tuple(r) for r in bev.coords.tolist()} == {r[:3] for r in l2_set | top_set}
+    (head.feats.square().sum() + bev.feats.sum()).backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+    manager = x.manager
+    misses = manager.misses
+    net.eval()
+    with torch.no_grad():
+        again = net(x)[3]
+    assert manager.misses == misses  # every map, downsampled set and union came from the cache
+    assert again.coord_key == head.coord_key
