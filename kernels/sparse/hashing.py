@@ -9,10 +9,9 @@ slots claimed with ``atomic_cas``; empty slots hold -1. Every kernel runs on CPU
 from __future__ import annotations
 
 import torch
+import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
-from ..runtime import launch, warp
-
-wp = warp()
+from ..runtime import launch
 
 COORD_MIN = -(1 << 16)
 COORD_MAX = (1 << 16) - 1
