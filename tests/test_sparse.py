@@ -320,6 +320,18 @@ def test_state_dict_round_trip(device):
     torch.testing.assert_close(a(x).feats, b(x).feats, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("transposed", [False, True])
+def test_kernel_layout_round_trip(device, transposed):
+    dense = torch.randn(4, 3, 3, 3, 3, dtype=torch.float64, device=device)  # [Cout|Cin, ...]
+    kernel = sp.kernel_from_dense(dense, transposed)
+    assert kernel.shape == ((27, 3, 4) if not transposed else (27, 4, 3))
+    torch.testing.assert_close(sp.kernel_to_dense(kernel, 3, transposed), dense, rtol=0, atol=0)
+    # tap (dx, dy, dz) of the sparse kernel is dense[..., dx + 1, dy + 1, dz + 1]
+    for j, (dx, dy, dz) in enumerate(sp.kernel_offsets(3, 3, 1, "cpu").tolist()):
+        tap = dense[:, :, dx + 1, dy + 1, dz + 1]
+        torch.testing.assert_close(kernel[j], tap if transposed else tap.t(), rtol=0, atol=0)
+
+
 def test_kaiming_fan_out_init():
     torch.manual_seed(0)
     conv = sp.Conv3d(64, 128, 3)

@@ -1,10 +1,19 @@
 """kernels.sparse: sparse voxel tensors and convolutions with MinkowskiEngine semantics.
 
-``SparseTensor(feats [N, C], coords int32 [N, 4] (batch, x, y, z), stride=1)``; modules
-``Conv3d`` (stride 1 submanifold, stride s strided), ``ConvTranspose3d`` (``generative=True`` for
-TR3D's neck), ``MaxPool3d``, ``BatchNorm``, ``ReLU`` and 2D counterparts for BEV tensors;
-``a + b`` (union-add), :func:`cat`, ``SparseTensor.to_bev()``. Kernel maps are Warp hash-table
-kernels, cached per coordinate manager; feature math is torch gather -> GEMM -> scatter.
+    import kernels.sparse as sp
+    x = sp.SparseTensor(feats, coords)                 # feats [N, C]; coords int32 [N, 4] (b, x, y, z)
+    y = sp.Conv3d(C, 64, 3, stride=2)(x)               # coords floor(c / 2) * 2, y.stride == 2
+    y = sp.ReLU()(sp.BatchNorm(64)(sp.Conv3d(64, 64, 3)(y)))   # submanifold: y's coords kept
+    up = sp.ConvTranspose3d(64, 64, 3, 2, generative=True)(y)  # new voxels at stride 1
+    z = x_lateral + up                                 # union-add at one stride
+    bev = z.to_bev()                                   # 2D tensor: mean over z per (b, x, y)
+
+Every tensor derived from one input shares a :class:`CoordinateManager`: coordinate sets, their
+Warp hash tables and every kernel map are built once and reused by all convs of a level (and by a
+second forward). Kernel offsets are ordered x fastest (MinkowskiEngine's order for odd kernels);
+weights are ``[k^D, C_in, C_out]`` (cross-correlation; ``kernel_from_dense`` / ``kernel_to_dense``
+convert from / to torch's dense layout). Feature math is torch gather -> GEMM -> scatter on the
+feats' device and dtype (autocast-aware). 2D counterparts (``Conv2d``, ...) run on BEV tensors.
 """
 from .functional import conv, conv_transpose, kernel_from_dense, kernel_to_dense, max_pool
 from .kmap import KernelMap, kernel_offsets

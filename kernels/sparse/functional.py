@@ -286,7 +286,6 @@ def kernel_from_dense(weight: torch.Tensor, transposed: bool = False) -> torch.T
     ``[C_in, C_out, k, ...]`` (``F.conv_transpose3d``/``2d``). On a dense grid the sparse conv with
     the result equals ``F.conv3d`` with ``padding=k//2`` (odd k).
     """
-    dim = weight.dim() - 2
     cin_cout = (0, 1) if transposed else (1, 0)
     spatial = tuple(range(weight.dim() - 1, 1, -1))  # (k_z, k_y, k_x): x varies fastest
     w = weight.permute(*spatial, *cin_cout)
