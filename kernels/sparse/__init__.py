@@ -5,7 +5,7 @@
     y = sp.Conv3d(C, 64, 3, stride=2)(x)               # coords floor(c / 2) * 2, y.stride == 2
     y = sp.ReLU()(sp.BatchNorm(64)(sp.Conv3d(64, 64, 3)(y)))   # submanifold: y's coords kept
     up = sp.ConvTranspose3d(64, 64, 3, 2, generative=True)(y)  # new voxels at stride 1
-    z = x_lateral + up                                 # union-add at one stride
+    z = sp.Conv3d(C, 64, 1)(x) + up                    # union-add (one stride, new coords)
     bev = z.to_bev()                                   # 2D tensor: mean over z per (b, x, y)
 
 Every tensor derived from one input shares a :class:`CoordinateManager`: coordinate sets, their
