@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import shapely
 
-from tun3d.data.synthetic import (SCANNET18, SCANNET_K, generate_scene, render_frames, trajectory)
+from tun3d.data.dataset import build_dataset
+from tun3d.data.synthetic import (SCANNET18, SCANNET_K, ensure_synthetic_tree, generate_scene,
+                                  render_frames, trajectory, write_scannet_tree)
 from tun3d.data.synthetic.__main__ import main as cli_main
 from tun3d.data.synthetic.mesh import KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KIND_WALL
-from tun3d.data.synthetic.writer import read_scannet_tree, write_scannet_tree
 
 NOISE = 0.003
 TOL = 3 * NOISE + 1e-4  # a point moves 3 std at most
@@ -23,6 +24,12 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def scenes():
     return [generate_scene(seed, shape=shape, slanted=slanted, max_points=40_000, noise=NOISE)
             for seed, shape, slanted in CASES]
+
+
+def _read_tree(root, split):
+    """The tree read back by the project's ScanNet reader (no augmentation)."""
+    ds = build_dataset("synthetic", str(root), split, augment=False)
+    return [ds.load(i) for i in range(len(ds))]
 
 
 def test_keys_types_and_counts(scenes):
@@ -148,7 +155,7 @@ def test_reproducible_and_knobs():
     for key in ("points", "boxes", "labels", "walls", "instance_mask"):
         np.testing.assert_array_equal(a[key], b[key])
     assert a["points"].shape != c["points"].shape or not np.array_equal(a["points"], c["points"])
-    assert len(a["points"]) == 5000
+    assert 4500 < len(a["points"]) <= 5000  # the cap, less the points of barely seen objects
     coarse = generate_scene(11, points_spacing=0.1, max_points=10**6, noise=0.0)
     cells = np.floor(coarse["points"][:, :3] / 0.1).astype(np.int64)
     # without noise, at most one point per 10 cm cell (up to float32 rounding of the cell border)
@@ -209,19 +216,20 @@ def test_tree_round_trip(scenes, tmp_path):
     written = scenes[:2]
     path = write_scannet_tree(written, str(tmp_path), split="val", with_frames=2, frame_seed=3)
     assert os.path.basename(path) == "synthetic_infos_val.pkl"
-    back = read_scannet_tree(str(tmp_path), "val")
+    back = _read_tree(tmp_path, "val")
     assert [b["name"] for b in back] == [s["name"] for s in written]
     for s, b in zip(written, back):
-        for key in ("points", "boxes", "labels", "walls", "horizontal", "instance_mask", "semantic_mask"):
+        for key in ("points", "boxes", "labels", "walls", "horizontal"):
             np.testing.assert_array_equal(b[key], s[key], err_msg=key)
         assert b["n_quads_eval"] == s["n_quads_eval"] and b["classes"] == SCANNET18
-        # ScanNet conventions in the files: raw nyu40 ids, instance ids from 1
+        np.testing.assert_array_equal(b["axis_align_matrix"], np.eye(4))
+        # ScanNet conventions in the files: instance ids from 1 (0 = structure), raw nyu40 ids
+        np.testing.assert_array_equal(b["instance_mask"], s["instance_mask"] + 1)
+        np.testing.assert_array_equal(b["semantic_mask"], np.where(s["semantic_mask"] < 0, 18, s["semantic_mask"]))
         sem = np.fromfile(tmp_path / "semantic_mask" / f"{s['name']}.bin", np.int64)
         kind = s["face_kind"][s["point_face"]]
         assert np.all(sem[kind == KIND_WALL] == 1) and np.all(sem[kind == KIND_FLOOR] == 2)
         assert np.all(sem[kind == KIND_CEILING] == 22)
-        inst = np.fromfile(tmp_path / "instance_mask" / f"{s['name']}.bin", np.int64)
-        assert inst.min() == 0 and inst.max() == len(s["boxes"])
         # frames: pose, intrinsics and depth in mm as rendered
         folder = b["frames_dir"]
         poses = trajectory(s, 2, seed=3)
@@ -234,8 +242,19 @@ def test_tree_round_trip(scenes, tmp_path):
             assert np.abs(depth / 1000.0 - frames["depth"][i]).max() <= 0.0005 + 1e-7
             color = cv2.imread(os.path.join(folder, f"{i}.jpg"))[:, :, ::-1]
             assert np.abs(color.astype(float) - frames["color"][i]).mean() < 6  # jpeg
-    with pytest.raises(FileNotFoundError, match="synthetic_infos_test.pkl"):
-        read_scannet_tree(str(tmp_path), "test")
+
+
+def test_ensure_synthetic_tree(tmp_path):
+    splits = {"train": (2, 40), "val": (1, 1000)}
+    ensure_synthetic_tree(str(tmp_path), splits, max_points=2000, progress=False)
+    train, val = _read_tree(tmp_path, "train"), _read_tree(tmp_path, "val")
+    assert [s["name"] for s in train] == ["synthetic000040", "synthetic000041"]
+    assert [s["name"] for s in val] == ["synthetic001000"]
+    np.testing.assert_array_equal(train[1]["points"], generate_scene(41, max_points=2000)["points"])
+    # a second call finds the trees and writes nothing
+    stamp = os.path.getmtime(tmp_path / "synthetic_infos_train.pkl")
+    ensure_synthetic_tree(str(tmp_path), splits, max_points=2000, progress=False)
+    assert os.path.getmtime(tmp_path / "synthetic_infos_train.pkl") == stamp
 
 
 def test_cli(tmp_path, capsys):
@@ -247,7 +266,7 @@ def test_cli(tmp_path, capsys):
     out = tmp_path / "tree"
     cli_main(["--out", str(out), "--scenes", "1", "--seed", "7", "--frames", "1", "--max-points", "3000"])
     assert "wrote 1 scenes" in capsys.readouterr().out
-    scene = read_scannet_tree(str(out), "train")[0]
+    scene = _read_tree(out, "train")[0]
     ref = generate_scene(7, max_points=3000)
     np.testing.assert_array_equal(scene["points"], ref["points"])
     assert sorted(os.listdir(out / "posed_images" / ref["name"])) == ["0.jpg", "0.png", "0.txt", "intrinsic.txt"]

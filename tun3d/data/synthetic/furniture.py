@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from tun3d.data.scannet import CLASSES as SCANNET18
+from tun3d.data.scannet import NYU40_IDS
+
 __all__ = ["SCANNET18", "NYU40_IDS", "BUILDERS", "WALL_MOUNTED", "ROOM_RECIPES"]
 
-SCANNET18 = ("cabinet", "bed", "chair", "sofa", "table", "door", "window", "bookshelf", "picture",
-             "counter", "desk", "curtain", "refrigerator", "showercurtrain", "toilet", "sink",
-             "bathtub", "garbagebin")
-# raw nyu40 ids of the ScanNet-18 classes (what ScanNet's semantic masks hold), and of the structure
-NYU40_IDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)
+# the class list and its raw nyu40 ids live with the ScanNet reader; the structure's nyu40 ids:
 NYU40_WALL, NYU40_FLOOR, NYU40_CEILING = 1, 2, 22
 
 WOODS = [(150, 105, 60), (110, 75, 45), (190, 150, 100), (80, 55, 35), (200, 180, 150)]

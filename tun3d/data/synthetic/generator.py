@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import shapely
+import shapely.affinity
 import torch
 from shapely.geometry.polygon import orient
 
@@ -20,7 +21,7 @@ from tun3d.data.synthetic.mesh import (KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KI
 from tun3d.data.synthetic.trajectory import trajectory
 from tun3d.data.transforms import orient_walls
 
-__all__ = ["generate_scene", "floor_plan", "SHAPES"]
+__all__ = ["generate_scene", "floor_plan", "scene_name", "SHAPES"]
 
 SHAPES = ("rect", "L", "T", "U")
 ROTATIONS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], float)
@@ -56,6 +57,11 @@ def floor_plan(rng: np.random.Generator, shape: str | None = None, slanted: bool
     x0, y0, x1, y1 = poly.bounds
     poly = shapely.affinity.translate(poly, -(x0 + x1) / 2, -(y0 + y1) / 2)
     return orient(shapely.simplify(poly, 1e-6), -1.0)
+
+
+def scene_name(seed: int) -> str:
+    """Default scene name of a seed (file names of the written tree)."""
+    return f"synthetic{seed:06d}"
 
 
 def _cut_corner(poly, rng):
@@ -269,8 +275,9 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
 
     Args:
         seed: everything (plan, furniture, colours, points) follows from it.
-        shape: "rect" | "L" | "T" | "U" (default random); room_type: one of ``ROOM_RECIPES``
-            (default random); slanted: cut one corner by a slanted wall (default: 30 %).
+        shape: "rect" | "L" | "T" | "U" (default random; bathrooms: rect or L, 3-4.5 m);
+            room_type: one of ``ROOM_RECIPES`` (default random); slanted: cut one corner by a
+            slanted wall (default: 30 %).
         points_spacing: dedupe grid (m): at most one point per cell; also the target sampling density.
         max_points: cap on the point count (random subset after dedupe).
         noise: std (m) of the gaussian position noise; a point moves 3 std at most.
@@ -286,11 +293,17 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
         ``semantic_mask`` [N] (class index, -1 structure), ``point_face`` [N] (mesh face).
     """
     rng = np.random.default_rng(seed)
-    poly = floor_plan(rng, shape, slanted)
-    height = float(rng.uniform(2.4, 3.2))
     room_type = room_type or sorted(ROOM_RECIPES)[int(rng.integers(len(ROOM_RECIPES)))]
     if room_type not in ROOM_RECIPES:
         raise ValueError(f"room_type must be one of {sorted(ROOM_RECIPES)}, got {room_type!r}")
+    if room_type == "bathroom" and shape is None:
+        shape = ("rect", "L")[int(rng.integers(2))]
+    poly = floor_plan(rng, shape, slanted)
+    if room_type == "bathroom":  # 3-4.5 m across, at least 2 m wide
+        x0, y0, x1, y1 = poly.bounds
+        f = max(min(1.0, rng.uniform(3.0, 4.5) / max(x1 - x0, y1 - y0)), 2.0 / min(x1 - x0, y1 - y0))
+        poly = orient(shapely.affinity.scale(poly, f, f, origin=(0, 0)), -1.0)
+    height = float(rng.uniform(2.4, 3.2))
     room = _Room(poly, height, rng)
     _furnish(room, room_type)
     mesh, face_kind, face_instance, face_wall = _build_mesh(room, rng)
@@ -303,7 +316,7 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
     labels = np.array([SCANNET18.index(o["label"]) for o in room.objects], dtype=np.int64)
     boxes = np.array([np.r_[(o["lo"] + o["hi"]) / 2, o["hi"] - o["lo"]] for o in room.objects],
                      dtype=np.float32).reshape(-1, 6)
-    scene = {"name": name or f"synthetic{seed:06d}", "points": np.zeros((0, 6), np.float32),
+    scene = {"name": name or scene_name(seed), "points": np.zeros((0, 6), np.float32),
              "boxes": boxes, "labels": labels, "walls": walls, "horizontal": horizontal,
              "n_quads_eval": len(walls) + 2, "classes": SCANNET18, "mesh": mesh,
              "face_kind": face_kind, "face_instance": face_instance, "face_wall": face_wall,

@@ -1,4 +1,6 @@
-"""Write synthetic scenes as a ScanNet tree in the mmdet3d v1.1 / TUN3D layout (and read it back).
+"""Write synthetic scenes as a ScanNet tree in the mmdet3d v1.1 / TUN3D layout.
+
+Read such a tree with ``tun3d.data.build_dataset("synthetic", out_dir, split)`` (the ScanNet reader).
 
 Layout under ``out_dir`` (as mmdet3d's preprocessed ScanNet plus TUN3D's layout keys):
 - ``points/<scene>.bin``: float32 [N,6] xyzrgb raw bytes (rgb 0-255; the synthetic frame is
@@ -20,12 +22,14 @@ from typing import Iterable
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from tun3d.data.synthetic.furniture import NYU40_CEILING, NYU40_FLOOR, NYU40_IDS, NYU40_WALL, SCANNET18
+from tun3d.data.synthetic.generator import generate_scene, scene_name
 from tun3d.data.synthetic.mesh import KIND_CEILING, KIND_FLOOR, KIND_WALL
 from tun3d.data.synthetic.trajectory import SCANNET_K, render_frames, trajectory
 
-__all__ = ["write_scannet_tree", "write_posed_images", "read_scannet_tree", "infos_name"]
+__all__ = ["write_scannet_tree", "write_posed_images", "ensure_synthetic_tree", "infos_name"]
 
 
 def infos_name(split: str) -> str:
@@ -100,40 +104,23 @@ def write_scannet_tree(scenes: Iterable[dict], out_dir: str, split: str = "train
     return path
 
 
-def read_scannet_tree(data_root: str, split: str = "train") -> list[dict]:
-    """Minimal reader of a tree written by `write_scannet_tree` -> scene dicts (axis alignment
-    applied; ``instance_mask`` box index or -1, ``semantic_mask`` class index or -1)."""
-    path = os.path.join(data_root, infos_name(split))
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no {infos_name(split)} in {data_root}: expected a tree written by "
-                                "write_scannet_tree (points/, instance_mask/, semantic_mask/, infos pkl)")
-    with open(path, "rb") as f:
-        infos = pickle.load(f)
-    classes = tuple(sorted(infos["metainfo"]["categories"], key=infos["metainfo"]["categories"].get))
-    nyu_to_class = np.full(41, -1, np.int64)
-    nyu_to_class[list(NYU40_IDS)] = np.arange(len(NYU40_IDS))
-    scenes = []
-    for item in infos["data_list"]:
-        name = item["sample_idx"]
-        points = np.fromfile(os.path.join(data_root, "points", item["lidar_points"]["lidar_path"]),
-                             np.float32).reshape(-1, item["lidar_points"]["num_pts_feats"])
-        align = np.asarray(item["axis_align_matrix"], np.float64)
-        xyz = points[:, :3].astype(np.float64) @ align[:3, :3].T + align[:3, 3]
-        points = np.c_[xyz, points[:, 3:]].astype(np.float32)
-        inst = np.fromfile(os.path.join(data_root, "instance_mask", item["pts_instance_mask_path"]), np.int64)
-        sem = np.fromfile(os.path.join(data_root, "semantic_mask", item["pts_semantic_mask_path"]), np.int64)
-        scene = {
-            "name": name, "points": points,
-            "boxes": np.array([x["bbox_3d"] for x in item["instances"]], np.float32).reshape(-1, 6),
-            "labels": np.array([x["bbox_label_3d"] for x in item["instances"]], np.int64),
-            "walls": np.array(item["layout_verts"], np.float32).reshape(-1, 4, 3),
-            "horizontal": np.array(item["horizontal_quads"], np.float32).reshape(-1, 4, 3),
-            "n_quads_eval": int(item["n_quads_eval"]), "classes": classes,
-            "instance_mask": inst - 1,
-            "semantic_mask": nyu_to_class[np.clip(sem, 0, 40)],
-        }
-        frames = os.path.join(data_root, "posed_images", name)
-        if os.path.isdir(frames):
-            scene["frames_dir"] = frames
-        scenes.append(scene)
-    return scenes
+def ensure_synthetic_tree(root: str, splits: dict, frames: int = 0, max_points: int = 100_000,
+                          progress: bool = True) -> str:
+    """Generate the trees of ``splits`` = ``{split: (n_scenes, first_seed)}`` under ``root`` unless
+    already there (the split's infos pkl lists exactly the scenes those seeds give); returns root.
+
+    Scene i of a split uses seed ``first_seed + i``; give the splits disjoint seed ranges.
+    """
+    for split, (n_scenes, first_seed) in splits.items():
+        seeds = range(int(first_seed), int(first_seed) + int(n_scenes))
+        path = os.path.join(root, infos_name(split))
+        if os.path.isfile(path):
+            with open(path, "rb") as f:
+                names = [item["sample_idx"] for item in pickle.load(f)["data_list"]]
+            if names == [scene_name(seed) for seed in seeds]:
+                continue
+        scenes = (generate_scene(seed, max_points=max_points) for seed in seeds)
+        write_scannet_tree(tqdm(scenes, total=len(seeds), desc=f"synthetic {split}", unit="scene",
+                                disable=not progress), root, split=split, with_frames=frames,
+                           frame_seed=int(first_seed))
+    return root
