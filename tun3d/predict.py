@@ -88,14 +88,47 @@ def check_units_and_floor(cloud: np.ndarray, align: str, scale: float | None) ->
             print(f"assumed: centimetres (extent {extent:.0f}), converted to metres")
     if align == "auto":
         from tun3d.recon.pipelines import auto_align
-        cloud = auto_align(cloud)
-        print("applied: --align auto (gravity from the floor plane, yaw from the walls, floor at z = 0)")
+        T, info = auto_align(cloud[:, :3], scale=1.0)
+        cloud[:, :3] = cloud[:, :3] @ T[:3, :3].T + T[:3, 3]
+        print(f"applied: --align auto (up {np.round(info['up'], 3).tolist()}, yaw {np.degrees(info['yaw']):.1f} deg, "
+              f"floor at z = 0)")
     else:
         floor = float(np.percentile(cloud[:, 2], 0.5))
         if abs(floor) > 0.05:
             cloud[:, 2] -= floor
             print(f"assumed: z is up; moved the floor (0.5 % z quantile {floor:.2f} m) to z = 0")
     return cloud
+
+
+def reconstruct_folder(folder: str, dust3r: str | None, n_frames: int) -> np.ndarray:
+    """An image folder -> cloud [N,6]: RGB-D + poses by TSDF fusion; images only by DUSt3R."""
+    import glob
+    from tun3d.recon.rgbd import fuse_rgbd, read_posed_images
+    has = lambda ext: bool(glob.glob(os.path.join(folder, f"*{ext}")))
+    if has(".png") and has(".txt") and has(".jpg"):
+        frames = read_posed_images(folder, n=n_frames)
+        print(f"assumed: ScanNet-like posed RGB-D frames (depth png in mm), {len(frames)} used; TSDF fusion")
+        return fuse_rgbd(frames)
+    images = sorted(glob.glob(os.path.join(folder, "*.jpg")) + glob.glob(os.path.join(folder, "*.png")))
+    if not images:
+        raise ValueError(f"{folder}: no .jpg/.png images found")
+    return _dust3r_points(images, dust3r, n_frames)
+
+
+def _dust3r_points(images, dust3r: str | None, n_frames: int) -> np.ndarray:
+    if dust3r is None:
+        raise ValueError("images without depth need DUSt3R: pass --dust3r PATH to "
+                         "DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth (from naver on Hugging Face)")
+    from tun3d.recon.pipelines import unposed_points
+    print(f"assumed: unposed images ({len(images)} given, at most {n_frames} used); DUSt3R + global "
+          "alignment; gravity, walls and floor estimated, scale from a 1.5 m camera height")
+    return unposed_points(images, dust3r, alignment="auto", num_frames=n_frames)
+
+
+def reconstruct_video(path: str, dust3r: str | None, n_frames: int) -> np.ndarray:
+    from tun3d.recon.rgbd import sample_video
+    _, frames = sample_video(path, n=n_frames)
+    return _dust3r_points(frames, dust3r, n_frames)
 
 
 def load_input(args) -> tuple[str, np.ndarray]:
@@ -114,11 +147,9 @@ def load_input(args) -> tuple[str, np.ndarray]:
     name = os.path.splitext(os.path.basename(os.path.normpath(path)))[0]
     ext = os.path.splitext(path)[1].lower()
     if os.path.isdir(path):
-        from tun3d.recon.pipelines import reconstruct_folder
         print(f"reconstructing {path} ...")
         return name, reconstruct_folder(path, dust3r=args.dust3r, n_frames=args.frames)
     if ext in VIDEO_EXTENSIONS:
-        from tun3d.recon.pipelines import reconstruct_video
         print(f"reconstructing video {path} ...")
         return name, reconstruct_video(path, dust3r=args.dust3r, n_frames=args.frames)
     return name, read_point_cloud(path)
