@@ -30,6 +30,7 @@ from .runtime import check_positive, check_tensor, launch, warp
 from .voxelization import hash_slot
 
 wp = warp()
+wp.set_module_options({"enable_backward": False})
 
 __all__ = ["TSDFVolume"]
 
@@ -39,6 +40,9 @@ _KEY_OFFSET = 1 << (_KEY_BITS - 1)  # block coordinates must lie in [-2^20, 2^20
 _MAX_PROBE = 128                    # linear-probing steps before an insert reports "table full"
 _MAX_LOAD = 0.5                     # table is grown once more than this fraction of slots is used
 _INITIAL_BLOCKS = 1024
+# pixels per allocation thread (tile x tile): on CPU (Warp runs one thread) a tile shares a small
+# cache of inserted blocks (48 -> 32 ms a 640x480 frame); on CUDA one pixel a thread keeps occupancy
+_ALLOC_TILE = {"cpu": 4, "cuda": 1}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -96,10 +100,10 @@ def _find_block(keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32), 
 
 
 @wp.func
-def _touch_block(b: wp.vec3i, keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
+def _touch_block(key: wp.int64, keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
                  slot_frame: wp.array(dtype=wp.int32), frame: int, counter: wp.array(dtype=wp.int32),
                  overflow: wp.array(dtype=wp.int32)):
-    slot, fresh = _claim_slot(keys, _pack_block(b[0], b[1], b[2]))
+    slot, fresh = _claim_slot(keys, key)
     if slot < 0:
         overflow[0] = 1
     else:
@@ -113,11 +117,25 @@ def _allocate_blocks(depth: wp.array2d(dtype=wp.float32), cam2world: wp.mat44, f
                      cx: float, cy: float, depth_trunc: float, sdf_trunc: float, block_len: float,
                      keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
                      slot_frame: wp.array(dtype=wp.int32), frame: int,
-                     counter: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
-    """Insert every block crossed by the pixel's ray segment [d - trunc, d + trunc] (3D DDA)."""
-    row, col = wp.tid()
-    d = depth[row, col]
-    if d > 0.0 and d <= depth_trunc:
+                     counter: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), tile: int):
+    """Insert every block crossed by a pixel's ray segment [d - trunc, d + trunc] (3D DDA).
+
+    One thread walks the pixels of a tile x tile tile; neighbouring pixels cross mostly the same
+    blocks, so the last 4 blocks it inserted are remembered and not looked up again.
+    """
+    tile_row, tile_col = wp.tid()
+    c0 = wp.int64(_EMPTY)
+    c1 = wp.int64(_EMPTY)
+    c2 = wp.int64(_EMPTY)
+    c3 = wp.int64(_EMPTY)
+    for i in range(tile * tile):
+        row = tile_row * tile + i // tile
+        col = tile_col * tile + i % tile
+        if row >= depth.shape[0] or col >= depth.shape[1]:
+            continue
+        d = depth[row, col]
+        if not (d > 0.0 and d <= depth_trunc):
+            continue
         ray = wp.vec3((float(col) - cx) / fx, (float(row) - cy) / fy, 1.0)
         z0 = wp.max(d - sdf_trunc, 1.0e-3)
         p0 = wp.transform_point(cam2world, ray * z0) / block_len
@@ -139,7 +157,13 @@ def _allocate_blocks(depth: wp.array2d(dtype=wp.float32), cam2world: wp.mat44, f
                 t_max[a] = (float(b[a]) - p0[a]) / seg[a]
                 t_delta[a] = -1.0 / seg[a]
         for _k in range(n_steps + 1):
-            _touch_block(b, keys, vals, slot_frame, frame, counter, overflow)
+            key = _pack_block(b[0], b[1], b[2])
+            if key != c0 and key != c1 and key != c2 and key != c3:
+                _touch_block(key, keys, vals, slot_frame, frame, counter, overflow)
+                c3 = c2
+                c2 = c1
+                c1 = c0
+                c0 = key
             a = int(0)
             if t_max[1] < t_max[a]:
                 a = 1
@@ -225,20 +249,19 @@ def _integrate_voxels(slots: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.i
 def _neighbour(slots: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
                vals: wp.array(dtype=wp.int32), t: int, axis: int, block_size: int, n_pool: int) -> int:
     """Pool storage index of the voxel one step along +axis from thread ``t``'s voxel, or -1."""
-    v, local = _voxel_of(slots, keys, t, block_size)
-    v[axis] = v[axis] + 1
     n3 = block_size * block_size * block_size
-    b = wp.vec3i(v[0] // block_size, v[1] // block_size, v[2] // block_size)
-    if v[0] < 0:
-        b[0] = -((-v[0] + block_size - 1) // block_size)
-    if v[1] < 0:
-        b[1] = -((-v[1] + block_size - 1) // block_size)
-    if v[2] < 0:
-        b[2] = -((-v[2] + block_size - 1) // block_size)
-    blk = _find_block(keys, vals, _pack_block(b[0], b[1], b[2]))
+    a = t // n3
+    local = t - a * n3
+    lv = wp.vec3i(local % block_size, (local // block_size) % block_size, local // (block_size * block_size))
+    blk = vals[slots[a]]
+    lv[axis] = lv[axis] + 1
+    if lv[axis] == block_size:  # the neighbour is in the next block along axis
+        b = _unpack_block(keys[slots[a]])
+        b[axis] = b[axis] + 1
+        blk = _find_block(keys, vals, _pack_block(b[0], b[1], b[2]))
+        lv[axis] = 0
     if blk < 0 or blk >= n_pool:
         return -1
-    lv = v - b * block_size
     return blk * n3 + lv[0] + block_size * (lv[1] + block_size * lv[2])
 
 
@@ -400,6 +423,12 @@ class TSDFVolume:
         """Blocks allocated so far (stored ones; see ``max_blocks``)."""
         return min(int(self._counter.item()), self.pool_blocks)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held on the device: voxel pool (tsdf, weight, rgb: 20 B a voxel) and hash table."""
+        return sum(t.numel() * t.element_size() for t in
+                   (self._tsdf, self._weight, self._rgb, self._keys, self._vals, self._slot_frame))
+
     def block_coords(self) -> torch.Tensor:
         """int32 [B,3] coordinates (in blocks) of the stored blocks, sorted lexicographically."""
         slots = self._stored_slots()
@@ -480,11 +509,12 @@ class TSDFVolume:
         w2c = wp.mat44(*np.linalg.inv(pose).astype(np.float32).ravel().tolist())
 
         self._frame += 1
+        tile = _ALLOC_TILE[self.device.type]
         while True:
             self._overflow.zero_()
-            launch(_allocate_blocks, tuple(depth.shape),
+            launch(_allocate_blocks, (-(-depth.shape[0] // tile), -(-depth.shape[1] // tile)),
                    [depth, c2w, *intr, depth_trunc, self.sdf_trunc, block_len, self._keys, self._vals,
-                    self._slot_frame, self._frame, self._counter, self._overflow], self.device)
+                    self._slot_frame, self._frame, self._counter, self._overflow, tile], self.device)
             n_alloc, overflow = self._counter_and_overflow()
             if not overflow:
                 break

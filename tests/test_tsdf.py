@@ -386,6 +386,19 @@ def test_growth_from_a_tiny_table(monkeypatch, device):
         assert torch.equal(a, b)
 
 
+def test_allocation_tile_does_not_change_the_result(monkeypatch, device):
+    """One pixel a thread (CUDA's setting) and 4x4 tiles with a block cache (CPU's) agree exactly."""
+    import kernels.tsdf as tsdf_module
+    results = []
+    for tile in (1, 3, 4):
+        monkeypatch.setitem(tsdf_module._ALLOC_TILE, device.type, tile)
+        vol, _ = fuse("all", device)
+        results.append((vol.block_coords(), *vol.voxels()))
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            assert torch.equal(a, b)
+
+
 def test_block_cap_drops_with_warning():
     full, _ = fuse("sphere", "cpu")
     with pytest.warns(RuntimeWarning, match="dropped"):
