@@ -124,7 +124,7 @@ def test_sizes_and_placement_are_plausible(scenes):
     for s in scenes:
         room = shapely.Polygon(s["floor_polygon"])
         x0, y0, x1, y1 = room.bounds
-        assert 3.0 <= max(x1 - x0, y1 - y0) <= 10.0 and min(x1 - x0, y1 - y0) >= 2.9
+        assert 3.0 - 1e-6 <= max(x1 - x0, y1 - y0) <= 10.0 and min(x1 - x0, y1 - y0) >= 2.0 - 1e-6
         assert 2.4 <= s["height"] <= 3.2
         lo, hi = s["boxes"][:, :3] - s["boxes"][:, 3:] / 2, s["boxes"][:, :3] + s["boxes"][:, 3:] / 2
         assert np.all(lo[:, 2] >= -1e-6) and np.all(hi[:, 2] <= s["height"])

@@ -299,7 +299,7 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
     if room_type == "bathroom" and shape is None:
         shape = ("rect", "L")[int(rng.integers(2))]
     poly = floor_plan(rng, shape, slanted)
-    if room_type == "bathroom":  # 3-4.5 m across, at least 2 m wide
+    if room_type == "bathroom" and shape in ("rect", "L"):  # 3-4.5 m across, at least 2 m wide
         x0, y0, x1, y1 = poly.bounds
         f = max(min(1.0, rng.uniform(3.0, 4.5) / max(x1 - x0, y1 - y0)), 2.0 / min(x1 - x0, y1 - y0))
         poly = orient(shapely.affinity.scale(poly, f, f, origin=(0, 0)), -1.0)
