@@ -1,0 +1,98 @@
+"""Forward time of the TUN3D network on one ~100k-point scene (CPU by default).
+
+    python -m bench.model_forward [--config scannet] [--points 100000] [--repeats 3] [--device cpu]
+
+Prints the parameter count and a table of median wall times (ms) per stage: voxelize (collate),
+backbone, neck, heads (detection + layout), decoding (NMS), and the whole ``predict_batch``.
+The scene is a synthetic room (``tun3d.data.synthetic.generate_scene``, 1 cm point spacing).
+No peer runs here: the spconv peer (``bench/spconv_peer.py``) needs spconv, staged on the GPU box.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from kernels.sparse import SparseTensor
+from tun3d.data.synthetic.generator import generate_scene
+from tun3d.model import TUN3D, collate
+from tun3d.model.postprocess import postprocess_detections, postprocess_walls
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _stages(model, scene, device):
+    """Wall time (s) of each stage of one eval forward."""
+    times, t = {}, time.perf_counter()
+
+    def lap(name):
+        nonlocal t
+        _sync(device)
+        now = time.perf_counter()
+        times[name] = now - t
+        t = now
+
+    batch = collate([scene], model.config.voxel_size, model.config.color_mean, device=device)
+    lap("voxelize")
+    stages = model.backbone(SparseTensor(batch.feats, batch.coords))
+    lap("backbone")
+    levels = model.neck(stages)
+    lap("neck")
+    det = [model.det_head(level) for level in levels]
+    quantiles = model.layout_head.scene_quantiles(batch.points)
+    wall_loc, _, wall_cls, wall_reg = model.layout_head(levels[1], quantiles)
+    lap("heads")
+    columns = model.config.class_columns(model.config.datasets[0].name)
+    loc = torch.cat([lv.coords[:, 1:].float() * model.config.voxel_size for lv in levels])
+    reg = torch.cat([r for r, _ in det])
+    cls = torch.cat([c for _, c in det])[:, columns]
+    postprocess_detections(loc, reg, cls, model.config.test)
+    postprocess_walls(wall_loc, wall_reg, wall_cls, model.wall_param, model.config.test)
+    lap("decoding")
+    return times, [len(batch.coords)] + [len(s) for s in stages] + [len(lv) for lv in levels]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="scannet")
+    parser.add_argument("--points", type=int, default=100_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+
+    scene = generate_scene(args.seed, max_points=args.points, points_spacing=0.01)
+    scene = {k: scene[k] for k in ("name", "points", "classes")}
+    torch.manual_seed(0)
+    model = TUN3D.from_config(args.config).to(device).eval()
+    print(f"config {args.config}: {sum(p.numel() for p in model.parameters()):,} parameters; "
+          f"scene {scene['name']}: {len(scene['points']):,} points; device {device}; "
+          f"torch threads {torch.get_num_threads()}")
+
+    rows, totals = [], []
+    with torch.no_grad():
+        for i in range(args.repeats + 1):  # the first run compiles kernels and is dropped
+            times, sizes = _stages(model, scene, device)
+            _sync(device)
+            t = time.perf_counter()
+            model.predict_batch([scene])
+            _sync(device)
+            if i:
+                rows.append(times)
+                totals.append(time.perf_counter() - t)
+    print("voxels: input {} | stages {} | head levels {}".format(
+        sizes[0], " / ".join(map(str, sizes[1:5])), " / ".join(map(str, sizes[5:]))))
+    print(f"{'stage':<12}{'median ms':>12}")
+    for name in rows[0]:
+        print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")
+    print(f"{'predict':<12}{1e3 * statistics.median(totals):>12.1f}")
+
+
+if __name__ == "__main__":
+    main()

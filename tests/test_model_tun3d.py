@@ -1,0 +1,184 @@
+import numpy as np
+import pytest
+import torch
+
+import tun3d
+from tun3d.data.synthetic.generator import generate_scene
+from tun3d.model import collate
+from tun3d.model.configs import S3DIS_CLASSES, SCANNET_CLASSES
+from tun3d.model.heads import quantile_levels
+
+TINY = dict(backbone_planes=(16, 32, 32, 32), backbone_blocks=(1, 1, 1, 1), neck_channels=32)
+KEYS = ("name", "points", "boxes", "labels", "walls", "classes")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = generate_scene(3, shape="rect", max_points=3000, points_spacing=0.03)
+    return {k: s[k] for k in KEYS}
+
+
+def _tiny(name="synthetic_small", seed=0, **kw):
+    torch.manual_seed(seed)
+    return tun3d.TUN3D.from_config(name, **{**TINY, **kw})
+
+
+def test_parameter_names_and_reference_count():
+    full = tun3d.TUN3D.from_config("scannet")
+    names = dict(full.named_parameters())
+    for key in ("backbone.conv1.kernel", "backbone.layer1.0.conv1.kernel",
+                "backbone.layer2.0.downsample.0.kernel", "neck.up_block_2.0.kernel",
+                "neck.out_block_0.0.kernel", "det_head.conv_cls.weight", "det_head.conv_reg.bias",
+                "layout_head.z_fusion.0.weight", "layout_head.conv_blocks.2.conv.weight",
+                "layout_head.z_encoder.4.weight", "layout_head.conv_reg.2.weight"):
+        assert key in names, key
+    # hand count: stem 27*3*64; stages (3,4,6,3) basic blocks of 3x3x3 convs; 1x1 downsamples;
+    # BN (2 per channel); neck 2 transposed + 4 convs (+BN); heads.
+    k = 27
+    conv = lambda a, b: k * a * b
+    bn = lambda c: 2 * c
+    backbone = conv(3, 64) + bn(64)
+    cin = 64
+    for n, c in zip((3, 4, 6, 3), (64, 128, 128, 128)):
+        backbone += conv(cin, c) + conv(c, c) + 2 * bn(c) + cin * c + bn(c)
+        backbone += (n - 1) * (2 * conv(c, c) + 2 * bn(c))
+        cin = c
+    neck = 6 * (conv(128, 128) + bn(128))
+    det = 128 * 6 + 6 + 128 * 18 + 18
+    layout = (1 * 128 + 128 + 128 * 128 + 128 + bn(128)) + 3 * (128 * 128 + bn(128)) + 129 \
+        + (10 * 32 + 32 + 2 * (32 * 32 + 32) + bn(32)) + (160 * 160 + 160 + 160 * 5 + 5)
+    assert sum(p.numel() for p in full.parameters()) == backbone + neck + det + layout
+
+
+def test_init_matches_reference():
+    model = tun3d.TUN3D.from_config("scannet")
+    torch.testing.assert_close(model.det_head.conv_cls.bias, torch.full((18,), -4.59512), atol=1e-4, rtol=0)
+    assert abs(model.det_head.conv_cls.weight.std().item() - 0.01) < 1e-3
+    w = model.backbone.layer3[1].conv1.kernel
+    assert abs(w.std().item() - (2 / (27 * 128)) ** 0.5) < 2e-3
+    bound = 1 / (27 * 128) ** 0.5
+    up = model.neck.up_block_2[0].kernel
+    assert up.abs().max().item() <= bound and up.abs().max().item() > 0.9 * bound
+    np.testing.assert_allclose(quantile_levels(10).numpy(),
+                               [0.005] + [i / 9 for i in range(1, 9)] + [0.995], rtol=1e-6)
+
+
+def test_forward_backward_reaches_every_parameter(scene):
+    model = _tiny()
+    out = model([scene])
+    assert set(out) == {"cls_bbox_loss", "bbox_loss", "cls_layout_loss", "layout_loss", "loss"}
+    assert all(torch.isfinite(v) for v in out.values())
+    assert out["bbox_loss"] > 0 and out["layout_loss"] > 0
+    out["loss"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not missing, missing
+
+
+def test_layout_weight_per_dataset(scene):
+    """Same input, datasets with layout weight 0.25 (scannet) and 0.2 (s3dis): layout losses scale."""
+    model = _tiny("scannet_s3dis")
+    batch = collate([dict(scene, dataset="scannet"), dict(scene, dataset="s3dis", labels=scene["labels"] * 0)],
+                    model.config.voxel_size, reduce="first")
+    both = model(batch)
+    one = {d: model(collate([dict(scene, dataset=d, labels=scene["labels"] * 0)], model.config.voxel_size))
+           for d in ("scannet", "s3dis")}
+    # a batch of two identical scenes has the same BN statistics as one scene
+    torch.testing.assert_close(one["s3dis"]["layout_loss"] / one["scannet"]["layout_loss"],
+                               torch.tensor(0.2 / 0.25))
+    torch.testing.assert_close(both["layout_loss"], (one["s3dis"]["layout_loss"]
+                                                     + one["scannet"]["layout_loss"]) / 2)
+
+
+def test_class_slicing_in_predict(scene):
+    model = _tiny("scannet_s3dis")
+    union = model.config.classes
+    with torch.no_grad():
+        model.det_head.conv_cls.weight.zero_()
+        model.det_head.conv_cls.bias.fill_(-20.0)
+        model.det_head.conv_cls.bias[union.index("table")] = 20.0
+    for dataset, classes in (("scannet", SCANNET_CLASSES), ("s3dis", S3DIS_CLASSES)):
+        p = model.predict(scene["points"], dataset=dataset)
+        assert p["class_names"] == classes and len(p["labels"]) > 0
+        assert set(p["labels"].tolist()) == {classes.index("table")}
+    with torch.no_grad():
+        model.det_head.conv_cls.bias[union.index("table")] = -20.0
+        model.det_head.conv_cls.bias[union.index("bookshelf")] = 20.0  # ScanNet-only class
+    assert len(model.predict(scene["points"], dataset="s3dis")["labels"]) == 0
+    assert len(model.predict(scene["points"], dataset="scannet")["labels"]) > 0
+
+
+def test_save_load_round_trip(tmp_path, scene):
+    model = _tiny(wall_param="bev")
+    model([scene])  # train-mode pass: BN running stats move away from init
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    path = tmp_path / "m.safetensors"
+    model.save(path)
+    from safetensors import safe_open
+    with safe_open(str(path), framework="pt") as f:
+        assert "config" in f.metadata()
+    loaded = tun3d.TUN3D.from_checkpoint(path)
+    assert loaded.config == model.config
+    ref, new = model.state_dict(), loaded.state_dict()
+    assert ref.keys() == new.keys()
+    for k in ref:
+        torch.testing.assert_close(new[k], ref[k], rtol=0, atol=0)
+    a, b = model.predict(scene["points"]), loaded.predict(scene["points"])
+    for k in ("boxes", "scores", "labels", "walls", "wall_scores"):
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    bad = tmp_path / "bad.safetensors"
+    from safetensors.torch import save_file
+    save_file({"x": torch.zeros(1)}, str(bad))
+    with pytest.raises(ValueError, match="not a TUN3D checkpoint"):
+        tun3d.TUN3D.from_checkpoint(bad)
+
+
+def test_predict_inputs(scene):
+    model = _tiny()
+    pts = scene["points"]
+    a = model.predict(pts)
+    scaled = pts.copy()
+    scaled[:, 3:] /= 255.0
+    b = model.predict(torch.from_numpy(scaled))
+    for k in ("boxes", "scores", "labels", "walls", "wall_scores"):
+        torch.testing.assert_close(a[k], b[k])
+    assert a["boxes"].dtype == torch.float32 and a["labels"].dtype == torch.int64
+    assert a["walls"].shape[1:] == (4, 3) and a["class_names"] == SCANNET_CLASSES
+    assert bool((a["scores"][:-1] >= a["scores"][1:]).all())
+    assert model.training  # predict restores the mode
+    with pytest.raises(ValueError, match=r"\[N,6\]"):
+        model.predict(pts[:, :3])
+    with pytest.raises(ValueError, match="empty"):
+        model.predict(pts[:0])
+    with pytest.raises(KeyError):
+        model.predict(pts, dataset="nope")
+
+
+def test_collate_orients_walls_and_accepts_data_collate(scene):
+    from tun3d.data.dataset import collate as data_collate
+    flipped = dict(scene, walls=scene["walls"][:, [1, 0, 3, 2]])  # wrong handedness
+    mine = collate([flipped], 0.02)
+    torch.testing.assert_close(mine.walls[0], torch.from_numpy(scene["walls"]))
+    via_data = collate(data_collate([scene, scene]), 0.02)
+    assert len(via_data) == 2 and via_data.boxes[1].shape == (len(scene["boxes"]), 6)
+    torch.testing.assert_close(via_data.coords[via_data.coords[:, 0] == 0][:, 1:],
+                               mine.coords[:, 1:])
+
+
+@pytest.mark.parametrize("name", ["pq", "4x3d", "2x3d_height"])
+def test_3d_wall_parameterizations_train(scene, name):
+    model = _tiny(wall_param=name)
+    out = model([scene])
+    assert torch.isfinite(out["loss"]) and out["layout_loss"] > 0
+    out["loss"].backward()
+    p = model.predict(scene["points"])
+    assert p["walls"].shape[1:] == (4, 3)
+
+
+def test_autocast_cpu_bfloat16(scene):
+    model = _tiny()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model([scene])
+    assert all(torch.isfinite(v) for v in out.values())
+    out["loss"].backward()
