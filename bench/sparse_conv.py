@@ -1,7 +1,7 @@
 """Time one 3x3x3 submanifold kernels.sparse conv on surface-like clouds, CPU and (if present) GPU.
 
     python -m bench.sparse_conv [--sizes 1e4 1e5 1e6] [--channels 64 128] [--devices cpu cuda]
-                                [--paths pairs padded] [--repeats 5]
+                                [--paths pairs padded] [--repeats 5] [--threads N]
 
 Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per voxel in 3x3x3.
 Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
@@ -127,7 +127,10 @@ def main():
     parser.add_argument("--paths", nargs="+", default=["pairs", "padded"],
                         choices=["pairs", "padded"])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
     clouds = {int(n): shell_cloud(int(n), gen) for n in args.sizes}
     header = ["device", "dtype", "path", "voxels", "C", "pairs/voxel", "map", "map/torch", "fwd",
