@@ -105,18 +105,21 @@ def test_strided_conv_matches_dense(device, path, dim, kernel_size, tensor_strid
 
 @pytest.mark.parametrize("kernel_size", [1, 2, 3])
 @pytest.mark.parametrize("tensor_stride", [1, 2])
-def test_transposed_conv_onto_known_coords_matches_dense(device, path, kernel_size, tensor_stride):
+@pytest.mark.parametrize("stride", [1, 2])
+def test_transposed_conv_onto_known_coords_matches_dense(device, path, kernel_size, tensor_stride,
+                                                         stride):
     feats, coords = random_sparse(device, 2, tensor_stride, seed=2)
     fine = sp.SparseTensor(feats, coords, tensor_stride)
-    coarse = sp.Conv3d(2, 3, 3, stride=2).double().to(device)(fine)
-    coarse = coarse.replace(torch.randn_like(coarse.feats))
-    up = sp.ConvTranspose3d(3, 2, kernel_size, stride=2).double().to(device)
+    coarse = sp.Conv3d(2, 3, 3, stride=2).double().to(device)(fine) if stride == 2 else fine
+    coarse = coarse.replace(torch.randn(len(coarse), 3, dtype=torch.float64, device=device))
+    up = sp.ConvTranspose3d(3, 2, kernel_size, stride=stride).double().to(device)
     y = up(coarse)
     assert y.coord_key == fine.coord_key and torch.equal(y.coords, coords)
     assert y.stride == tensor_stride
-    ref = F.conv_transpose3d(to_dense(coarse.feats, coarse.coords, 2 * tensor_stride, G // 2),
+    ref = F.conv_transpose3d(to_dense(coarse.feats, coarse.coords, stride * tensor_stride,
+                                      G // stride),
                              sp.kernel_to_dense(up.kernel.cpu().detach(), 3, transposed=True),
-                             stride=2)
+                             stride=stride)
     ref = F.pad(ref, (0, G) * 3)  # cells past the dense output hold no contribution
     shift = kernel_size // 2 if kernel_size % 2 else 0
     torch.testing.assert_close(y.feats.cpu(), ref[index(coords, tensor_stride, shift)],
@@ -330,6 +333,21 @@ def test_kernel_layout_round_trip(device, transposed):
     for j, (dx, dy, dz) in enumerate(sp.kernel_offsets(3, 3, 1, "cpu").tolist()):
         tap = dense[:, :, dx + 1, dy + 1, dz + 1]
         torch.testing.assert_close(kernel[j], tap if transposed else tap.t(), rtol=0, atol=0)
+
+
+def test_tensor_attributes_and_to(device):
+    feats, coords = random_sparse(device, 3, 2, seed=17)
+    x = sp.SparseTensor(feats, coords, 2)
+    assert x.batch_size == B and x.dimension == 3 and x.device.type == device.type
+    assert x.dtype == torch.float64 and len(x) == len(coords) and "stride=2" in repr(x)
+    assert x.to(device) is x
+    y = x.to("cpu")
+    assert y.device.type == "cpu" and torch.equal(y.coords, coords.cpu()) and y.stride == 2
+    torch.testing.assert_close(y.feats, feats.cpu())
+    if device.type == "cpu":
+        assert y is x
+    else:
+        assert y.manager is not x.manager
 
 
 def test_kaiming_fan_out_init():
