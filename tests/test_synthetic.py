@@ -95,6 +95,13 @@ def test_walls_floor_ceiling_lie_on_their_points(scenes):
             assert along.min() > -TOL and along.max() < np.linalg.norm((b - a)[:2]) + TOL
             assert pts[:, 2].min() > -TOL and pts[:, 2].max() < quad[2, 2] + TOL
         assert seen >= len(s["walls"]) - 1
+        # the meshed floor and ceiling are the floor plan, tiles facing into the room
+        area, normals = s["mesh"].area_faces, s["mesh"].face_normals
+        assert area.min() > 1e-9  # no degenerate triangles
+        for kind, up in ((KIND_FLOOR, 1.0), (KIND_CEILING, -1.0)):
+            sel = s["face_kind"] == kind
+            assert np.isclose(area[sel].sum(), shapely.Polygon(s["floor_polygon"]).area, rtol=1e-5)
+            np.testing.assert_allclose(normals[sel][:, 2], up, atol=1e-6)
         # no point outside the room
         room = shapely.Polygon(s["floor_polygon"]).buffer(TOL)
         assert shapely.contains_xy(room, xyz[:, 0], xyz[:, 1]).all()

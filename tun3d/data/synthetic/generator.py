@@ -96,6 +96,7 @@ class _Room:
         self.poly, self.height, self.rng = poly, height, rng
         self.objects = []  # dicts: label, parts [(lo, hi, colour)], palette, lo, hi
         self.occupied = []  # (lo, hi) boxes that nothing may intersect (objects + door clearances)
+        self._shrunk = {}
         self.axis_edges = []
         for a, b in _edges(poly):
             e = b - a
@@ -111,8 +112,10 @@ class _Room:
         return True
 
     def inside(self, lo, hi, clearance):
-        footprint = shapely.box(lo[0], lo[1], hi[0], hi[1])
-        return self.poly.buffer(-clearance + 1e-6, join_style="mitre").contains(footprint)
+        """Footprint at least ``clearance`` (m) inside the walls (negative: may touch them)."""
+        if clearance not in self._shrunk:
+            self._shrunk[clearance] = self.poly.buffer(-clearance + 1e-6, join_style="mitre")
+        return self._shrunk[clearance].contains(shapely.box(lo[0], lo[1], hi[0], hi[1]))
 
     def add(self, label, parts, palette, margin, clearance, keepout=None):
         lo = np.min([p[0] for p in parts], axis=0)

@@ -88,12 +88,18 @@ class MeshBuilder:
         ys = _grid(np.asarray(polygon.exterior.coords)[:, 1], tile)
         gx0, gy0 = np.meshgrid(xs[:-1], ys[:-1], indexing="ij")
         gx1, gy1 = np.meshgrid(xs[1:], ys[1:], indexing="ij")
-        cells = shapely.box(gx0.ravel(), gy0.ravel(), gx1.ravel(), gy1.ravel())
-        parts = shapely.intersection(cells, polygon)
+        # no polygon vertex lies inside a cell, so a cell is whole when its corners are in (or on)
+        # the polygon and its centre is in it; only cells cut by a slanted edge need clipping
+        cover = polygon.buffer(1e-9, join_style="mitre")
+        corners = [shapely.contains_xy(cover, x.ravel(), y.ravel())
+                   for x, y in ((gx0, gy0), (gx1, gy0), (gx1, gy1), (gx0, gy1))]
+        centre = shapely.contains_xy(polygon, ((gx0 + gx1) / 2).ravel(), ((gy0 + gy1) / 2).ravel())
+        full = np.logical_and.reduce(corners) & centre
+        cut = np.flatnonzero(~full & np.logical_or.reduce(corners))
+        parts = shapely.intersection(shapely.box(gx0.flat[cut], gy0.flat[cut], gx1.flat[cut], gy1.flat[cut]),
+                                     polygon)
         ix, iy = np.meshgrid(np.arange(len(xs) - 1), np.arange(len(ys) - 1), indexing="ij")
         checker = ((ix + iy) % 2 == 0).ravel()
-        area = shapely.area(parts)
-        full = np.isclose(area, shapely.area(cells), rtol=1e-9, atol=1e-12)
         # whole cells: two triangles each, vectorised
         k = np.flatnonzero(full)
         x0, y0, x1, y1 = gx0.flat[k], gy0.flat[k], gx1.flat[k], gy1.flat[k]
@@ -105,9 +111,13 @@ class MeshBuilder:
         keep_checker, counts = [checker[k]], [np.full(len(k), 2)]
         n = 4 * len(k)
         # cells cut by a slanted edge: convex pieces, fan-triangulated
-        for c in np.flatnonzero(~full & (area > 1e-10)):
-            part = parts[c] if parts[c].geom_type == "Polygon" else parts[c].convex_hull
-            piece = np.asarray(orient(part, 1.0).exterior.coords)[:-1]
+        for c, part in zip(cut, parts):
+            if part.area < 1e-6 * (gx1.flat[c] - gx0.flat[c]) * (gy1.flat[c] - gy0.flat[c]):
+                continue
+            part = shapely.simplify(part if part.geom_type == "Polygon" else part.convex_hull, 1e-7)
+            piece = np.asarray(orient(part, 1.0).exterior.coords)[:-1]  # no repeated points
+            if len(piece) < 3:
+                continue
             vertices.append(np.c_[piece, np.full(len(piece), z)])
             faces.append(np.array([(0, a, a + 1) for a in range(1, len(piece) - 1)]) + n)
             keep_checker.append(checker[c:c + 1])
@@ -133,7 +143,7 @@ class MeshBuilder:
 
 def _grid(coords, tile):
     """Sorted grid lines through every distinct coordinate, refined to steps <= ``tile``."""
-    knots = np.unique(np.round(coords, 9))
+    knots = np.unique(coords)  # exact: a grid line must run exactly along an axis-aligned edge
     lines = [knots[:1]]
     for a, b in zip(knots[:-1], knots[1:]):
         n = max(1, int(np.ceil((b - a) / tile - 1e-9)))
