@@ -16,6 +16,16 @@ BOXES = [(np.array([3.6, 2.6, 0.0]), np.array([4.4, 3.6, 0.9])),
          (np.array([2.3, 3.2, 0.0]), np.array([2.9, 4.0, 1.8]))]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """The alignment runs many tiny ops: one intra-op thread is faster (much faster on a busy
+    2-core box); restored afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _look(eye, target):
     """OpenCV camera-to-world (x right, y down, z forward) looking from eye to target, z-up world."""
     z = target - eye
@@ -29,10 +39,10 @@ def _look(eye, target):
     return c2w
 
 
-def _render(c2w):
-    """Analytic depth (camera z) of the room interior plus boxes: [H,W]."""
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    d_cam = np.stack([(u - W / 2) / F, (v - H / 2) / F, np.ones_like(u)], -1)
+def _render(c2w, h=H, w=W, f=F):
+    """Analytic depth (camera z) of the room interior plus boxes: [h,w]."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    d_cam = np.stack([(u - w / 2) / f, (v - h / 2) / f, np.ones_like(u)], -1)
     d = d_cam @ c2w[:3, :3].T
     o = c2w[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -47,7 +57,7 @@ def _render(c2w):
     return t  # the ray direction has z_cam = 1, so t is the depth
 
 
-def _scene(n=5, seed=0):
+def _scene(n=5, seed=0, h=H, w=W, f=F):
     rng = np.random.default_rng(seed)
     poses = []
     for k in range(n):
@@ -55,22 +65,24 @@ def _scene(n=5, seed=0):
         target = np.array([2.5 + 0.4 * (k - n / 2), 3.6, 0.9 + 0.1 * rng.standard_normal()])
         poses.append(_look(eye, target))
     poses = np.stack(poses)
-    depth = np.stack([_render(p) for p in poses])
+    depth = np.stack([_render(p, h, w, f) for p in poses])
     return poses, depth
 
 
-def _world_points(c2w, depth):
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    cam = np.stack([(u - W / 2) / F * depth, (v - H / 2) / F * depth, depth], -1)
+def _world_points(c2w, depth, f=F):
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    cam = np.stack([(u - w / 2) / f * depth, (v - h / 2) / f * depth, depth], -1)
     return cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 
-def _predictions(poses, depth, noise=0.003, outliers=0.03, seed=1):
+def _predictions(poses, depth, noise=0.003, outliers=0.03, seed=1, f=F):
     """DUSt3R-like output: per directed pair (i, j), both views in camera i's frame, up to a
     random per-pair scale, with relative noise, gross outliers (low confidence)."""
     rng = np.random.default_rng(seed)
     pairs = make_pairs(len(poses), "complete")
-    world = [_world_points(p, d) for p, d in zip(poses, depth)]
+    world = [_world_points(p, d, f) for p, d in zip(poses, depth)]
+    h, w = depth.shape[1:]
     out = {k: [] for k in ("pts3d_1", "pts3d_2", "conf_1", "conf_2")}
     for i, j in pairs:
         s = rng.uniform(0.3, 3.0)
@@ -78,9 +90,9 @@ def _predictions(poses, depth, noise=0.003, outliers=0.03, seed=1):
         for view, key in ((i, "1"), (j, "2")):
             p = world[view] @ w2c[:3, :3].T + w2c[:3, 3]
             p = p * (1 + noise * rng.standard_normal(p.shape))
-            bad = rng.random((H, W)) < outliers
+            bad = rng.random((h, w)) < outliers
             p[bad] += rng.normal(0, 0.5, (bad.sum(), 3))
-            conf = np.where(bad, 1.05, rng.uniform(4, 12, (H, W)))
+            conf = np.where(bad, 1.05, rng.uniform(4, 12, (h, w)))
             out["pts3d_" + key].append(s * p)
             out["conf_" + key].append(conf)
     res = {k: torch.tensor(np.stack(v), dtype=torch.float32) for k, v in out.items()}

@@ -206,9 +206,10 @@ class GlobalAligner(nn.Module):
         self.register_buffer("w_i", trf(self.conf_i), persistent=False)
         self.register_buffer("w_j", trf(self.conf_j), persistent=False)
         # per-image confidence: the max over every pair the image is in
-        im_conf = torch.zeros(n, h, w, device=dev)
-        im_conf.index_reduce_(0, ei, self.conf_i, "amax")
-        im_conf.index_reduce_(0, ej, self.conf_j, "amax")
+        im_conf = torch.zeros(n, h * w, device=dev)
+        for idx, c in ((ei, self.conf_i), (ej, self.conf_j)):
+            im_conf.scatter_reduce_(0, idx[:, None].expand(-1, h * w), c.reshape(-1, h * w), "amax")
+        im_conf = im_conf.view(n, h, w)
         self.register_buffer("im_conf", im_conf, persistent=False)
 
         self.depth_log = nn.Parameter(torch.full((n, h, w), -3.0, device=dev))
