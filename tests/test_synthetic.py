@@ -69,6 +69,21 @@ def test_boxes_hold_their_points_and_only_those(scenes):
                                                np.unique(inst[inside]))
 
 
+def test_no_points_inside_solid_parts(scenes):
+    for s in scenes:
+        xyz = s["points"][:, :3]
+        lo, hi = s["parts"][:, :3], s["parts"][:, 3:]
+        assert np.all(np.isin(s["part_instance"], np.arange(len(s["boxes"]))))
+        for q in range(len(lo)):
+            inside = np.all((xyz > lo[q] + TOL) & (xyz < hi[q] - TOL), axis=1)
+            assert not inside.any(), (s["name"], SCANNET18[s["labels"][s["part_instance"][q]]], inside.sum())
+        # the parts make up the boxes
+        for i, box in enumerate(s["boxes"]):
+            mine = s["parts"][s["part_instance"] == i]
+            np.testing.assert_allclose(np.r_[mine[:, :3].min(0), mine[:, 3:].max(0)],
+                                       np.r_[box[:3] - box[3:] / 2, box[:3] + box[3:] / 2], atol=1e-5)
+
+
 def test_walls_floor_ceiling_lie_on_their_points(scenes):
     for s in scenes:
         xyz = s["points"][:, :3].astype(np.float64)

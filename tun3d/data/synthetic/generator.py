@@ -292,7 +292,8 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
         the common keys plus ``mesh`` (trimesh.Trimesh, face colours), ``face_kind`` [F] (0 wall,
         1 floor, 2 ceiling, 3 object), ``face_instance`` [F] (box index, -1 structure), ``face_wall``
         [F] (index into ``walls``, -1 otherwise), ``floor_polygon`` [P,2] (clockwise), ``height``,
-        ``room_type``, and with points ``instance_mask`` [N] (box index, -1 structure),
+        ``room_type``, ``parts`` [Q,6] (the solid boxes objects are made of, as lo xyz, hi xyz)
+        with ``part_instance`` [Q] (their box index), and with points ``instance_mask`` [N] (box index, -1 structure),
         ``semantic_mask`` [N] (class index, -1 structure), ``point_face`` [N] (mesh face).
     """
     rng = np.random.default_rng(seed)
@@ -324,7 +325,10 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
              "n_quads_eval": len(walls) + 2, "classes": SCANNET18, "mesh": mesh,
              "face_kind": face_kind, "face_instance": face_instance, "face_wall": face_wall,
              "floor_polygon": np.asarray(poly.exterior.coords, np.float32)[:-1],
-             "height": height, "room_type": room_type}
+             "height": height, "room_type": room_type,
+             "parts": np.array([np.r_[lo, hi] for o in room.objects for lo, hi, _ in o["parts"]],
+                               np.float32).reshape(-1, 6),
+             "part_instance": np.array([i for i, o in enumerate(room.objects) for _ in o["parts"]], np.int64)}
     if not with_points:
         return scene
     eyes = trajectory(scene, n_views, seed=int(rng.integers(2**31)))[:, :3, 3]
@@ -339,6 +343,8 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
     remap[:-1][keep_obj] = np.arange(int(keep_obj.sum()))
     scene["face_instance"] = np.where(face_instance >= 0, remap[face_instance], -1)
     scene["boxes"], scene["labels"] = boxes[keep_obj], labels[keep_obj]
+    kept_parts = keep_obj[scene["part_instance"]]
+    scene["parts"], scene["part_instance"] = scene["parts"][kept_parts], remap[scene["part_instance"][kept_parts]]
     scene["points"] = points
     scene["instance_mask"] = np.where(inst >= 0, remap[inst], -1)
     scene["semantic_mask"] = np.r_[labels, -1][np.where(inst >= 0, inst, len(labels))]
