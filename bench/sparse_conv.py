@@ -24,7 +24,7 @@ import torch
 
 import kernels.sparse as sp
 import kernels.sparse.functional as spf
-from kernels.sparse.hashing import pack
+from kernels.sparse.hashing import pack, unpack
 
 _PADDED_CAP = 1 << 27
 
@@ -35,7 +35,8 @@ def shell_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
         m = int(40 * radius * radius) + 1000
         d = torch.randn(m, 3, generator=generator, dtype=torch.float64)
         pts = torch.floor(d / d.norm(dim=1, keepdim=True) * radius).to(torch.int32)
-        return torch.unique(pts, dim=0)
+        rows = torch.cat([torch.zeros(m, 1, dtype=torch.int32), pts], 1)
+        return unpack(torch.unique(pack(rows)), 4)[:, 1:]
 
     radius = math.sqrt(n / 2 / (4 * math.pi * 1.2))
     count = shell(radius).shape[0]
