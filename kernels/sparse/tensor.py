@@ -46,13 +46,20 @@ class CoordinateManager:
     def register(self, coords: torch.Tensor, stride: int) -> int:
         """Add a coordinate set (int32 [N, 1+D], unique rows); returns its key. The first set
         registered at a (dimension, stride) is that stride's default (see :meth:`default_key`)."""
-        for key, s in enumerate(self._sets):
-            if s.coords is coords and s.stride == stride:
-                return key
+        key = self.find(coords, stride)
+        if key is not None:
+            return key
         key = len(self._sets)
         self._sets.append(_CoordSet(coords, stride))
         self._default.setdefault((coords.shape[1] - 1, stride), key)
         return key
+
+    def find(self, coords: torch.Tensor, stride: int) -> int | None:
+        """Key of this very coords tensor at this stride, if registered."""
+        for key, s in enumerate(self._sets):
+            if s.coords is coords and s.stride == stride:
+                return key
+        return None
 
     def coords(self, key: int) -> torch.Tensor:
         return self._sets[key].coords
@@ -171,7 +178,7 @@ class SparseTensor:
         if manager is not None and not isinstance(manager, CoordinateManager):
             raise TypeError(f"manager must be a CoordinateManager, got {type(manager).__name__}")
         manager = manager if manager is not None else CoordinateManager()
-        known = any(s.coords is coords and s.stride == stride for s in manager._sets)
+        known = manager.find(coords, stride) is not None
         if not known:
             coords = coords.contiguous()
             check_coordinate_range(coords)
