@@ -1,0 +1,120 @@
+"""DUSt3R pair inference and global alignment: throughput and peak memory.
+
+    python -m bench.dust3r [--frames 10 45] [--scene-graph complete] [--batch-size 8]
+                           [--align-iters 300] [--cpu-smoke]
+
+GPU (default when CUDA is present): the full-size ViT-L/512 DPT model with random weights (no
+checkpoint is needed for timing), 512x384 inputs, bf16 autocast (heads fp32, as DUSt3R).
+Rows, per frame count N (pairs from ``make_pairs(N, scene_graph)``, symmetrised):
+- ``infer_pairs``: ours, every image encoded once, pairs decoded in batches;
+- ``per-pair (peer)``: DUSt3R's inference loop, ``model(view1, view2)`` on batches of pairs (both
+  images re-encoded for every pair), same autocast and batch size;
+- ``global_align``: MST init + ``--align-iters`` Adam steps on the inferred pointmaps.
+Reported: wall seconds, pairs/s, peak allocated CUDA memory (GiB) per stage, and the speed ratio
+ours / peer. ``--cpu-smoke``: the tiny model on 64x48 images, 4 frames, a few alignment steps
+(checks the script; CPU numbers mean little).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from tun3d.recon.align import GlobalAligner
+from tun3d.recon.dust3r import DUSt3R, infer_pairs
+from tun3d.recon.images import make_pairs
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _stage(fn, device):
+    """(result, seconds, peak GiB) of one call."""
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+    _sync(device)
+    t = time.perf_counter()
+    out = fn()
+    _sync(device)
+    sec = time.perf_counter() - t
+    peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
+    return out, sec, peak
+
+
+@torch.no_grad()
+def per_pair_peer(model, images, pairs, batch_size, device):
+    """DUSt3R's loop: batches of pairs through the full forward (keeps outputs like ours)."""
+    amp = device.type == "cuda"
+    outs = []
+    for s in range(0, len(pairs), batch_size):
+        idx = torch.as_tensor(pairs[s:s + batch_size])
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
+            p1, p2 = model(images[idx[:, 0]].to(device), images[idx[:, 1]].to(device))
+        outs.append((p1["pts3d"], p1["conf"], p2["pts3d_in_other_view"], p2["conf"]))
+    return outs
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, nargs="+", default=[10])
+    ap.add_argument("--scene-graph", default="complete")
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--align-iters", type=int, default=300)
+    ap.add_argument("--no-peer", action="store_true", help="skip the per-pair peer")
+    ap.add_argument("--cpu-smoke", action="store_true", help="tiny model on CPU")
+    args = ap.parse_args()
+
+    torch.manual_seed(0)
+    if args.cpu_smoke or not torch.cuda.is_available():
+        device, h, w = torch.device("cpu"), 48, 64
+        model = DUSt3R.small()
+        frames = [4] if args.frames == [10] else args.frames
+        iters = min(args.align_iters, 20)
+        label = f"CPU smoke, tiny model ({torch.get_num_threads()} threads)"
+    else:
+        device, h, w = torch.device("cuda"), 384, 512
+        model = DUSt3R()
+        frames, iters = args.frames, args.align_iters
+        label = f"{torch.cuda.get_device_name(device)}, ViT-L/512 DPT (random weights), bf16"
+    model = model.to(device).eval()
+    n_params = sum(p.numel() for p in model.parameters()) / 1e6
+    print(f"# {label}; {n_params:.1f} M parameters; input {w}x{h}; batch {args.batch_size}; "
+          f"graph {args.scene_graph}")
+    print(f"{'N':>4} {'pairs':>6} {'stage':<18} {'seconds':>9} {'pairs/s':>9} {'peak GiB':>9}")
+    for n in frames:
+        images = torch.rand(n, 3, h, w) * 2 - 1
+        pairs = make_pairs(n, args.scene_graph)
+        p = len(pairs)
+        # warm-up (kernels, autotuning) on a few pairs
+        infer_pairs(model, images, pairs[:2], args.batch_size, device)
+        pred, sec, peak = _stage(lambda: infer_pairs(model, images, pairs, args.batch_size,
+                                                     device), device)
+        print(f"{n:>4} {p:>6} {'infer_pairs':<18} {sec:>9.2f} {p / sec:>9.2f} {peak:>9.2f}")
+        ours = p / sec
+        if not args.no_peer:
+            _, sec, peak = _stage(lambda: per_pair_peer(model, images, pairs, args.batch_size,
+                                                        device), device)
+            print(f"{n:>4} {p:>6} {'per-pair (peer)':<18} {sec:>9.2f} {p / sec:>9.2f} "
+                  f"{peak:>9.2f}")
+            print(f"{'':>4} {'':>6} {'ratio ours/peer':<18} {ours / (p / sec):>9.2f}x")
+
+        def align():
+            ga = GlobalAligner(pred)
+            ga.init_mst()
+            loss = ga.optimize(niter=iters)
+            return loss
+
+        loss, sec, peak = _stage(align, device)
+        print(f"{n:>4} {p:>6} {'global_align':<18} {sec:>9.2f} {'':>9} {peak:>9.2f}"
+              f"   ({iters} iters, {1e3 * sec / max(iters, 1):.1f} ms/iter incl. init, "
+              f"loss {'finite' if loss == loss and abs(loss) != float('inf') else 'NOT finite'})")
+        del pred
+
+
+if __name__ == "__main__":
+    main()
