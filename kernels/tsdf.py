@@ -194,15 +194,19 @@ def _rehash(old_keys: wp.array(dtype=wp.int64), old_vals: wp.array(dtype=wp.int3
 
 
 @wp.func
+def _local_coords(local: int, block_size: int) -> wp.vec3i:
+    """(x, y, z) inside a block of storage offset ``local`` (x fastest)."""
+    return wp.vec3i(local % block_size, (local // block_size) % block_size,
+                    local // (block_size * block_size))
+
+
+@wp.func
 def _voxel_of(slots: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64), t: int, block_size: int):
     """Integer voxel coordinates and local index of thread ``t`` over ``slots`` x block_size^3."""
     n3 = block_size * block_size * block_size
     a = t // n3
     local = t - a * n3
-    b = _unpack_block(keys[slots[a]])
-    v = wp.vec3i(b[0] * block_size + local % block_size,
-                 b[1] * block_size + (local // block_size) % block_size,
-                 b[2] * block_size + local // (block_size * block_size))
+    v = _unpack_block(keys[slots[a]]) * block_size + _local_coords(local, block_size)
     return v, local
 
 
@@ -252,7 +256,7 @@ def _neighbour(slots: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
     n3 = block_size * block_size * block_size
     a = t // n3
     local = t - a * n3
-    lv = wp.vec3i(local % block_size, (local // block_size) % block_size, local // (block_size * block_size))
+    lv = _local_coords(local, block_size)
     blk = vals[slots[a]]
     lv[axis] = lv[axis] + 1
     if lv[axis] == block_size:  # the neighbour is in the next block along axis
@@ -322,7 +326,8 @@ def _as_tensor(name: str, value, device: torch.device) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(value)).to(device)
     if isinstance(value, torch.Tensor):
         if value.device != device:
-            raise ValueError(f"{name} is on {value.device} but the volume is on {device}")
+            raise ValueError(f"{name} is on device {value.device} but the volume is on {device}; "
+                             "move it there (nothing is moved behind your back)")
         return value
     raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
 

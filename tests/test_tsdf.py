@@ -360,15 +360,24 @@ def test_memory_follows_surface(device):
 
 
 def test_cpu_and_device_agree(device):
-    vol_d, _ = fuse("box", device)
-    vol_c, _ = fuse("box", "cpu")
-    assert vol_d.num_blocks == vol_c.num_blocks
-    assert torch.equal(vol_d.block_coords().cpu(), vol_c.block_coords())
+    """Bitwise equal on CPU; on CUDA equal up to float-rounding ties (FMA contraction may flip a
+    nearest-pixel or block-boundary decision with probability ~1e-6 each)."""
+    vol_d, _ = fuse("all", device)
+    vol_c, _ = fuse("all", "cpu")
     xd, cd = (t.cpu() for t in vol_d.extract_points())
     xc, cc = vol_c.extract_points()
-    assert xd.shape == xc.shape
-    torch.testing.assert_close(xd, xc, atol=1e-4, rtol=0)
-    assert (cd.int() - cc.int()).abs().max() <= 1
+    if device.type == "cpu":
+        assert torch.equal(vol_d.block_coords(), vol_c.block_coords())
+        assert torch.equal(xd, xc) and torch.equal(cd, cc)
+        return
+    bd = {tuple(b) for b in vol_d.block_coords().cpu().tolist()}
+    bc = {tuple(b) for b in vol_c.block_coords().tolist()}
+    assert len(bd ^ bc) <= 0.002 * len(bc)
+    assert abs(len(xd) - len(xc)) <= 0.002 * len(xc)
+    dist, nearest = _nearest(xc.double().numpy(), xd.double().numpy())
+    matched = dist < 1e-4
+    assert matched.mean() >= 0.998
+    assert (cd[matched].int() - cc[nearest[matched]].int()).abs().max() <= 1
 
 
 def test_growth_from_a_tiny_table(monkeypatch, device):
