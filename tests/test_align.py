@@ -116,14 +116,14 @@ def synthetic():
     return torch.tensor(poses, dtype=torch.float32), depth, _predictions(poses, depth)
 
 
-def test_recovers_poses_up_to_similarity(synthetic):
+def test_recovers_poses_up_to_similarity(synthetic, device):
     poses, depth, pred = synthetic
-    torch.manual_seed(0)
-    ga = GlobalAligner(pred)
+    ga = GlobalAligner({k: v.to(device) for k, v in pred.items()})
     ga.init_mst()
-    rot0, pos0 = _errors(ga.cam2world().detach(), poses)
+    rot0, pos0 = _errors(ga.cam2world().detach().cpu(), poses)
     loss0 = ga().item()
     loss = ga.optimize(niter=300, lr=0.01, schedule="linear")
+    ga = ga.cpu()
     rot, pos = _errors(ga.cam2world().detach(), poses)
     assert loss < loss0
     assert rot < 0.5 and pos < 0.01, (rot0, pos0, rot, pos)

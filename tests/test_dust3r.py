@@ -226,7 +226,10 @@ def test_load_pth_and_safetensors(tmp_path):
     cfg = {k: model.config[k] for k in ("enc_embed_dim", "enc_depth", "enc_num_heads",
                                          "dec_embed_dim", "dec_depth", "dec_num_heads",
                                          "dpt_layer_dims", "dpt_feature_dim")}
-    cfg.update(pos_embed="RoPE100", head_type="dpt", output_mode="pts3d")
+    # the Hub mixin's layout: nested croco_kwargs, infinities as strings, extra keys
+    cfg = {"croco_kwargs": dict(cfg, pos_embed="RoPE100"), "head_type": "dpt",
+           "output_mode": "pts3d", "depth_mode": ["exp", "-Infinity", "Infinity"],
+           "conf_mode": ["exp", 1, "Infinity"], "freeze": "none", "landscape_only": False}
     (tmp_path / "config.json").write_text(json.dumps(cfg))
     torch.testing.assert_close(_outputs(load_dust3r(tmp_path), img), ref)
     # arbitrary pickled objects are refused unless the user opts in

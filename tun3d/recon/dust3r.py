@@ -532,6 +532,29 @@ def parse_model_string(text: str) -> dict:
     return kwargs
 
 
+def _json_value(v):
+    """JSON config values: lists -> tuples, "Infinity"/"-Infinity" strings -> floats."""
+    if isinstance(v, list):
+        return tuple(_json_value(e) for e in v)
+    if isinstance(v, str) and v.lstrip("+-").lower() in ("inf", "infinity"):
+        return -math.inf if v.startswith("-") else math.inf
+    return v
+
+
+def _config_kwargs(raw: dict) -> dict:
+    """Constructor kwargs from a Hugging Face ``config.json`` (keys we do not know are ignored:
+    a different architecture then fails the strict weight loading)."""
+    raw = dict(raw)
+    raw.update(raw.pop("croco_kwargs", None) or {})
+    kwargs = {}
+    for k, v in raw.items():
+        if k == "pos_embed":
+            kwargs.update(parse_model_string(f"M(pos_embed={v!r})"))
+        elif _ARG_MAP.get(k):
+            kwargs[_ARG_MAP[k]] = _json_value(v)
+    return kwargs
+
+
 def _load_pth(path: str, allow_pickle: bool):
     # The official .pth is {"model": state_dict, "args": argparse.Namespace}. torch's weights_only
     # unpickler refuses the Namespace; we allow exactly that one plain container class (its state is
@@ -574,6 +597,13 @@ def load_dust3r(path: str | os.PathLike, device="cpu", allow_pickle: bool = Fals
     model args, else the ViT-L 512 DPT defaults); or a folder holding ``model.safetensors``.
     Missing ``dec_blocks2`` weights are copied from ``dec_blocks`` (as DUSt3R does). The returned
     model is in eval mode on ``device``.
+
+    Safety: ``.pth`` files are read with ``torch.load(weights_only=True)``, which only rebuilds
+    tensors and plain containers; the one extra class allowed is ``argparse.Namespace`` (the
+    official file stores its training options in one: strings and numbers). The model is built
+    from ``args.model`` by parsing the constructor call with ``ast`` (literals only), never by
+    ``eval``. A file that needs any other class is refused with an error; ``allow_pickle=True``
+    (full unpickling, which can run arbitrary code) is for files you trust.
     """
     if path is None or not os.path.exists(path):
         raise FileNotFoundError(f"DUSt3R checkpoint not found: {path!r}. {_HOW_TO_GET}")
@@ -589,11 +619,7 @@ def load_dust3r(path: str | os.PathLike, device="cpu", allow_pickle: bool = Fals
         cfg = os.path.join(os.path.dirname(path), "config.json")
         if os.path.exists(cfg):
             with open(cfg) as f:
-                raw = json.load(f)
-            kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in raw.items()
-                      if k in _ARG_MAP and _ARG_MAP[k]}
-            if "pos_embed" in raw:
-                kwargs.update(parse_model_string(f"M(pos_embed={raw['pos_embed']!r})"))
+                kwargs = _config_kwargs(json.load(f))
     else:
         ckpt = _load_pth(path, allow_pickle)
         if not isinstance(ckpt, dict) or "model" not in ckpt:
