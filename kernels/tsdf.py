@@ -364,7 +364,8 @@ class TSDFVolume:
                  block_size: int = 8, max_blocks: int | None = None):
         self.voxel_size = check_positive("voxel_size", voxel_size)
         self.sdf_trunc = check_positive("sdf_trunc", sdf_trunc)
-        if not isinstance(block_size, (int, np.integer)) or isinstance(block_size, bool) or not 1 <= block_size <= 64:
+        if (not isinstance(block_size, (int, np.integer)) or isinstance(block_size, bool)
+                or not 1 <= block_size <= 64):
             raise ValueError(f"block_size must be an int in [1, 64], got {block_size!r}")
         if max_blocks is not None and (not isinstance(max_blocks, (int, np.integer)) or max_blocks < 1):
             raise ValueError(f"max_blocks must be None or a positive int, got {max_blocks!r}")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from test_tsdf import K240, H, W, SPHERE, VOXEL, render, surface_distance, views
+from test_tsdf import K240, H, W, VOXEL, render, surface_distance, views
 from tun3d.recon.rgbd import (RGBDFrame, frames_from_arrays, fuse_rgbd, read_posed_images, sample_video,
                               select_frames, sharpness)
 

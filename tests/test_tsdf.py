@@ -200,7 +200,8 @@ def dense_reference(frames, K, lo, shape, voxel, trunc, block_size, depth_trunc=
         sdf = d - z
         ok &= (d > 0) & (d <= depth_trunc) & (sdf >= -trunc)
         band |= ok & (np.abs(sdf) <= trunc)
-        near_border = (np.abs((u + 0.5) % 1.0 - 0.5) > 0.5 - 1e-4) | (np.abs((v + 0.5) % 1.0 - 0.5) > 0.5 - 1e-4)
+        near_border = ((np.abs((u + 0.5) % 1.0 - 0.5) > 0.5 - 1e-4)
+                       | (np.abs((v + 0.5) % 1.0 - 0.5) > 0.5 - 1e-4))
         ambiguous |= (z > 0) & (near_border | (np.abs(sdf + trunc) < 1e-5))
         ambiguous |= np.isin(block_of, maybe)
         ok &= touched
@@ -326,6 +327,20 @@ def test_matches_dense_reference(block_size, device):
     start = np.round(q).astype(np.int64)
     start[np.arange(len(q)), axis] = np.floor(q[np.arange(len(q)), axis]).astype(np.int64)
     assert all(not clean(list(c), a) for c, a in zip(start.tolist(), axis.tolist()))
+
+
+@pytest.mark.parametrize("threshold", [1.0, 3.0])
+def test_extraction_rule_on_the_volume_voxels(threshold, device):
+    """extract_points equals the zero-crossing rule applied in numpy to the volume's own voxels."""
+    vol, _ = fuse("box", device, block_size=4)
+    coords, tsdf, weight, rgb = (t.cpu().numpy().astype(np.float64) for t in vol.voxels())
+    ref = reference_points(coords.astype(np.int64), tsdf, weight, rgb, VOXEL, threshold)
+    xyz, prgb = (t.cpu().numpy() for t in vol.extract_points(weight_threshold=threshold))
+    assert len(xyz) == len(ref) > 100
+    dist, nearest = _nearest(xyz.astype(np.float64), np.array([p for p, _ in ref.values()]))
+    assert dist.max() < 1e-5
+    assert len(set(nearest.tolist())) == len(ref)
+    np.testing.assert_allclose(prgb[nearest], np.array([c for _, c in ref.values()]), atol=0.5 + 1e-3)
 
 
 def _nearest(points, queries):

@@ -38,7 +38,9 @@ class RGBDFrame:
 
 
 def select_frames(n_total: int, n: int = 45) -> np.ndarray:
-    """TUN3D's subset: ``np.linspace(0, n_total - 1, n).astype(int)`` (int64 [n]; repeats when n > n_total)."""
+    """TUN3D's subset: ``np.linspace(0, n_total - 1, n).astype(int)``.
+
+    int64 [n]; indices repeat when n > n_total (as in TUN3D's code)."""
     if int(n_total) < 1 or int(n) < 1:
         raise ValueError(f"need n_total >= 1 and n >= 1, got n_total={n_total}, n={n}")
     return np.linspace(0, int(n_total) - 1, int(n)).astype(np.int64)
@@ -140,7 +142,8 @@ def frames_from_arrays(depths, colors, K, cam2world, names: Sequence[str] | None
         raise ValueError(f"depths must be [T,H,W], got shape {depths.shape}")
     t = depths.shape[0]
     if colors.shape != depths.shape + (3,) or colors.dtype != np.uint8:
-        raise ValueError(f"colors must be uint8 [T,H,W,3] = {depths.shape + (3,)}, got {colors.dtype} {colors.shape}")
+        raise ValueError(f"colors must be uint8 [T,H,W,3] = {depths.shape + (3,)}, "
+                         f"got {colors.dtype} {colors.shape}")
     if K.shape == (3, 3):
         K = np.broadcast_to(K, (t, 3, 3))
     if K.shape != (t, 3, 3):
