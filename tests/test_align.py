@@ -1,7 +1,5 @@
 """Global alignment: pose recovery from synthetic pairwise pointmaps (known depth + poses, per-pair
 scale, noise, outliers), presets, geometry helpers and the visibility clean-up."""
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -271,3 +269,4 @@ def test_clean_pointcloud_matches_loop_reference(synthetic):
     np.testing.assert_allclose(got.numpy(), ref, rtol=0, atol=0)
     caught = (got[0].reshape(-1)[idx] == 0).sum().item()
     assert caught >= 20  # the floaters seen by another view (25 of 40 here) exercise the path
+    assert torch.equal(ga.masks(got), got > 3.0) and torch.equal(ga.masks(), ga.im_conf > 3.0)

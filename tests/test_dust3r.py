@@ -8,7 +8,6 @@ import os
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from tun3d.recon import images as I
 from tun3d.recon.dust3r import (DUSt3R, RoPE2D, infer_pairs, load_dust3r, parse_model_string,

@@ -436,6 +436,10 @@ class GlobalAligner(nn.Module):
             opt.step()
         return float(loss.detach())
 
+    def masks(self, conf: torch.Tensor | None = None) -> torch.Tensor:
+        """Confident pixels [N,H,W]: ``conf`` (default ``im_conf``) > ``min_conf_thr``."""
+        return (self.im_conf if conf is None else conf) > self.min_conf_thr
+
     # -- clean-up ------------------------------------------------------------------------------
     @torch.no_grad()
     def clean_pointcloud(self, tol: float = 0.001, max_bad_conf: float = 0.0) -> torch.Tensor:
