@@ -358,6 +358,15 @@ class TSDFVolume:
         block_size: voxels per block edge (blocks hold ``block_size^3`` voxels).
         max_blocks: hard cap on stored blocks (None: grow without bound). Blocks beyond the cap
             are dropped with a warning, so their surface is missing from the output.
+
+    Example::
+
+        vol = TSDFVolume(0.025, 0.1, "cuda")
+        for depth, color, pose in frames:        # [H,W] metres, [H,W,3] uint8, [4,4] cam2world
+            vol.integrate(depth, color, K, pose, depth_trunc=3.0)
+        xyz, rgb = vol.extract_points()          # float32 [N,3] metres, uint8 [N,3]
+
+    A surface mesh is not extracted (no marching cubes here); use the points.
     """
 
     def __init__(self, voxel_size: float, sdf_trunc: float, device: torch.device | str = "cpu",
