@@ -168,6 +168,37 @@ def test_all_poses_known_gives_metric_depth(synthetic):
     assert np.median(np.abs(rel)) < 0.005
 
 
+def test_one_known_pose(synthetic):
+    poses, _, pred = synthetic
+    ga = GlobalAligner(pred)
+    ga.preset_poses(poses[2:3], mask=[2])
+    ga.init_mst()
+    ga.optimize(niter=300, pair_chunk=8)
+    c2w = ga.cam2world().detach()
+    assert torch.equal(c2w[2], poses[2])
+    rot, pos = _errors(c2w, poses)  # the scale stays free with a single known pose
+    assert rot < 0.5 and pos < 0.01, (rot, pos)
+
+
+def test_chunked_backward_equals_full(synthetic):
+    poses, _, pred = synthetic
+    ga = GlobalAligner(pred)
+    ga.preset_poses(poses[:1], mask=[0])  # one known pose: scale normalisation stays on
+    ga.init_mst()
+    with torch.no_grad():  # move off the init so every gradient is non-trivial
+        for prm in ga.parameters():
+            prm.add_(0.01 * torch.randn_like(prm))
+    full = ga()
+    full.backward()
+    ref = {n: prm.grad.clone() for n, prm in ga.named_parameters() if prm.grad is not None}
+    ga.zero_grad()
+    loss = ga.backward_loss(pair_chunk=3)  # 20 pairs in 7 chunks
+    torch.testing.assert_close(loss, full.detach())
+    for n, prm in ga.named_parameters():
+        if n in ref:
+            torch.testing.assert_close(prm.grad, ref[n], rtol=1e-4, atol=1e-6)
+
+
 def test_bad_inputs(synthetic):
     poses, _, pred = synthetic
     ga = GlobalAligner(pred)

@@ -321,16 +321,43 @@ class GlobalAligner(nn.Module):
         c2w = self.cam2world()
         return torch.einsum("nij,nhwj->nhwi", c2w[:, :3, :3], cam) + c2w[:, None, None, :3, 3]
 
+    def _pair_loss(self, X, R, T, sl: slice) -> torch.Tensor:
+        """Loss terms of the pairs in ``sl`` (normalised by the pixel count of all pairs)."""
+        area = self.pred_i.shape[0] * self.hw[0] * self.hw[1]
+        R, T = R[sl], T[sl][:, None, None]
+        ai = torch.einsum("pij,phwj->phwi", R, self.pred_i[sl]) + T
+        aj = torch.einsum("pij,phwj->phwi", R, self.pred_j[sl]) + T
+        li = ((X[self.ei[sl]] - ai).norm(dim=-1) * self.w_i[sl]).sum()
+        lj = ((X[self.ej[sl]] - aj).norm(dim=-1) * self.w_j[sl]).sum()
+        return (li + lj) / area
+
     def forward(self) -> torch.Tensor:
         """The alignment loss (scalar)."""
         R, T = self.pw_poses()
+        return self._pair_loss(self.pts3d(), R, T, slice(None))
+
+    def backward_loss(self, pair_chunk: int | None = None) -> torch.Tensor:
+        """Loss and its gradients (accumulated into ``.grad``), over pairs in chunks of
+        ``pair_chunk`` so that peak memory does not grow with the pair count (None: chunks of
+        about 2^27 pointmap values, i.e. ~230 pairs at 512x384). Same result as
+        ``self().backward()``."""
+        P = self.pred_i.shape[0]
+        if pair_chunk is None:
+            pair_chunk = max(1, 2**27 // (3 * self.hw[0] * self.hw[1]))
+        R, T = self.pw_poses()
         X = self.pts3d()
-        ai = torch.einsum("pij,phwj->phwi", R, self.pred_i) + T[:, None, None]
-        aj = torch.einsum("pij,phwj->phwi", R, self.pred_j) + T[:, None, None]
-        area = self.pred_i.shape[0] * self.hw[0] * self.hw[1]
-        li = ((X[self.ei] - ai).norm(dim=-1) * self.w_i).sum() / area
-        lj = ((X[self.ej] - aj).norm(dim=-1) * self.w_j).sum() / area
-        return li + lj
+        if pair_chunk >= P:
+            loss = self._pair_loss(X, R, T, slice(None))
+            loss.backward()
+            return loss.detach()
+        leaves = [t.detach().requires_grad_() for t in (X, R, T)]
+        loss = torch.zeros((), device=X.device)
+        for s in range(0, P, pair_chunk):
+            part = self._pair_loss(*leaves, slice(s, s + pair_chunk))
+            part.backward()
+            loss += part.detach()
+        torch.autograd.backward((X, R, T), [t.grad for t in leaves])
+        return loss
 
     # -- initialisation ------------------------------------------------------------------------
     @torch.no_grad()
@@ -414,9 +441,9 @@ class GlobalAligner(nn.Module):
 
     # -- optimisation --------------------------------------------------------------------------
     def optimize(self, niter: int = 300, lr: float = 0.01, schedule: str = "linear",
-                 lr_min: float = 1e-6) -> float:
+                 lr_min: float = 1e-6, pair_chunk: int | None = None) -> float:
         """Adam(betas=(0.9, 0.9)) for ``niter`` steps; lr goes ``lr`` -> ``lr_min`` (linear or
-        cosine in t = step/niter). Returns the final loss."""
+        cosine in t = step/niter). ``pair_chunk``: see ``backward_loss``. Returns the last loss."""
         if schedule not in ("linear", "cosine"):
             raise ValueError(f"schedule must be 'linear' or 'cosine', got {schedule!r}")
         params = [p for p in self.parameters() if p.requires_grad]
@@ -431,8 +458,7 @@ class GlobalAligner(nn.Module):
             for g in opt.param_groups:
                 g["lr"] = cur
             opt.zero_grad()
-            loss = self()
-            loss.backward()
+            loss = self.backward_loss(pair_chunk)
             opt.step()
         return float(loss.detach())
 
