@@ -239,6 +239,12 @@ def test_geometry_helpers():
     torch.testing.assert_close(s, torch.tensor(s0, dtype=torch.float64))
     torch.testing.assert_close(Rf, R0)
     torch.testing.assert_close(Tf, T0)
+    # batched problems agree with one-by-one fits
+    xb, yb, wb = torch.randn(4, 30, 3), torch.randn(4, 30, 3), torch.rand(4, 30)
+    sb, Rb, Tb = procrustes(xb, yb, wb, batched=True)
+    for k in range(4):
+        sk, Rk, Tk = procrustes(xb[k], yb[k], wb[k])
+        torch.testing.assert_close((sb[k], Rb[k], Tb[k]), (sk, Rk, Tk))
     # a reflection is never returned
     s, Rf, _ = procrustes(x, x * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64))
     assert torch.linalg.det(Rf) > 0

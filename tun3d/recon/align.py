@@ -83,33 +83,39 @@ def _to44(R: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
 
 
 def procrustes(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None,
-               with_scale: bool = True):
+               with_scale: bool = True, batched: bool = False):
     """Weighted similarity (s, R, T) minimising sum w |dst - (s R src + T)|^2 (Umeyama).
 
-    src, dst: [...,3] (flattened); weights: matching [...] or None. Computed in float64; returns
-    s (float tensor), R [3,3], T [3] in the dtype of ``src``.
+    src, dst: [...,3] points (all leading dims flattened), weights: [...] or None. With
+    ``batched``, the first dim indexes independent problems: src/dst [B,...,3], weights [B,...].
+    Computed in float64; returns s [] / [B], R [3,3] / [B,3,3], T [3] / [B,3] in src's dtype.
     """
-    x = src.reshape(-1, 3).double()
-    y = dst.reshape(-1, 3).double()
-    w = torch.ones(len(x), dtype=torch.float64, device=x.device) if weights is None \
-        else weights.reshape(-1).double()
-    if len(x) != len(y) or len(w) != len(x):
-        raise ValueError(f"procrustes: {len(x)} source, {len(y)} target, {len(w)} weights")
-    w = w / w.sum().clamp(min=1e-300)
-    mx, my = w @ x, w @ y
-    xc, yc = x - mx, y - my
-    cov = (yc * w[:, None]).T @ xc  # [3,3] = sum w y x^T
+    b = src.shape[0] if batched else 1
+    x = src.reshape(b, -1, 3).double()
+    y = dst.reshape(b, -1, 3).double()
+    w = torch.ones(x.shape[:2], dtype=torch.float64, device=x.device) if weights is None \
+        else weights.reshape(b, -1).double()
+    if x.shape != y.shape or w.shape != x.shape[:2]:
+        raise ValueError(f"procrustes: source {tuple(src.shape)}, target {tuple(dst.shape)}, "
+                         f"weights {None if weights is None else tuple(weights.shape)}")
+    w = w / w.sum(1, keepdim=True).clamp(min=1e-300)
+    mx, my = (w[..., None] * x).sum(1), (w[..., None] * y).sum(1)  # [b,3]
+    xc, yc = x - mx[:, None], y - my[:, None]
+    cov = (yc * w[..., None]).transpose(1, 2) @ xc  # [b,3,3] = sum w y x^T
     U, S, Vh = torch.linalg.svd(cov)
-    d = torch.ones(3, dtype=torch.float64, device=x.device)
-    d[2] = torch.sign(torch.det(U @ Vh))
-    if d[2] == 0:
-        d[2] = 1
-    R = U @ torch.diag(d) @ Vh
-    var = (w * (xc * xc).sum(-1)).sum()
-    s = (S * d).sum() / var.clamp(min=1e-300) if with_scale else torch.ones((), dtype=torch.float64,
-                                                                            device=x.device)
-    T = my - s * (R @ mx)
+    d = torch.ones(b, 3, dtype=torch.float64, device=x.device)
+    sign = torch.sign(torch.det(U @ Vh))
+    d[:, 2] = torch.where(sign == 0, torch.ones_like(sign), sign)
+    R = U @ torch.diag_embed(d) @ Vh
+    if with_scale:
+        var = (w * (xc * xc).sum(-1)).sum(1)
+        s = (S * d).sum(1) / var.clamp(min=1e-300)
+    else:
+        s = torch.ones(b, dtype=torch.float64, device=x.device)
+    T = my - s[:, None] * (R @ mx[..., None])[..., 0]
     dt = src.dtype
+    if not batched:
+        s, R, T = s[0], R[0], T[0]
     return s.to(dt), R.to(dt), T.to(dt)
 
 
@@ -413,11 +419,11 @@ class GlobalAligner(nn.Module):
 
         # pair poses; with scale normalisation, rescale the world so that the pair scales have
         # geometric mean base_scale (about the one known camera, if any, else the origin)
-        fits = [procrustes(self.pred_i[e], pts[i], self.conf_i[e]) for e, (i, _) in
-                enumerate(edges)]
-        pw_s = torch.stack([f[0] for f in fits])
-        pw_R = torch.stack([f[1] for f in fits])
-        pw_T = torch.stack([f[2] for f in fits])
+        chunk = max(1, 2**24 // (self.hw[0] * self.hw[1]))  # batched fits, bounded memory
+        fits = [procrustes(self.pred_i[s:s + chunk], pts[self.ei[s:s + chunk]],
+                           self.conf_i[s:s + chunk], batched=True)
+                for s in range(0, len(edges), chunk)]
+        pw_s, pw_R, pw_T = (torch.cat([f[k] for f in fits]) for k in range(3))
         if self.norm_pw_scale:
             factor = self.base_scale / pw_s.log().mean().exp()
             centre = self.fixed_pose[known][0, :3, 3] if bool(known.any()) else \

@@ -55,7 +55,8 @@ class RoPE2D:
         self.freq = float(freq)
 
     def tables(self, pos: torch.Tensor, head_dim: int, dtype: torch.dtype):
-        """cos, sin of shape [N, head_dim] for token positions ``pos`` [N, 2] (row, col)."""
+        """cos, sin [N, head_dim] for token positions ``pos`` [N, 2] (row, col); float64 when
+        ``dtype`` is, else float32 (bf16/fp16 tokens are rotated in float32, then cast back)."""
         if head_dim % 4:
             raise ValueError(f"RoPE2D needs a head dim divisible by 4, got {head_dim}")
         half = head_dim // 2  # channels per axis
@@ -67,7 +68,7 @@ class RoPE2D:
             ang = torch.cat([ang, ang], dim=1)                          # [N, half]
             out.append(ang)
         ang = torch.cat(out, dim=1)                                     # [N, head_dim]
-        return ang.cos().to(dtype), ang.sin().to(dtype)
+        return ang.cos(), ang.sin()
 
     @staticmethod
     def rotate(t: torch.Tensor, cs) -> torch.Tensor:
@@ -75,7 +76,7 @@ class RoPE2D:
         q = t.shape[-1] // 4
         a, b, c, d = t.split(q, dim=-1)  # row half = (a, b), column half = (c, d)
         rot = torch.cat([-b, a, -d, c], dim=-1)
-        return t * cos + rot * sin
+        return (t.to(cos.dtype) * cos + rot.to(cos.dtype) * sin).to(t.dtype)
 
 
 # ----------------------------------------------------------------------------------------------
