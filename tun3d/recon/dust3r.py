@@ -439,6 +439,7 @@ def infer_pairs(model: DUSt3R, images: torch.Tensor, pairs, batch_size: int = 8,
     pairs: [P,2] (i, j) pairs (list or int tensor). Every image is encoded once (the encoder does not
     see the other view, so this equals DUSt3R's per-pair encoding), then pairs are decoded in batches.
     ``amp`` (default: on for CUDA) runs encoder/decoder under bf16 autocast; the heads stay fp32.
+    (DUSt3R's own ``inference`` defaults to fp32: ``amp=False`` gives those numerics.)
     Returns float32 tensors on ``out_device`` (default: the compute device): ``pts3d_1`` [P,H,W,3]
     (view i in camera i), ``conf_1`` [P,H,W], ``pts3d_2`` [P,H,W,3] (view j in camera i),
     ``conf_2`` [P,H,W], and ``pairs`` int64 [P,2].
