@@ -13,6 +13,8 @@ import warp as wp  # kernels are only defined here; runtime.launch initialises W
 
 from ..runtime import launch
 
+wp.set_module_options({"enable_backward": False})  # integer kernels: no adjoints to compile
+
 COORD_MIN = -(1 << 16)
 COORD_MAX = (1 << 16) - 1
 BATCH_MAX = (1 << 12) - 1
