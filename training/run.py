@@ -243,7 +243,7 @@ def main(argv=None):
             tick = time.time()
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
                 losses = net(scenes)
-            total = sum(losses.values())
+            total = losses["loss"]
             if not torch.isfinite(total):
                 names = ", ".join(s["name"] for s in scenes)
                 raise FloatingPointError(f"non-finite loss {float(total)} at step {step} (scenes {names})")
@@ -252,7 +252,7 @@ def main(argv=None):
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
             optimizer.step()
             step += 1
-            values = {k: float(v) for k, v in losses.items()}
+            values = {k: float(v.detach()) for k, v in losses.items() if k != "loss"}
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1

@@ -201,7 +201,7 @@ def main(argv=None):
     pred = model.predict(cloud)
     pred = {k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in pred.items()}
     seconds = time.perf_counter() - start
-    class_names = model.class_names()
+    class_names = pred["class_names"]
     files = write_outputs(args.out, name, cloud, pred, class_names)
     print(f"{name}: {len(pred['boxes'])} objects, {len(pred['walls'])} walls in {seconds * 1e3:.0f} ms on {device}")
     for label in np.unique(pred["labels"]).tolist():

@@ -1,0 +1,145 @@
+"""TUN3D speed: ``model.predict`` end to end, backbone+neck forward and a training step, against the
+same architecture in spconv 2.x (``bench/spconv_peer.py``) measured in the same process.
+
+    python -m bench.model_speed [--device cuda] [--points 100000] [--batch 16] [--repeats 30]
+
+The scene is a generated synthetic room of ``--points`` points (ScanNet-size by default), voxelized
+at 1 cm. The spconv peer is skipped (with a note) where spconv is not installed. Reports median and
+p90 milliseconds, the ratio peer / ours, and peak memory of the training steps.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from kernels.sparse import SparseTensor
+from tun3d.data.synthetic import generate_scene
+from tun3d.model import TUN3D
+from tun3d.model.batch import collate
+
+
+def timed(fn, device, repeats, warmup=3):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times), float(np.percentile(times, 90))
+
+
+def peak_memory(fn, device):
+    if device.type != "cuda":
+        return float("nan")
+    torch.cuda.synchronize(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    torch.cuda.synchronize(device)
+    return torch.cuda.max_memory_allocated(device) / 2**20
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--config", default="synthetic")
+    p.add_argument("--points", type=int, default=100_000)
+    p.add_argument("--batch", type=int, default=16, help="scenes per training step")
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--no-train", action="store_true", help="skip the training-step rows")
+    p.add_argument("--amp", action="store_true", help="bf16 autocast for ours and the peer")
+    args = p.parse_args()
+    device = torch.device(args.device)
+    card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
+    scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
+    scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
+    model = TUN3D.from_config(args.config).to(device).eval()
+    rows = []
+    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=args.amp and device.type == "cuda")
+
+    one = collate(scenes[:1], model.config.voxel_size, device=device)
+    print(f"scene: {len(scenes[0]['points'])} points -> {len(one.coords)} voxels; card: {card}")
+
+    def predict():
+        with torch.no_grad(), amp:
+            model.predict(scenes[0]["points"])
+    rows.append(("predict (voxelize+net+NMS), 1 scene", *timed(predict, device, args.repeats), None))
+
+    def ours_forward(batch):
+        x = SparseTensor(batch.feats, batch.coords)
+        levels = model.neck(model.backbone(x))
+        return [model.det_head(level) for level in levels]
+
+    def fwd():
+        with torch.no_grad(), amp:
+            ours_forward(one)
+    ours_fwd = timed(fwd, device, args.repeats)
+
+    peer = None
+    try:
+        from bench.spconv_peer import SpconvTR3D, to_spconv
+        peer = SpconvTR3D(n_classes=len(model.config.classes)).to(device).eval()
+    except ImportError as err:
+        print(f"note: spconv peer skipped ({err})")
+    peer_fwd = None
+    if peer is not None:
+        def peer_forward():
+            with torch.no_grad(), amp:
+                peer(to_spconv(one.coords, one.feats, 1))
+        peer_fwd = timed(peer_forward, device, args.repeats)
+    rows.append(("backbone+neck+heads forward, 1 scene", *ours_fwd, peer_fwd))
+
+    if not args.no_train:
+        model.train()
+        optim = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        batch = collate(scenes, model.config.voxel_size, device=device)
+
+        def ours_step(real_loss):
+            with amp:
+                if real_loss:
+                    loss = model(batch)["loss"]
+                else:  # the same surrogate as the peer: the network and its backward alone
+                    loss = sum((reg.float() ** 2).mean() + (cls.float() ** 2).mean() for reg, cls in ours_forward(
+                        collate(scenes, model.config.voxel_size, device=device)))
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+        mem = peak_memory(lambda: ours_step(False), device)
+        surrogate = timed(lambda: ours_step(False), device, max(3, args.repeats // 3), warmup=2)
+        peer_step_t, peer_mem = None, float("nan")
+        if peer is not None:
+            peer.train()
+            peer_optim = torch.optim.AdamW(peer.parameters(), lr=1e-4)
+
+            def peer_step():
+                with amp:
+                    b = collate(scenes, model.config.voxel_size, device=device)
+                    out = peer(to_spconv(b.coords, b.feats, len(scenes)))
+                    loss = sum((reg.float() ** 2).mean() + (cls.float() ** 2).mean() for cls, reg in out)
+                peer_optim.zero_grad(set_to_none=True)
+                loss.backward()
+                peer_optim.step()
+            peer_mem = peak_memory(peer_step, device)
+            peer_step_t = timed(peer_step, device, max(3, args.repeats // 3), warmup=2)
+        rows.append((f"train step (net fwd+bwd+AdamW), batch {args.batch}", *surrogate, peer_step_t))
+        rows.append((f"train step with TUN3D losses + assignment, batch {args.batch}",
+                     *timed(lambda: ours_step(True), device, max(3, args.repeats // 3), warmup=2), None))
+        print(f"peak memory of the train step: ours {mem:.0f} MiB, spconv {peer_mem:.0f} MiB")
+
+    print(f"\n| {card} | ours median (ms) | ours p90 (ms) | spconv median (ms) | spconv / ours |\n|---|---|---|---|---|")
+    for name, med, p90, peer_t in rows:
+        peer_s = f"{peer_t[0]:.2f}" if peer_t else "-"
+        ratio = f"{peer_t[0] / med:.2f}x" if peer_t else "-"
+        print(f"| {name} | {med:.2f} | {p90:.2f} | {peer_s} | {ratio} |")
+
+
+if __name__ == "__main__":
+    main()
