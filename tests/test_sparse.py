@@ -378,7 +378,8 @@ def test_low_precision_and_autocast(device, path, dtype):
     with torch.autocast(device.type, dtype=dtype):
         auto = conv(x)
     assert auto.feats.dtype == dtype
-    tol = 2e-2 if dtype == torch.bfloat16 else 2e-3
+    # a few eps of the dtype (bf16 7.8e-3, fp16 9.8e-4): the scatter adds up to 27 terms in it
+    tol = 2e-2 if dtype == torch.bfloat16 else 5e-3
     scale = ref.abs().max()
     for out in (low, auto):
         assert (out.feats.float() - ref).abs().max() <= tol * scale
