@@ -180,7 +180,9 @@ def test_max_pool_matches_dense(device, kernel_size, stride, tensor_stride):
 # ------------------------------------------------------------------ gradients
 
 def _gradcheck(fn, *inputs):
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-6)
+    # nondet_tol: CUDA index_add_ / scatter use atomics, so two backward passes may differ in the
+    # last bits (float64)
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-6, nondet_tol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["sub3", "sub2", "strided3", "strided1", "transposed3",
