@@ -322,7 +322,7 @@ def test_state_dict_round_trip(device):
     assert set(a.state_dict()) >= {"0.kernel", "0.bias", "1.bn.running_mean", "3.kernel"}
     assert a[0].kernel.shape == (27, 3, 8) and a[0].weight is a[0].kernel
     x = sp.SparseTensor(feats, coords)
-    torch.testing.assert_close(a(x).feats, b(x).feats, rtol=0, atol=0)
+    torch.testing.assert_close(a(x).feats, b(x).feats, rtol=1e-12, atol=1e-12)  # CUDA atomics
 
 
 @pytest.mark.parametrize("transposed", [False, True])
