@@ -63,8 +63,8 @@ def test_init_matches_reference():
                                [0.005] + [i / 9 for i in range(1, 9)] + [0.995], rtol=1e-6)
 
 
-def test_forward_backward_reaches_every_parameter(scene):
-    model = _tiny()
+def test_forward_backward_reaches_every_parameter(scene, device):
+    model = _tiny().to(device)
     out = model([scene])
     assert set(out) == {"cls_bbox_loss", "bbox_loss", "cls_layout_loss", "layout_loss", "loss"}
     assert all(torch.isfinite(v) for v in out.values())
@@ -72,6 +72,18 @@ def test_forward_backward_reaches_every_parameter(scene):
     out["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not missing, missing
+
+
+def test_scene_without_objects_or_walls(scene):
+    model = _tiny()
+    empty = dict(scene, boxes=np.zeros((0, 6), np.float32), labels=np.zeros(0, np.int64),
+                 walls=np.zeros((0, 4, 3), np.float32))
+    out = model([empty])
+    assert out["bbox_loss"].item() == 0 and out["layout_loss"].item() == 0
+    assert out["cls_layout_loss"].item() == 0 and out["cls_bbox_loss"].item() > 0
+    out["loss"].backward()
+    with pytest.raises(ValueError, match="labels outside"):
+        model([dict(scene, labels=scene["labels"] + 100)])
 
 
 def test_layout_weight_per_dataset(scene):
@@ -134,13 +146,13 @@ def test_save_load_round_trip(tmp_path, scene):
         tun3d.TUN3D.from_checkpoint(bad)
 
 
-def test_predict_inputs(scene):
-    model = _tiny()
+def test_predict_inputs(scene, device):
+    model = _tiny().to(device)
     pts = scene["points"]
     a = model.predict(pts)
     scaled = pts.copy()
     scaled[:, 3:] /= 255.0
-    b = model.predict(torch.from_numpy(scaled))
+    b = model.predict(torch.from_numpy(scaled).to(device))
     for k in ("boxes", "scores", "labels", "walls", "wall_scores"):
         torch.testing.assert_close(a[k], b[k])
     assert a["boxes"].dtype == torch.float32 and a["labels"].dtype == torch.int64
@@ -176,9 +188,12 @@ def test_3d_wall_parameterizations_train(scene, name):
     assert p["walls"].shape[1:] == (4, 3)
 
 
-def test_autocast_cpu_bfloat16(scene):
-    model = _tiny()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+def test_autocast(scene, device):
+    model = _tiny().to(device)
+    dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+    with torch.autocast(device.type, dtype=dtype):
         out = model([scene])
-    assert all(torch.isfinite(v) for v in out.values())
+        pred = model.predict(scene["points"])
+    assert all(torch.isfinite(v) and v.dtype == torch.float32 for v in out.values())
     out["loss"].backward()
+    assert pred["boxes"].dtype == torch.float32 and pred["boxes"].device.type == device.type

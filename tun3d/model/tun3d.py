@@ -138,7 +138,8 @@ class TUN3D(nn.Module):
                 raise ValueError(f"scene {scene.get('name', b)}: labels outside 0..{len(columns) - 1}")
             assigned = assign_boxes(loc, lvl, boxes, labels, spec.label2level, self.config.center_k)
             pos = assigned >= 0
-            cls_target = torch.where(pos, labels[assigned.clamp(min=0)], len(columns))
+            # index -1 (background) picks the appended background label
+            cls_target = torch.cat([labels, labels.new_tensor([len(columns)])])[assigned]
             det_cls = det_w * sigmoid_focal_loss(cls, cls_target).sum()
             det_reg = det_w * diou_loss(decode_boxes(loc[pos], reg[pos].float()), boxes[assigned[pos]])
 
