@@ -69,6 +69,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--synthetic-train", type=int, default=200, help="synthetic: training scenes")
     p.add_argument("--synthetic-val", type=int, default=50, help="synthetic: validation scenes")
+    p.add_argument("--synthetic-points", type=int, default=100_000, help="synthetic: points per scene")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="model config overrides, e.g. --set n_z_quantiles=5 wall_param=pq")
     return p.parse_args(argv)
@@ -114,7 +115,8 @@ def data_roots(args, out):
         from tun3d.data.synthetic import ensure_synthetic_tree
         root = os.path.join(out, "synthetic-data")
         ensure_synthetic_tree(root, {"train": (args.synthetic_train, args.seed),
-                                     "val": (args.synthetic_val, args.seed + 1_000_000)})
+                                     "val": (args.synthetic_val, args.seed + 1_000_000)},
+                              max_points=args.synthetic_points)
         return [root]
     if not args.data_root:
         sys.exit(f"error: {args.dataset} needs --data-root (one per dataset: {', '.join(readers)})")
@@ -220,7 +222,8 @@ def main(argv=None):
 
     net = model
     if ddp.world > 1:
-        net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        if ddp.device.type == "cuda":  # torch's SyncBatchNorm runs on GPUs only; on CPU BN stays per rank
+            net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
         net = torch.nn.parallel.DistributedDataParallel(
             net, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None,
             find_unused_parameters=True)
@@ -259,7 +262,7 @@ def main(argv=None):
             bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in values.items()}
                             | {"scenes/s": f"{len(scenes) * ddp.world / (time.time() - tick):.1f}"})
             log.write({"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
-                       "loss": float(total), "grad_norm": float(grad_norm), **values})
+                       "loss": float(total.detach()), "grad_norm": float(grad_norm), **values})
             if args.max_steps and step >= args.max_steps:
                 stop = True
             if args.max_minutes and (time.time() - started) / 60 > args.max_minutes:

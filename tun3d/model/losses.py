@@ -14,6 +14,7 @@ gives inf/NaN); a term with no positives is an exact zero that stays in the auto
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 
 from .boxes import box_to_corners
@@ -77,9 +78,20 @@ class SceneLossTerms:
         self.layout_cls, self.layout_pos, self.layout_reg = layout_cls, int(layout_pos), layout_reg
 
 
-def _mean_or_zero(parts, anchor):
-    parts = [p for p in parts if p.numel()]
-    return torch.cat(parts).mean() if parts else anchor * 0.0
+def _global_counts(counts: list, device: torch.device) -> list:
+    """Positive counts as the batch normalisers: under DDP, summed over all ranks and divided by
+    the world size, so that DDP's averaging of gradients normalises by the global count (the
+    result equals one process with the whole batch); the local counts otherwise."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return [float(c) for c in counts]
+    t = torch.tensor(counts, dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return (t / dist.get_world_size()).tolist()
+
+
+def _normalised_sum(parts, count: float, anchor):
+    parts = [p.sum() for p in parts if p.numel()]
+    return sum(parts, anchor * 0.0) / count if count > 0 else anchor * 0.0
 
 
 def reduce_losses(terms: list, anchor: torch.Tensor) -> dict:
@@ -87,18 +99,19 @@ def reduce_losses(terms: list, anchor: torch.Tensor) -> dict:
 
     ``anchor`` is any scalar of the graph (e.g. the sum of the outputs) used to make zeros that keep
     the graph. Returns ``{"cls_bbox_loss", "bbox_loss", "cls_layout_loss", "layout_loss", "loss"}``,
-    float32 scalars; ``"loss"`` is their sum.
+    float32 scalars; ``"loss"`` is their sum. Under DDP the normalisers are global (see
+    ``_global_counts``).
     """
     anchor = anchor.float()
-    det_pos = sum(t.det_pos for t in terms)
-    layout_pos = sum(t.layout_pos for t in terms)
-    cls_bbox = sum((t.det_cls for t in terms), anchor * 0.0) / max(det_pos, 1)
-    cls_layout = sum((t.layout_cls for t in terms if t.layout_pos > 0), anchor * 0.0) / max(layout_pos, 1)
+    det_pos, layout_pos = _global_counts([sum(t.det_pos for t in terms),
+                                          sum(t.layout_pos for t in terms)], anchor.device)
+    cls_bbox = sum((t.det_cls for t in terms), anchor * 0.0) / max(det_pos, 1.0)
+    cls_layout = sum((t.layout_cls for t in terms if t.layout_pos > 0), anchor * 0.0) / max(layout_pos, 1.0)
     out = {
         "cls_bbox_loss": cls_bbox,
-        "bbox_loss": _mean_or_zero([t.det_reg for t in terms], anchor),
+        "bbox_loss": _normalised_sum([t.det_reg for t in terms], det_pos, anchor),
         "cls_layout_loss": cls_layout,
-        "layout_loss": _mean_or_zero([t.layout_reg for t in terms], anchor),
+        "layout_loss": _normalised_sum([t.layout_reg for t in terms], layout_pos, anchor),
     }
     out["loss"] = sum(out.values())
     return out

@@ -1,0 +1,85 @@
+"""training.run on CPU: a few steps on synthetic data, checkpoint + resume, and DDP (gloo) gradients."""
+import json
+import os
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from training import run
+
+TINY = ["synthetic", "--config", "synthetic_small", "--synthetic-train", "2", "--synthetic-val", "1",
+        "--synthetic-points", "15000", "--batch-size", "2", "--workers", "0", "--device", "cpu",
+        "--val-every", "0"]
+
+
+def _log(out):
+    with open(os.path.join(out, "log.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_train_checkpoint_resume(tmp_path):
+    out = str(tmp_path / "run")
+    data = ["--out", out]
+    # 6 steps on the same 2 scenes (repeat 3): the model fits them, the loss goes down
+    run.main(TINY + data + ["--epochs", "2", "--repeat", "3", "--milestones", "100", "--lr", "3e-3",
+                            "--max-steps", "4"])
+    steps = [r for r in _log(out) if "loss" in r]
+    assert [r["step"] for r in steps] == [1, 2, 3, 4]
+    state = torch.load(os.path.join(out, "last.pt"), weights_only=True)
+    assert state["step"] == 4 and state["epoch"] == 1  # epoch 0 finished (3 steps), epoch 1 was cut
+    assert os.path.isfile(os.path.join(out, "model.safetensors"))
+
+    run.main(TINY + data + ["--epochs", "2", "--repeat", "3", "--milestones", "100", "--lr", "3e-3",
+                            "--resume"])
+    steps = [r for r in _log(out) if "loss" in r]
+    assert [r["step"] for r in steps][4:] == [5, 6, 7]  # epoch 1 redone in full after the cut
+    assert steps[-1]["loss"] < steps[0]["loss"]
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="last.pt"):
+        run.main(TINY + ["--out", str(tmp_path / "none"), "--resume"])
+
+
+def test_missing_data_root_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="data-root"):
+        run.main(["scannet", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="does not exist"):
+        run.main(["scannet", "--data-root", str(tmp_path / "nowhere"), "--out", str(tmp_path)])
+
+
+def _scenes():
+    from tun3d.data.synthetic import generate_scene
+    return [generate_scene(seed, max_points=8000) for seed in (3, 4)]
+
+
+def _grads(model):
+    return {n: p.grad.detach().clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def _ddp_worker(rank, world, init_file, out_file):
+    from tun3d.model import TUN3D
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    torch.manual_seed(0)
+    model = TUN3D.from_config("synthetic_small").eval()  # BN on running stats: per-sample maths
+    net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+    net(_scenes()[rank : rank + 1])["loss"].backward()
+    if rank == 0:
+        torch.save(_grads(model), out_file)
+    dist.destroy_process_group()
+
+
+def test_ddp_gloo_matches_one_process(tmp_path):
+    """Two gloo ranks with one scene each average to the gradients of one process with both."""
+    from tun3d.model import TUN3D
+    out_file = str(tmp_path / "grads.pt")
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), out_file), nprocs=2, join=True)
+    torch.manual_seed(0)
+    model = TUN3D.from_config("synthetic_small").eval()
+    model(_scenes())["loss"].backward()
+    single, ddp = _grads(model), torch.load(out_file, weights_only=True)
+    assert single.keys() == ddp.keys() and len(single) > 10
+    for name in single:
+        torch.testing.assert_close(ddp[name], single[name], rtol=1e-4, atol=1e-6, msg=name)
