@@ -10,6 +10,10 @@ With no ``--data-root`` it evaluates the shipped demo model on freshly generated
   posed    RGB-D frames with their poses fused by TSDF (sensor depth: synthetic renders, ScanNet
            posed_images), or with ``--dust3r PATH`` DUSt3R pointmaps with the poses preset;
   unposed  images only: DUSt3R + global alignment + TSDF (needs ``--dust3r PATH``).
+
+In metrics.json an AP of null (a dash in metrics.md) means no ground-truth object of that class
+in the evaluated scenes; the class is left out of the mAP. Layout precision/recall/F1 are left out
+(with a "layout" note) when no evaluated scene has ground-truth walls.
 """
 from __future__ import annotations
 
@@ -24,9 +28,9 @@ import torch
 from tqdm import tqdm
 
 from eval.metrics import detection_map, layout_f1
+from tun3d.predict import DEMO_CHECKPOINT, load_model, resolve_device  # noqa: F401 (re-exported)
 
 MODALITIES = ("points", "posed", "unposed")
-DEMO_CHECKPOINT = os.path.join(os.path.dirname(__file__), "..", "tun3d", "weights", "synthetic_demo.safetensors")
 
 
 def _gather(items, world):
@@ -93,19 +97,39 @@ def evaluate_model(model, datasets, max_scenes=None, rank=0, world=1, progress=T
     return out
 
 
+def _percent(value) -> str:
+    """0.123 -> '12.3'; None or NaN (no ground truth) -> '-'."""
+    return "-" if value is None or value != value else f"{100 * value:.1f}"
+
+
 def markdown_table(metrics: dict, title: str) -> str:
+    """metrics (``evaluate_scenes`` + ``timings_ms``) -> a Markdown report: per-class AP table, then
+    scenes, mAP, layout and median timings; '-' marks classes without ground truth."""
     lines = [f"## {title}", "", "| class | AP@0.25 | AP@0.5 |", "|---|---|---|"]
     for name, ap25 in metrics["AP@0.25"].items():
-        lines.append(f"| {name} | {100 * ap25:.1f} | {100 * metrics['AP@0.5'].get(name, 0.0):.1f} |")
+        lines.append(f"| {name} | {_percent(ap25)} | {_percent(metrics['AP@0.5'].get(name))} |")
     lines += ["", "| metric | value |", "|---|---|",
               f"| scenes | {metrics['n_scenes']} |",
               f"| mAP@0.25 | {100 * metrics['mAP@0.25']:.1f} |", f"| mAP@0.5 | {100 * metrics['mAP@0.5']:.1f} |"]
     for key in ("layout_precision", "layout_recall", "layout_f1"):
         if key in metrics:
-            lines.append(f"| {key.replace('_', ' ')} | {100 * metrics[key]:.1f} |")
+            lines.append(f"| {key.replace('_', ' ')} | {_percent(metrics[key])} |")
+    if "layout" in metrics:
+        lines.append(f"| layout | {metrics['layout']} |")
     for key, value in metrics.get("timings_ms", {}).items():
         lines.append(f"| {key} (median ms/scene) | {value:.1f} |")
     return "\n".join(lines) + "\n"
+
+
+def _json_safe(value):
+    """NaN -> None (null) throughout nested dicts/lists, so metrics.json is strict JSON."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and value != value:
+        return None
+    return value
 
 
 # ----------------------------------------------------------------------------------------- CLI
@@ -113,13 +137,15 @@ def markdown_table(metrics: dict, title: str) -> str:
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m eval.run", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--modality", choices=MODALITIES, default="points")
+    p.add_argument("--modality", choices=MODALITIES, default="points",
+                   help="input of the model: the point cloud, or a reconstruction from images (see above)")
     p.add_argument("--dataset", default="synthetic",
-                   choices=("synthetic", "scannet", "s3dis", "structured3d", "arkitscenes"))
+                   choices=("synthetic", "scannet", "s3dis", "structured3d", "arkitscenes"),
+                   help="dataset (default synthetic; the others need --data-root)")
     p.add_argument("--data-root", default=None, help="dataset tree (default synthetic: generated)")
-    p.add_argument("--split", default="val")
+    p.add_argument("--split", default="val", help="dataset split (default val)")
     p.add_argument("--checkpoint", default=None, help="model file (default: the shipped demo model)")
-    p.add_argument("--scenes", type=int, default=None, help="evaluate at most N scenes")
+    p.add_argument("--scenes", type=int, default=None, help="evaluate at most N scenes (synthetic default: 20)")
     p.add_argument("--seed", type=int, default=1_000_000, help="synthetic: seed of the first scene")
     p.add_argument("--out", default="runs/eval", help="folder for metrics and predictions")
     p.add_argument("--dust3r", default=None, help="DUSt3R checkpoint (image modalities)")
@@ -128,25 +154,21 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def load_model(checkpoint, device):
-    from tun3d.model import TUN3D
-    path = checkpoint or DEMO_CHECKPOINT
-    if not os.path.isfile(path):
-        sys.exit(f"error: checkpoint {path!r} not found" + (
-            "" if checkpoint else " (the demo model ships with the package; train one with "
-                                  "`python -m training.run synthetic`)"))
-    return TUN3D.from_checkpoint(path).to(device)
-
-
 def main(argv=None):
     args = parse_args(argv)
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    model = load_model(args.checkpoint, device)
+    if args.scenes is not None and args.scenes < 1:
+        sys.exit(f"error: --scenes must be >= 1, got {args.scenes}")
+    if args.frames < 1:
+        sys.exit(f"error: --frames must be >= 1, got {args.frames}")
+    device = resolve_device(args.device)
     from eval.scenes import scene_source
     try:
         scenes, class_names, reconstruct = scene_source(args)
     except (FileNotFoundError, ValueError) as err:
         sys.exit(f"error: {err}")
+    if len(scenes) == 0:
+        sys.exit(f"error: no scenes to evaluate ({args.dataset}, split {args.split!r})")
+    model = load_model(args.checkpoint, device)
     os.makedirs(os.path.join(args.out, "predictions"), exist_ok=True)
     from tun3d.io.export import to_json
 
@@ -160,7 +182,10 @@ def main(argv=None):
             scene = scenes[i]
             if reconstruct is not None:
                 start = time.perf_counter()
-                scene = dict(scene, points=reconstruct(scene))
+                try:
+                    scene = dict(scene, points=reconstruct(scene))
+                except (FileNotFoundError, ValueError) as err:
+                    sys.exit(f"error: {args.modality} reconstruction of scene {scene['name']!r}: {err}")
                 timings["reconstruction"].append(time.perf_counter() - start)
             return scene
 
@@ -170,9 +195,11 @@ def main(argv=None):
 
     metrics = evaluate_scenes(model, Reconstructed(), class_names, on_prediction=on_prediction)
     metrics["timings_ms"] = {k: 1e3 * float(np.median(v)) for k, v in timings.items() if v}
+    if "layout_f1" not in metrics:
+        metrics["layout"] = "not evaluated: no scene has ground-truth walls"
     metrics.update(modality=args.modality, dataset=args.dataset, device=str(device))
     with open(os.path.join(args.out, "metrics.json"), "w") as f:
-        json.dump(metrics, f, indent=1)
+        json.dump(_json_safe(metrics), f, indent=1, allow_nan=False)
     table = markdown_table(metrics, f"{args.dataset}, {args.modality} ({device})")
     with open(os.path.join(args.out, "metrics.md"), "w") as f:
         f.write(table)

@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from tun3d.data.dataset import build_dataset
+from tun3d.predict import resolve_device
 
 
 class SyntheticScenes(torch.utils.data.Dataset):
@@ -82,7 +83,7 @@ def make_reconstruction(modality: str, dust3r_path: str | None, n_frames: int, d
 
 def scene_source(args):
     """(scenes, class names, reconstruct-or-None) for the eval CLI's arguments."""
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(args.device)
     if args.data_root is None:
         if args.dataset != "synthetic":
             raise ValueError(f"--dataset {args.dataset} needs --data-root")
