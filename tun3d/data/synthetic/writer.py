@@ -63,39 +63,39 @@ def write_posed_images(folder: str, colors, depths, cam2world, K=SCANNET_K) -> N
         np.savetxt(os.path.join(folder, f"{i}.txt"), np.asarray(pose, np.float64), fmt="%.8f")
 
 
-def write_scannet_tree(scenes: Iterable[dict], out_dir: str, split: str = "train", with_frames: int = 0,
-                       frame_seed: int = 0, device="cpu") -> str:
-    """Write scenes (from ``generate_scene``) into ``out_dir``; returns the infos pkl path.
+def _write_scene(scene: dict, out_dir: str, with_frames: int, frame_seed: int, device) -> dict:
+    """Write one scene's files under ``out_dir``; returns its infos entry."""
+    name = scene["name"]
+    points = np.ascontiguousarray(scene["points"], np.float32)
+    points.tofile(os.path.join(out_dir, "points", f"{name}.bin"))
+    (np.asarray(scene["instance_mask"], np.int64) + 1).tofile(
+        os.path.join(out_dir, "instance_mask", f"{name}.bin"))
+    _nyu40(scene).tofile(os.path.join(out_dir, "semantic_mask", f"{name}.bin"))
+    if with_frames:
+        poses = trajectory(scene, with_frames, seed=frame_seed)
+        frames = render_frames(scene, poses, device=device)
+        write_posed_images(os.path.join(out_dir, "posed_images", name), frames["color"],
+                           frames["depth"], poses)
+    return {
+        "sample_idx": name,
+        "lidar_points": {"num_pts_feats": 6, "lidar_path": f"{name}.bin"},
+        "pts_instance_mask_path": f"{name}.bin",
+        "pts_semantic_mask_path": f"{name}.bin",
+        "axis_align_matrix": np.eye(4).tolist(),
+        "instances": [{"bbox_3d": [float(x) for x in box], "bbox_label_3d": int(label)}
+                      for box, label in zip(scene["boxes"], scene["labels"])],
+        "layout_verts": np.asarray(scene["walls"], np.float64).tolist(),
+        "horizontal_quads": np.asarray(scene["horizontal"], np.float64).tolist(),
+        "n_quads_eval": int(scene["n_quads_eval"]),
+    }
 
-    with_frames: number of RGB-D frames per scene rendered along ``trajectory`` (0 = none).
-    """
+
+def _make_dirs(out_dir: str) -> None:
     for sub in ("points", "instance_mask", "semantic_mask"):
         os.makedirs(os.path.join(out_dir, sub), exist_ok=True)
-    data_list = []
-    for scene in scenes:
-        name = scene["name"]
-        points = np.ascontiguousarray(scene["points"], np.float32)
-        points.tofile(os.path.join(out_dir, "points", f"{name}.bin"))
-        (np.asarray(scene["instance_mask"], np.int64) + 1).tofile(
-            os.path.join(out_dir, "instance_mask", f"{name}.bin"))
-        _nyu40(scene).tofile(os.path.join(out_dir, "semantic_mask", f"{name}.bin"))
-        data_list.append({
-            "sample_idx": name,
-            "lidar_points": {"num_pts_feats": 6, "lidar_path": f"{name}.bin"},
-            "pts_instance_mask_path": f"{name}.bin",
-            "pts_semantic_mask_path": f"{name}.bin",
-            "axis_align_matrix": np.eye(4).tolist(),
-            "instances": [{"bbox_3d": [float(x) for x in box], "bbox_label_3d": int(label)}
-                          for box, label in zip(scene["boxes"], scene["labels"])],
-            "layout_verts": np.asarray(scene["walls"], np.float64).tolist(),
-            "horizontal_quads": np.asarray(scene["horizontal"], np.float64).tolist(),
-            "n_quads_eval": int(scene["n_quads_eval"]),
-        })
-        if with_frames:
-            poses = trajectory(scene, with_frames, seed=frame_seed)
-            frames = render_frames(scene, poses, device=device)
-            write_posed_images(os.path.join(out_dir, "posed_images", name), frames["color"],
-                               frames["depth"], poses)
+
+
+def _write_infos(data_list: list, out_dir: str, split: str) -> str:
     infos = {"metainfo": {"categories": {c: i for i, c in enumerate(SCANNET18)}, "dataset": "synthetic",
                           "info_version": "1.1"}, "data_list": data_list}
     path = os.path.join(out_dir, infos_name(split))
@@ -104,13 +104,32 @@ def write_scannet_tree(scenes: Iterable[dict], out_dir: str, split: str = "train
     return path
 
 
+def write_scannet_tree(scenes: Iterable[dict], out_dir: str, split: str = "train", with_frames: int = 0,
+                       frame_seed: int = 0, device="cpu") -> str:
+    """Write scenes (from ``generate_scene``) into ``out_dir``; returns the infos pkl path.
+
+    with_frames: number of RGB-D frames per scene rendered along ``trajectory`` (0 = none).
+    """
+    _make_dirs(out_dir)
+    data_list = [_write_scene(scene, out_dir, with_frames, frame_seed, device) for scene in scenes]
+    return _write_infos(data_list, out_dir, split)
+
+
+def _generate_and_write(job) -> dict:
+    seed, out_dir, frames, frame_seed, max_points = job
+    return _write_scene(generate_scene(seed, max_points=max_points), out_dir, frames, frame_seed, "cpu")
+
+
 def ensure_synthetic_tree(root: str, splits: dict, frames: int = 0, max_points: int = 100_000,
-                          progress: bool = True) -> str:
+                          progress: bool = True, workers: int | None = None) -> str:
     """Generate the trees of ``splits`` = ``{split: (n_scenes, first_seed)}`` under ``root`` unless
     already there (the split's infos pkl lists exactly the scenes those seeds give); returns root.
 
     Scene i of a split uses seed ``first_seed + i``; give the splits disjoint seed ranges.
+    ``workers`` processes generate scenes in parallel (default: the CPU count); the result does
+    not depend on it.
     """
+    workers = workers or os.cpu_count() or 1
     for split, (n_scenes, first_seed) in splits.items():
         seeds = range(int(first_seed), int(first_seed) + int(n_scenes))
         path = os.path.join(root, infos_name(split))
@@ -119,8 +138,14 @@ def ensure_synthetic_tree(root: str, splits: dict, frames: int = 0, max_points: 
                 names = [item["sample_idx"] for item in pickle.load(f)["data_list"]]
             if names == [scene_name(seed) for seed in seeds]:
                 continue
-        scenes = (generate_scene(seed, max_points=max_points) for seed in seeds)
-        write_scannet_tree(tqdm(scenes, total=len(seeds), desc=f"synthetic {split}", unit="scene",
-                                disable=not progress), root, split=split, with_frames=frames,
-                           frame_seed=int(first_seed))
+        _make_dirs(root)
+        jobs = [(seed, root, frames, int(first_seed), max_points) for seed in seeds]
+        bar = dict(total=len(jobs), desc=f"synthetic {split}", unit="scene", disable=not progress)
+        if workers > 1 and len(jobs) > 1:
+            import multiprocessing
+            with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+                data_list = list(tqdm(pool.imap(_generate_and_write, jobs), **bar))
+        else:
+            data_list = [_generate_and_write(job) for job in tqdm(jobs, **bar)]
+        _write_infos(data_list, root, split)
     return root
