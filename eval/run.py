@@ -49,7 +49,8 @@ def evaluate_scenes(model, scenes, class_names, rank=0, world=1, progress=True, 
         class_names: the dataset's classes (labels in scenes and predictions index them).
         on_prediction: optional callback ``(scene, pred, seconds)`` (e.g. to write files).
 
-    Returns: {"mAP@0.25", "mAP@0.5", "AP@0.25": {name: ap}, "AP@0.5": {...}, "layout_precision",
+    Returns: {"mAP@0.25", "mAP@0.5", "AP@0.25": {name: ap} (every class, NaN without ground
+    truth), "AP@0.5": {...}, "layout_precision",
     "layout_recall", "layout_f1" (when any scene has walls), "n_scenes", "predict_ms"}.
     """
     preds, gts, times = [], [], []
@@ -73,8 +74,10 @@ def evaluate_scenes(model, scenes, class_names, rank=0, world=1, progress=True, 
     result = {
         "n_scenes": len(preds),
         "mAP@0.25": float(det["mAP@0.25"]), "mAP@0.5": float(det["mAP@0.5"]),
-        "AP@0.25": {class_names[k]: float(v) for k, v in det["AP@0.25"].items()},
-        "AP@0.5": {class_names[k]: float(v) for k, v in det["AP@0.5"].items()},
+        # every class, NaN where no scene has ground truth of it (detection_map leaves out classes
+        # absent from both predictions and ground truth)
+        "AP@0.25": {name: float(det["AP@0.25"].get(k, np.nan)) for k, name in enumerate(class_names)},
+        "AP@0.5": {name: float(det["AP@0.5"].get(k, np.nan)) for k, name in enumerate(class_names)},
         "predict_ms": 1e3 * float(np.median(times)) if times else float("nan"),
     }
     with_layout = [(p, g) for p, g in zip(preds, gts) if len(g["walls"])]

@@ -12,14 +12,18 @@ from eval.metrics import detection_map, layout_f1
 from tun3d.data.synthetic import SCANNET18, generate_scene
 from tun3d.io.export import from_json
 from tun3d.model import TUN3D
+from tun3d.model.configs import InferenceConfig
 
 SEED = 1_000_000  # eval.run's default first synthetic seed
 
 
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
+    """A random synthetic_small model keeping the top 3 detection locations (a random head scores
+    every class ~0.01, just over the threshold) and every wall candidate (walls in every output)."""
     path = tmp_path_factory.mktemp("model") / "m.safetensors"
-    TUN3D.from_config("synthetic_small").save(path)
+    test = InferenceConfig(nms_pre=3, score_thr_layout=0.0, nms_pre_layout=20)
+    TUN3D.from_config("synthetic_small", test=test).save(path)
     return str(path)
 
 

@@ -17,14 +17,18 @@ from tun3d.data.synthetic import SCANNET18, SCANNET_K, generate_scene, render_fr
 from tun3d.io.export import from_json
 from tun3d.io.spatiallm import parse_layout
 from tun3d.model import TUN3D
+from tun3d.model.configs import InferenceConfig
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory):
+    """A random synthetic_small model keeping the top 3 detection locations (a random head scores
+    every class ~0.01, just over the threshold) and every wall candidate (walls in every output)."""
     path = tmp_path_factory.mktemp("model") / "m.safetensors"
-    TUN3D.from_config("synthetic_small").save(path)
+    test = InferenceConfig(nms_pre=3, score_thr_layout=0.0, nms_pre_layout=20)
+    TUN3D.from_config("synthetic_small", test=test).save(path)
     return str(path)
 
 
@@ -53,6 +57,7 @@ def _check_outputs(out, name, cloud, model_path):
     np.testing.assert_array_equal(pred["labels"], direct["labels"].numpy())
     np.testing.assert_allclose(pred["scores"], direct["scores"].numpy(), atol=1e-6)
     np.testing.assert_allclose(pred["walls"], direct["walls"].numpy().reshape(-1, 4, 3), atol=1e-6)
+    assert len(pred["boxes"]) and len(pred["walls"])        # every writer sees boxes and walls
 
     layout = parse_layout(open(txt_path).read())
     assert layout["n_skipped"] == 0
