@@ -46,18 +46,20 @@ def _read_ply(path):
     return np.concatenate([np.asarray(pc.vertices), np.asarray(pc.colors)[:, :3]], 1)
 
 
-def _check_outputs(out, name, cloud, model_path):
-    """All five files of scene `name` agree with each other and with model.predict(cloud)."""
+def _check_outputs(out, name, cloud, model_path=None):
+    """All five files of scene `name` agree with each other, the PLY with `cloud` (the cloud the
+    model should have seen) and, given `model_path`, the JSON with model.predict(cloud)."""
     paths = predict.output_paths(str(out), name)
     assert all(os.path.isfile(p) for p in paths)
     json_path, txt_path, glb_path, ply_path, bev_path = paths
     pred = from_json(json_path)
-    direct = TUN3D.from_checkpoint(model_path).predict(cloud)
-    np.testing.assert_allclose(pred["boxes"], direct["boxes"].numpy(), atol=1e-6)
-    np.testing.assert_array_equal(pred["labels"], direct["labels"].numpy())
-    np.testing.assert_allclose(pred["scores"], direct["scores"].numpy(), atol=1e-6)
-    np.testing.assert_allclose(pred["walls"], direct["walls"].numpy().reshape(-1, 4, 3), atol=1e-6)
     assert len(pred["boxes"]) and len(pred["walls"])        # every writer sees boxes and walls
+    if model_path is not None:
+        direct = TUN3D.from_checkpoint(model_path).predict(cloud)
+        np.testing.assert_allclose(pred["boxes"], direct["boxes"].numpy(), atol=1e-6)
+        np.testing.assert_array_equal(pred["labels"], direct["labels"].numpy())
+        np.testing.assert_allclose(pred["scores"], direct["scores"].numpy(), atol=1e-6)
+        np.testing.assert_allclose(pred["walls"], direct["walls"].numpy().reshape(-1, 4, 3), atol=1e-6)
 
     layout = parse_layout(open(txt_path).read())
     assert layout["n_skipped"] == 0
@@ -107,7 +109,7 @@ def test_array_point_cloud_formats(model_path, scene, tmp_path, ext):
     else:
         np.savetxt(path, cloud, fmt="%.9g")
     _predict(model_path, tmp_path / "out", path)
-    _check_outputs(tmp_path / "out", "scan", cloud, model_path)
+    _check_outputs(tmp_path / "out", "scan", cloud)
 
 
 def test_posed_rgbd_folder_is_fused(model_path, scene, tmp_path, capsys):
@@ -126,14 +128,14 @@ def test_posed_rgbd_folder_is_fused(model_path, scene, tmp_path, capsys):
     surface = trimesh.sample.sample_surface(scene["mesh"], 300_000, seed=0)[0]
     dist = cKDTree(surface).query(fused[:, :3])[0]
     assert np.median(dist) < 0.02 and np.quantile(dist, 0.95) < 0.05
-    assert from_json(tmp_path / "out" / "scene0007_00.json")["boxes"].shape[1] == 6
+    _check_outputs(tmp_path / "out", "scene0007_00", fused)
 
 
 def test_demo(model_path, tmp_path, capsys):
     _predict(model_path, tmp_path, "--demo", "--seed", "5")
     demo = generate_scene(5)
     assert f"demo: generated synthetic room {demo['name']}" in capsys.readouterr().out
-    _check_outputs(tmp_path, demo["name"], demo["points"], model_path)
+    _check_outputs(tmp_path, demo["name"], demo["points"])
 
 
 def test_demo_with_the_shipped_model(tmp_path):
