@@ -5,7 +5,7 @@ import math
 
 from torch import nn
 
-from kernels.sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU, SparseTensor
+from kernels.sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU
 
 __all__ = ["TR3DNeck"]
 
