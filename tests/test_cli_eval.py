@@ -85,6 +85,18 @@ def test_points_modality_writes_metrics_table_and_predictions(model_path, tmp_pa
     assert f"| predict (median ms/scene) | {metrics['timings_ms']['predict']:.1f} |" in lines
 
 
+def test_layout_metrics_are_left_out_with_a_note_without_gt_walls(model_path, tmp_path, monkeypatch):
+    import tun3d.data.synthetic as synthetic
+    generate = synthetic.generate_scene
+    monkeypatch.setattr(synthetic, "generate_scene", lambda seed: dict(
+        generate(seed, max_points=20000), walls=np.zeros((0, 4, 3), np.float32)))
+    metrics, table = _run(model_path, tmp_path, "--scenes", "1")
+    assert not {"layout_precision", "layout_recall", "layout_f1"} & set(metrics)
+    assert metrics["layout"] == "not evaluated: no scene has ground-truth walls"
+    assert "| layout | not evaluated: no scene has ground-truth walls |" in table.splitlines()
+    assert "layout f1" not in table
+
+
 def test_posed_modality_fuses_rendered_rgbd(model_path, tmp_path):
     metrics, table = _run(model_path, tmp_path, "--modality", "posed", "--scenes", "1", "--frames", "3")
     name = generate_scene(SEED, with_points=False)["name"]

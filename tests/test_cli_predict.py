@@ -193,8 +193,9 @@ def test_bad_checkpoint_device_and_overwrite(model_path, scene, tmp_path):
     np.save(cloud, scene["points"][:100])
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"x" * 64)
-    assert "cannot load checkpoint" in _exit_message([str(cloud), "--checkpoint", str(junk), "--out", str(tmp_path / "o")])
-    assert "not found" in _exit_message([str(cloud), "--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
+    out = ["--out", str(tmp_path / "o")]
+    assert "cannot load checkpoint" in _exit_message([str(cloud), "--checkpoint", str(junk), *out])
+    assert "not found" in _exit_message([str(cloud), "--checkpoint", str(tmp_path / "none"), *out])
     assert "--device" in _exit_message([str(cloud), "--device", "tpu", "--checkpoint", model_path])
     ply = tmp_path / "scan.ply"
     trimesh.PointCloud(scene["points"][:100, :3]).export(ply)
