@@ -10,12 +10,10 @@ p90 milliseconds, the ratio peer / ours, and peak memory of the training steps.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
-import numpy as np
 import torch
 
+from bench.timing import median_p90, times_ms
 from kernels.sparse import SparseTensor
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
@@ -23,18 +21,7 @@ from tun3d.model.batch import collate
 
 
 def timed(fn, device, repeats, warmup=3):
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), float(np.percentile(times, 90))
+    return median_p90(times_ms(fn, device, repeats, warmup))
 
 
 def peak_memory(fn, device):

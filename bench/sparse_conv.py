@@ -18,15 +18,20 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-import time
 
 import torch
 
 import kernels.sparse as sp
 import kernels.sparse.functional as spf
+from bench.timing import times_ms
 from kernels.sparse.hashing import pack, unpack
 
 _PADDED_CAP = 1 << 27
+
+
+def timed(fn, device, repeats):
+    """Best of ``repeats`` wall times in ms (the minimum is the robust statistic on a shared box)."""
+    return min(times_ms(fn, device, repeats))
 
 
 def shell_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
@@ -46,21 +51,6 @@ def shell_cloud(n: int, generator: torch.Generator) -> torch.Tensor:
         vox = shell(radius)
         parts.append(torch.cat([torch.full((vox.shape[0], 1), b, dtype=torch.int32), vox], 1))
     return torch.cat(parts)
-
-
-def timed(fn, device, repeats):
-    """Best of ``repeats`` wall times in ms (the minimum is the robust statistic on a shared box)."""
-    fn()  # warm-up (JIT, caches, allocator)
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append((time.perf_counter() - start) * 1e3)
-    return min(times)
 
 
 def torch_kernel_map(coords: torch.Tensor) -> torch.Tensor:

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import torch
 
 import kernels
+from bench.timing import times_ms
+
+
+def timed(fn, device, repeats):
+    return statistics.median(times_ms(fn, device, repeats))
 
 
 def torch_voxelize(points, voxel_size, features):
@@ -34,20 +38,6 @@ def torch_nms(boxes, scores, iou_threshold):
             keep.append(i)
             suppressed |= iou[i] > iou_threshold
     return order[torch.tensor(keep, device=boxes.device)]
-
-
-def timed(fn, device, repeats):
-    fn()  # warm-up (JIT, caches)
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
 
 
 def scene_points(n, device, generator):

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .runtime import check_positive, check_tensor, launch, warp
-from .voxelization import hash_slot
+from .hashing import hash_slot
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})

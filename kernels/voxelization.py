@@ -10,27 +10,17 @@ so that every voxel sums its points in a fixed order (bitwise deterministic on C
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
+from .hashing import hash_slot
 from .runtime import check_positive, check_same_device, check_tensor, launch, warp
 
 wp = warp()
 
 _INT32_MAX = 2**31 - 1
 _EMPTY = -1
-
-
-@wp.func
-def hash_slot(key: wp.int64, mask: wp.int64) -> wp.int64:
-    """Slot of a non-negative int64 key in a power-of-two table (murmur3 finaliser)."""
-    h = wp.uint64(key)
-    h = h ^ (h >> wp.uint64(33))
-    h = h * wp.uint64(0xFF51AFD7ED558CCD)
-    h = h ^ (h >> wp.uint64(33))
-    h = h * wp.uint64(0xC4CEB9FE1A85EC53)
-    h = h ^ (h >> wp.uint64(33))
-    return wp.int64(h) & mask
 
 
 @wp.kernel
@@ -52,27 +42,21 @@ def _insert_points(keys: wp.array(dtype=wp.int64), priority: wp.array(dtype=wp.i
 
 
 @wp.kernel
-def _segment_mean(feats: wp.array2d(dtype=wp.float32), order: wp.array(dtype=wp.int32),
-                  offsets: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.float32)):
+def _segment_mean(feats: wp.array2d(dtype=Any), order: wp.array(dtype=wp.int32),
+                  offsets: wp.array(dtype=wp.int32), out: wp.array2d(dtype=Any)):
+    """out[v, c] = mean of feats[order[k], c] for k in [offsets[v], offsets[v+1]), summed in order."""
     v, c = wp.tid()
     start = offsets[v]
     end = offsets[v + 1]
-    acc = float(0.0)
+    acc = out.dtype(0.0)
     for k in range(start, end):
         acc += feats[order[k], c]
-    out[v, c] = acc / float(end - start)
+    out[v, c] = acc / out.dtype(end - start)
 
 
-@wp.kernel
-def _segment_mean64(feats: wp.array2d(dtype=wp.float64), order: wp.array(dtype=wp.int32),
-                    offsets: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.float64)):
-    v, c = wp.tid()
-    start = offsets[v]
-    end = offsets[v + 1]
-    acc = wp.float64(0.0)
-    for k in range(start, end):
-        acc += feats[order[k], c]
-    out[v, c] = acc / wp.float64(end - start)
+for _dtype in (wp.float32, wp.float64):
+    wp.overload(_segment_mean, {"feats": wp.array2d(dtype=_dtype), "order": wp.array(dtype=wp.int32),
+                                "offsets": wp.array(dtype=wp.int32), "out": wp.array2d(dtype=_dtype)})
 
 
 class _VoxelMean(torch.autograd.Function):
@@ -87,8 +71,7 @@ class _VoxelMean(torch.autograd.Function):
             work = work.float()
             out = out.float()
         if n_vox and n_ch:
-            kernel = _segment_mean64 if work.dtype == torch.float64 else _segment_mean
-            launch(kernel, (n_vox, n_ch), [work, order, offsets, out], feats.device)
+            launch(_segment_mean, (n_vox, n_ch), [work, order, offsets, out], feats.device)
         ctx.save_for_backward(inverse, counts)
         return out.to(feats.dtype)
 

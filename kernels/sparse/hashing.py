@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
+from ..hashing import hash_slot
 from ..runtime import launch
 
 wp.set_module_options({"enable_backward": False})  # integer kernels: no adjoints to compile
@@ -39,25 +40,13 @@ def _pack(coords: wp.array2d(dtype=wp.int32), row: wp.int32, dx: wp.int32, dy: w
     return (b << wp.int64(51)) | (x << wp.int64(34)) | (y << wp.int64(17)) | z
 
 
-@wp.func
-def _slot(key: wp.int64, mask: wp.int64) -> wp.int64:
-    # splitmix64 finaliser
-    h = wp.uint64(key)
-    h = h ^ (h >> wp.uint64(31))
-    h = h * wp.uint64(0x7FB5D329728EA185)
-    h = h ^ (h >> wp.uint64(27))
-    h = h * wp.uint64(0x81DADEF4BC2DD44D)
-    h = h ^ (h >> wp.uint64(33))
-    return wp.int64(h & wp.uint64(mask))
-
-
 @wp.kernel
 def _insert(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
             vals: wp.array(dtype=wp.int32), duplicates: wp.array(dtype=wp.int32)):
     i = wp.tid()
     mask = wp.int64(keys.shape[0] - 1)
     key = _pack(coords, i, 0, 0, 0)
-    s = _slot(key, mask)
+    s = hash_slot(key, mask)
     while True:
         prev = wp.atomic_cas(keys, wp.int32(s), wp.int64(-1), key)
         if prev == wp.int64(-1):
@@ -82,7 +71,7 @@ def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.in
     if offsets.shape[1] > 2:
         dz = offsets[k, 2]
     key = _pack(centres, m, offsets[k, 0], dy, dz)
-    s = _slot(key, mask)
+    s = hash_slot(key, mask)
     result = wp.int32(-1)
     while key != wp.int64(-2):
         cur = keys[wp.int32(s)]
