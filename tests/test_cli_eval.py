@@ -3,6 +3,8 @@ randomly initialised model: the files it writes and what they contain, and its e
 import json
 import math
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -140,6 +142,15 @@ def test_bad_checkpoints_exit_with_a_message(tmp_path):
     with pytest.raises(SystemExit) as exc:
         run.main(["--scenes", "1", "--checkpoint", str(junk), "--out", str(tmp_path)])
     assert "cannot load checkpoint" in str(exc.value.code)
+
+
+def test_cli_error_prints_no_traceback(model_path, tmp_path):
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-m", "eval.run", "--modality", "unposed", "--scenes", "1",
+                           "--checkpoint", model_path, "--out", str(tmp_path)],
+                          cwd=repo, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr and "error: the unposed modality needs" in proc.stderr
 
 
 def test_help_renders(capsys):
