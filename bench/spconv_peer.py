@@ -63,9 +63,9 @@ class SpconvTR3D(nn.Module):
             cin = cout
         self.stages = nn.ModuleList(stages)
         c = planes[-1]
-        self.up_2 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, bias=False),
+        self.up_2 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, padding=1, output_padding=1, bias=False),
                                             nn.BatchNorm1d(c), nn.ReLU(inplace=True))
-        self.up_1 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, bias=False),
+        self.up_1 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, padding=1, output_padding=1, bias=False),
                                             nn.BatchNorm1d(c), nn.ReLU(inplace=True))
         self.lateral = nn.ModuleList([spconv.SparseSequential(
             spconv.SubMConv3d(c, c, 3, bias=False), nn.BatchNorm1d(c), nn.ReLU(inplace=True)) for _ in range(2)])

@@ -147,7 +147,10 @@ def test_output_activations():
     torch.testing.assert_close(out["conf"].view(1), 1 + c.exp())
 
 
-def test_infer_pairs_matches_forward(device):
+def test_infer_pairs_matches_forward(device, monkeypatch):
+    # true fp32 on CUDA: cuDNN convolutions (the DPT heads) default to TF32
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     torch.manual_seed(3)
     model = DUSt3R.small().to(device).eval()
     imgs = torch.rand(3, 3, 32, 48, device=device) * 2 - 1

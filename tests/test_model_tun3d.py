@@ -155,12 +155,19 @@ def test_save_load_round_trip(tmp_path, scene):
         tun3d.TUN3D.from_checkpoint(bad)
 
 
-def test_predict_inputs(scene, device):
+def test_predict_inputs(scene, device, request):
+    if device.type == "cuda":  # CUDA index_add_ is atomic: make the two runs bit-comparable
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        request.addfinalizer(lambda: torch.use_deterministic_algorithms(False))
     model = _tiny().to(device)
-    pts = scene["points"]
-    a = model.predict(pts)
+    pts = scene["points"].copy()
+    # colours whose 0-1 form scales back to the same float32 exactly, so both inputs are equal
     scaled = pts.copy()
     scaled[:, 3:] /= 255.0
+    exact = (scaled[:, 3:] * np.float32(255.0)) == pts[:, 3:]
+    pts[:, 3:] = np.where(exact, pts[:, 3:], 0.0)
+    scaled[:, 3:] = np.where(exact, scaled[:, 3:], 0.0)
+    a = model.predict(pts)
     b = model.predict(torch.from_numpy(scaled).to(device))
     for k in ("boxes", "scores", "labels", "walls", "wall_scores"):
         torch.testing.assert_close(a[k], b[k])
