@@ -37,8 +37,9 @@ def scene():
     return generate_scene(3, max_points=20000)
 
 
-def _predict(model_path, out, *args):
-    predict.main([*args, "--checkpoint", model_path, "--out", str(out), "--device", "cpu"])
+def _predict(model_path, out, *args, min_score="0"):
+    predict.main([*args, "--checkpoint", model_path, "--out", str(out), "--device", "cpu",
+                  "--min-score", min_score])
 
 
 def _read_ply(path):
@@ -95,6 +96,18 @@ def test_ply_point_cloud_end_to_end(model_path, scene, tmp_path, capsys):
     cloud = np.c_[scene["points"][:, :3], colors[:, :3]].astype(np.float32)  # PLY colours are uint8
     pred = _check_outputs(tmp_path / "out", "room", cloud, model_path)
     assert set(pred["class_names_of_boxes"]) <= set(SCANNET18)
+
+
+def test_min_score_filters_the_outputs(model_path, scene, tmp_path):
+    path = str(tmp_path / "scan.npy")
+    np.save(path, scene["points"][::4])
+    direct = TUN3D.from_checkpoint(model_path).predict(scene["points"][::4])
+    threshold = float(direct["scores"].median())
+    _predict(model_path, tmp_path / "out", path, min_score=str(threshold))
+    pred = from_json(predict.output_paths(str(tmp_path / "out"), "scan")[0])
+    assert len(pred["boxes"]) == int((direct["scores"] >= threshold).sum()) < len(direct["scores"])
+    assert (pred["scores"] >= threshold).all()
+    assert len(pred["walls"]) == len(direct["walls"])  # walls have their own threshold in the model
 
 
 @pytest.mark.parametrize("ext", [".bin", ".npy", ".txt"])

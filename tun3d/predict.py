@@ -269,6 +269,9 @@ def parse_args(argv=None):
     p.add_argument("--dust3r", default=None, help="DUSt3R checkpoint for images without depth")
     p.add_argument("--frames", type=int, default=45, help="frames used from an image folder or video")
     p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
+    p.add_argument("--min-score", type=float, default=0.3,
+                   help="boxes below this score are left out of the outputs (default 0.3; the model "
+                        "keeps boxes down to 0.01 for mAP evaluation)")
     return p.parse_args(argv)
 
 
@@ -292,6 +295,9 @@ def main(argv=None):
     pred = {k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in pred.items()}
     seconds = time.perf_counter() - start
     class_names = pred["class_names"]
+    confident = pred["scores"] >= args.min_score
+    for key in ("boxes", "scores", "labels"):
+        pred[key] = pred[key][confident]
     files = write_outputs(args.out, name, cloud, pred, class_names)
     print(f"{name}: {len(pred['boxes'])} objects, {len(pred['walls'])} walls in {seconds * 1e3:.0f} ms on {device}")
     for label in np.unique(pred["labels"]).tolist():
