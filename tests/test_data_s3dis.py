@@ -127,7 +127,7 @@ def test_converter_cli(stanford, capsys):
 
     train = build_dataset("s3dis", str(root / "out"), "Area_1", augment=True)
     out = train[0]
-    assert out["points"].shape == (100000, 6) and np.abs(out["points"][:, 3:]).max() <= 1.0
+    assert out["points"].shape == (100000, 6) and 1.0 < out["points"][:, 3:].max() <= 255
 
 
 def test_stray_byte_and_corrupt_rows(tmp_path):

@@ -89,7 +89,7 @@ def test_demo_scene_alignment_puts_floor_at_zero(shared_data, tmp_path):
     assert 2.5 < np.percentile(z, 99.5) < 3.2
     raw = np.fromfile(tmp_path / "points/scene0000_00.bin", dtype=np.float32).reshape(-1, 6)
     aligned = scene["points"][:, :3]
-    assert np.all(scene["points"][:, 3:] <= 1.0)  # test pipeline normalises colours
+    np.testing.assert_array_equal(scene["points"][:, 3:], raw[:, 3:])  # colours stay 0-255
     in_aligned = np.any([_inside(aligned, b, 0) for b in scene["boxes"]], axis=0).mean()
     in_raw = np.any([_inside(raw[:, :3], b, 0) for b in scene["boxes"]], axis=0).mean()
     assert in_aligned > 0.5 and in_raw < 0.1

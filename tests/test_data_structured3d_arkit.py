@@ -64,8 +64,8 @@ def test_structured3d_scene(s3d_tree):
     np.testing.assert_allclose(scene["boxes"][1], [-4.5, -0.33, 1.5, 1.2, 0.1, 1.0], atol=1e-5)
     assert scene["doors"].shape == (1, 4, 3) and scene["windows"].shape == (1, 4, 3)
     assert scene["classes"] == ("door", "window")
-    out = build_dataset("structured3d", str(root), "train")[0]  # train pipeline, color_mean 127.5
-    assert out["points"][:, 3:].min() < 0 < out["points"][:, 3:].max() <= 0.5 + 1e-6
+    out = build_dataset("structured3d", str(root), "train")[0]  # train pipeline: colours stay 0-255
+    assert 0 <= out["points"][:, 3:].min() and out["points"][:, 3:].max() <= 255 and out["points"][:, 3:].max() > 1
 
 
 def test_opening_boxes_min_size():

@@ -147,15 +147,6 @@ def test_sampling():
         T.sample_fraction(scene, np.random.default_rng(0), min_fraction=0)
 
 
-def test_normalize_color():
-    scene = _room()
-    out = T.normalize_color(scene)
-    np.testing.assert_allclose(out["points"][:, 3:], scene["points"][:, 3:] / 255.0, rtol=1e-6)
-    out = T.normalize_color(scene, color_mean=127.5)
-    np.testing.assert_allclose(out["points"][:, 3:], (scene["points"][:, 3:] - 127.5) / 255.0, rtol=1e-6)
-    assert out["points"].dtype == np.float32
-
-
 @pytest.mark.parametrize("dataset", ["scannet", "s3dis", "structured3d", "synthetic"])
 def test_train_pipeline_keeps_geometry(dataset):
     scene = _room()
@@ -164,7 +155,7 @@ def test_train_pipeline_keeps_geometry(dataset):
         out = pipe(scene, np.random.default_rng(seed))
         _check_geometry(out)
         assert out["points"].dtype == np.float32 and out["walls"].dtype == np.float32
-        assert np.abs(out["points"][:, 3:]).max() <= 1.0
+        assert out["points"][:, 3:].min() >= 0 and out["points"][:, 3:].max() <= 255
     if dataset == "s3dis":
         assert len(out["points"]) == 100000
     with pytest.raises(ValueError, match="unknown dataset"):
@@ -198,3 +189,14 @@ def test_dataset_seeding_and_collate():
     assert len(next(iter(loader))["boxes"]) == 2
     with pytest.raises(ValueError):
         collate([])
+
+
+@pytest.mark.parametrize("dataset", ["scannet", "s3dis", "structured3d", "synthetic"])
+def test_pipelines_keep_colours_in_0_255(dataset):
+    """Colour normalisation belongs to the model (tun3d.model.collate): a pipeline that also
+    normalised would feed the network rgb / 255^2."""
+    scene = _room()
+    rgb = {tuple(c) for c in scene["points"][:, 3:].tolist()}
+    for pipeline in (T.train_transform(dataset), T.test_transform(dataset)):
+        out = pipeline(scene, np.random.default_rng(1))
+        assert {tuple(c) for c in out["points"][:, 3:].tolist()} <= rgb

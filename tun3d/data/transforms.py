@@ -14,7 +14,7 @@ import numpy as np
 
 __all__ = [
     "POINT_KEYS", "QUAD_KEYS", "orient_walls", "orient_scene_walls", "sample_fraction",
-    "sample_count", "random_flip", "rotate_scale_translate", "normalize_color", "Pipeline",
+    "sample_count", "random_flip", "rotate_scale_translate", "Pipeline",
     "train_transform", "test_transform",
 ]
 
@@ -143,16 +143,6 @@ def rotate_scale_translate(scene, rng, rot_range=(-0.02, 0.02), scale_range=(0.9
     return _apply_affine(scene, xyz, boxes)
 
 
-def normalize_color(scene, rng=None, color_mean=None):
-    """rgb -> (rgb - color_mean) / 255 (NormalizePointsColor; color_mean None means 0)."""
-    out = _copy(scene)
-    rgb = out["points"][:, 3:6].astype(np.float32)
-    if color_mean is not None:
-        rgb = rgb - np.asarray(color_mean, dtype=np.float32)
-    out["points"] = np.concatenate([out["points"][:, :3], rgb / 255.0], axis=1).astype(np.float32)
-    return out
-
-
 class Pipeline:
     """Transforms applied in order: ``Pipeline([(fn, kwargs), ...])(scene, rng) -> scene``."""
 
@@ -176,7 +166,6 @@ _GEOMETRY = {
     "s3dis": {"rot_range": (0.0, 0.0), "scale_range": (0.95, 1.05), "translation_std": 0.1},
     "structured3d": {"rot_range": (-0.02, 0.02), "scale_range": (0.85, 1.15), "translation_std": 0.1},
 }
-_COLOR_MEAN = {"structured3d": 127.5}
 _KNOWN = ("scannet", "s3dis", "structured3d", "arkitscenes", "synthetic")
 
 
@@ -188,18 +177,19 @@ def _dataset_key(dataset):
 
 def train_transform(dataset):
     """The reference train pipeline of `dataset` (synthetic/arkitscenes use ScanNet's):
-    point sampling, flips, rotation/scale/translation, colour normalisation, wall orientation
-    around the sampled points' centroid (LayoutOrientation)."""
+    point sampling, flips, rotation/scale/translation, wall orientation around the sampled
+    points' centroid (LayoutOrientation). Colours stay 0-255: the model normalises them
+    (``(rgb - config.color_mean) / 255`` in ``tun3d.model.collate``, the one place for it)."""
     key = _dataset_key(dataset)
     return Pipeline([
         _SAMPLING.get(key, (sample_fraction, {"min_fraction": 0.33})),
         (random_flip, {"p_x": 0.5, "p_y": 0.5}),
         (rotate_scale_translate, _GEOMETRY[key]),
-        (normalize_color, {"color_mean": _COLOR_MEAN.get(key)}),
         (orient_scene_walls, {}),
     ])
 
 
 def test_transform(dataset):
-    """The reference test pipeline: all points, no augmentation, colour normalisation."""
-    return Pipeline([(normalize_color, {"color_mean": _COLOR_MEAN.get(_dataset_key(dataset))})])
+    """The reference test pipeline: all points, no augmentation (colours as for training)."""
+    _dataset_key(dataset)
+    return Pipeline([])
