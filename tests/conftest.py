@@ -32,3 +32,26 @@ def shared_data():
     if not os.path.isdir(path):
         pytest.skip("../shared/data is not present")
     return path
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch intra-op thread for the module: many tiny ops (sparse convs on small scenes,
+    alignment steps) run several times faster than with two threads on a 2-core box."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def tiny_model_path(tmp_path_factory):
+    """A random synthetic_small checkpoint keeping the top 3 detection locations (a random head
+    scores every class ~0.01, just over the threshold) and every wall candidate, so that every
+    output file has boxes and walls."""
+    from tun3d.model import TUN3D
+    from tun3d.model.configs import InferenceConfig
+    path = tmp_path_factory.mktemp("model") / "m.safetensors"
+    TUN3D.from_config("synthetic_small", test=InferenceConfig(nms_pre=3, score_thr_layout=0.0,
+                                                               nms_pre_layout=20)).save(path)
+    return str(path)

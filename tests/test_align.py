@@ -14,14 +14,7 @@ BOXES = [(np.array([3.6, 2.6, 0.0]), np.array([4.4, 3.6, 0.9])),
          (np.array([2.3, 3.2, 0.0]), np.array([2.9, 4.0, 1.8]))]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The alignment runs many tiny ops: one intra-op thread is faster (much faster on a busy
-    2-core box); restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _look(eye, target):

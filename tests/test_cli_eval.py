@@ -14,31 +14,20 @@ from eval.metrics import detection_map, layout_f1
 from tun3d.data.synthetic import SCANNET18, generate_scene
 from tun3d.io.export import from_json
 from tun3d.model import TUN3D
-from tun3d.model.configs import InferenceConfig
 
 SEED = 1_000_000  # eval.run's default first synthetic seed
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    """A random synthetic_small model keeping the top 3 detection locations (a random head scores
-    every class ~0.01, just over the threshold) and every wall candidate (walls in every output)."""
-    path = tmp_path_factory.mktemp("model") / "m.safetensors"
-    test = InferenceConfig(nms_pre=3, score_thr_layout=0.0, nms_pre_layout=20)
-    TUN3D.from_config("synthetic_small", test=test).save(path)
-    return str(path)
-
-
-def _run(model_path, out, *extra):
-    run.main(["--checkpoint", model_path, "--out", str(out), "--device", "cpu", *extra])
+def _run(tiny_model_path, out, *extra):
+    run.main(["--checkpoint", tiny_model_path, "--out", str(out), "--device", "cpu", *extra])
     with open(out / "metrics.json") as f:
         text = f.read()
     metrics = json.loads(text, parse_constant=lambda c: pytest.fail(f"metrics.json holds {c}"))
     return metrics, (out / "metrics.md").read_text()
 
 
-def test_points_modality_writes_metrics_table_and_predictions(model_path, tmp_path):
-    metrics, table = _run(model_path, tmp_path, "--modality", "points", "--scenes", "2")
+def test_points_modality_writes_metrics_table_and_predictions(tiny_model_path, tmp_path):
+    metrics, table = _run(tiny_model_path, tmp_path, "--modality", "points", "--scenes", "2")
     scenes = [generate_scene(SEED + i) for i in range(2)]
     assert metrics["n_scenes"] == 2 and metrics["modality"] == "points" and metrics["device"] == "cpu"
 
@@ -67,7 +56,7 @@ def test_points_modality_writes_metrics_table_and_predictions(model_path, tmp_pa
     assert set(metrics["timings_ms"]) == {"predict"} and metrics["timings_ms"]["predict"] > 0
 
     # one prediction file equals the model's own output on that scene
-    model = TUN3D.from_checkpoint(model_path)
+    model = TUN3D.from_checkpoint(tiny_model_path)
     direct = model.predict(scenes[0]["points"], dataset="synthetic")
     np.testing.assert_allclose(preds[0]["boxes"], direct["boxes"].numpy(), atol=1e-6)
     np.testing.assert_array_equal(preds[0]["labels"], direct["labels"].numpy())
@@ -87,20 +76,20 @@ def test_points_modality_writes_metrics_table_and_predictions(model_path, tmp_pa
     assert f"| predict (median ms/scene) | {metrics['timings_ms']['predict']:.1f} |" in lines
 
 
-def test_layout_metrics_are_left_out_with_a_note_without_gt_walls(model_path, tmp_path, monkeypatch):
+def test_layout_metrics_are_left_out_with_a_note_without_gt_walls(tiny_model_path, tmp_path, monkeypatch):
     import tun3d.data.synthetic as synthetic
     generate = synthetic.generate_scene
     monkeypatch.setattr(synthetic, "generate_scene", lambda seed: dict(
         generate(seed, max_points=20000), walls=np.zeros((0, 4, 3), np.float32)))
-    metrics, table = _run(model_path, tmp_path, "--scenes", "1")
+    metrics, table = _run(tiny_model_path, tmp_path, "--scenes", "1")
     assert not {"layout_precision", "layout_recall", "layout_f1"} & set(metrics)
     assert metrics["layout"] == "not evaluated: no scene has ground-truth walls"
     assert "| layout | not evaluated: no scene has ground-truth walls |" in table.splitlines()
     assert "layout f1" not in table
 
 
-def test_posed_modality_fuses_rendered_rgbd(model_path, tmp_path):
-    metrics, table = _run(model_path, tmp_path, "--modality", "posed", "--scenes", "1", "--frames", "3")
+def test_posed_modality_fuses_rendered_rgbd(tiny_model_path, tmp_path):
+    metrics, table = _run(tiny_model_path, tmp_path, "--modality", "posed", "--scenes", "1", "--frames", "3")
     name = generate_scene(SEED, with_points=False)["name"]
     assert metrics["modality"] == "posed" and metrics["n_scenes"] == 1
     assert set(metrics["timings_ms"]) == {"reconstruction", "predict"}
@@ -112,9 +101,9 @@ def test_posed_modality_fuses_rendered_rgbd(model_path, tmp_path):
     assert math.isfinite(metrics["mAP@0.25"]) and 0 <= metrics["layout_f1"] <= 1
 
 
-def test_unposed_without_dust3r_exits_with_a_message(model_path, tmp_path):
+def test_unposed_without_dust3r_exits_with_a_message(tiny_model_path, tmp_path):
     with pytest.raises(SystemExit) as exc:
-        run.main(["--modality", "unposed", "--scenes", "1", "--checkpoint", model_path, "--out", str(tmp_path)])
+        run.main(["--modality", "unposed", "--scenes", "1", "--checkpoint", tiny_model_path, "--out", str(tmp_path)])
     message = str(exc.value.code)
     assert message.startswith("error:") and "--dust3r PATH" in message and "unposed" in message
     assert not (tmp_path / "metrics.json").exists()
@@ -127,9 +116,9 @@ def test_unposed_without_dust3r_exits_with_a_message(model_path, tmp_path):
     (["--dataset", "scannet"], "needs --data-root"),
     (["--dataset", "scannet", "--data-root", "/nonexistent/tree"], "does not exist"),
 ])
-def test_bad_arguments_exit_with_a_message(model_path, tmp_path, args, phrase):
+def test_bad_arguments_exit_with_a_message(tiny_model_path, tmp_path, args, phrase):
     with pytest.raises(SystemExit) as exc:
-        run.main(["--checkpoint", model_path, "--out", str(tmp_path), *args])
+        run.main(["--checkpoint", tiny_model_path, "--out", str(tmp_path), *args])
     assert str(exc.value.code).startswith("error:") and phrase in str(exc.value.code)
 
 
@@ -144,10 +133,10 @@ def test_bad_checkpoints_exit_with_a_message(tmp_path):
     assert "cannot load checkpoint" in str(exc.value.code)
 
 
-def test_cli_error_prints_no_traceback(model_path, tmp_path):
+def test_cli_error_prints_no_traceback(tiny_model_path, tmp_path):
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-m", "eval.run", "--modality", "unposed", "--scenes", "1",
-                           "--checkpoint", model_path, "--out", str(tmp_path)],
+                           "--checkpoint", tiny_model_path, "--out", str(tmp_path)],
                           cwd=repo, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr and "error: the unposed modality needs" in proc.stderr

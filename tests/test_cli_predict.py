@@ -17,19 +17,8 @@ from tun3d.data.synthetic import SCANNET18, SCANNET_K, generate_scene, render_fr
 from tun3d.io.export import from_json
 from tun3d.io.spatiallm import parse_layout
 from tun3d.model import TUN3D
-from tun3d.model.configs import InferenceConfig
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    """A random synthetic_small model keeping the top 3 detection locations (a random head scores
-    every class ~0.01, just over the threshold) and every wall candidate (walls in every output)."""
-    path = tmp_path_factory.mktemp("model") / "m.safetensors"
-    test = InferenceConfig(nms_pre=3, score_thr_layout=0.0, nms_pre_layout=20)
-    TUN3D.from_config("synthetic_small", test=test).save(path)
-    return str(path)
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +26,8 @@ def scene():
     return generate_scene(3, max_points=20000)
 
 
-def _predict(model_path, out, *args, min_score="0"):
-    predict.main([*args, "--checkpoint", model_path, "--out", str(out), "--device", "cpu",
+def _predict(tiny_model_path, out, *args, min_score="0"):
+    predict.main([*args, "--checkpoint", tiny_model_path, "--out", str(out), "--device", "cpu",
                   "--min-score", min_score])
 
 
@@ -47,16 +36,16 @@ def _read_ply(path):
     return np.concatenate([np.asarray(pc.vertices), np.asarray(pc.colors)[:, :3]], 1)
 
 
-def _check_outputs(out, name, cloud, model_path=None):
+def _check_outputs(out, name, cloud, tiny_model_path=None):
     """All five files of scene `name` agree with each other, the PLY with `cloud` (the cloud the
-    model should have seen) and, given `model_path`, the JSON with model.predict(cloud)."""
+    model should have seen) and, given `tiny_model_path`, the JSON with model.predict(cloud)."""
     paths = predict.output_paths(str(out), name)
     assert all(os.path.isfile(p) for p in paths)
     json_path, txt_path, glb_path, ply_path, bev_path = paths
     pred = from_json(json_path)
     assert len(pred["boxes"]) and len(pred["walls"])        # every writer sees boxes and walls
-    if model_path is not None:
-        direct = TUN3D.from_checkpoint(model_path).predict(cloud)
+    if tiny_model_path is not None:
+        direct = TUN3D.from_checkpoint(tiny_model_path).predict(cloud)
         np.testing.assert_allclose(pred["boxes"], direct["boxes"].numpy(), atol=1e-6)
         np.testing.assert_array_equal(pred["labels"], direct["labels"].numpy())
         np.testing.assert_allclose(pred["scores"], direct["scores"].numpy(), atol=1e-6)
@@ -86,24 +75,24 @@ def _check_outputs(out, name, cloud, model_path=None):
     return pred
 
 
-def test_ply_point_cloud_end_to_end(model_path, scene, tmp_path, capsys):
+def test_ply_point_cloud_end_to_end(tiny_model_path, scene, tmp_path, capsys):
     path = tmp_path / "room.ply"
     colors = np.hstack([scene["points"][:, 3:].astype(np.uint8), np.full((len(scene["points"]), 1), 255, np.uint8)])
     trimesh.PointCloud(scene["points"][:, :3], colors=colors).export(path)
-    _predict(model_path, tmp_path / "out", str(path))
+    _predict(tiny_model_path, tmp_path / "out", str(path))
     out = capsys.readouterr().out
     assert "room:" in out and "wrote" in out and "assumed" not in out
     cloud = np.c_[scene["points"][:, :3], colors[:, :3]].astype(np.float32)  # PLY colours are uint8
-    pred = _check_outputs(tmp_path / "out", "room", cloud, model_path)
+    pred = _check_outputs(tmp_path / "out", "room", cloud, tiny_model_path)
     assert set(pred["class_names_of_boxes"]) <= set(SCANNET18)
 
 
-def test_min_score_filters_the_outputs(model_path, scene, tmp_path):
+def test_min_score_filters_the_outputs(tiny_model_path, scene, tmp_path):
     path = str(tmp_path / "scan.npy")
     np.save(path, scene["points"][::4])
-    direct = TUN3D.from_checkpoint(model_path).predict(scene["points"][::4])
+    direct = TUN3D.from_checkpoint(tiny_model_path).predict(scene["points"][::4])
     threshold = float(direct["scores"].median())
-    _predict(model_path, tmp_path / "out", path, min_score=str(threshold))
+    _predict(tiny_model_path, tmp_path / "out", path, min_score=str(threshold))
     pred = from_json(predict.output_paths(str(tmp_path / "out"), "scan")[0])
     assert len(pred["boxes"]) == int((direct["scores"] >= threshold).sum()) < len(direct["scores"])
     assert (pred["scores"] >= threshold).all()
@@ -111,7 +100,7 @@ def test_min_score_filters_the_outputs(model_path, scene, tmp_path):
 
 
 @pytest.mark.parametrize("ext", [".bin", ".npy", ".txt"])
-def test_array_point_cloud_formats(model_path, scene, tmp_path, ext):
+def test_array_point_cloud_formats(tiny_model_path, scene, tmp_path, ext):
     cloud = scene["points"][::4].copy()                     # 5000 points: quick
     path = str(tmp_path / f"scan{ext}")
     if ext == ".bin":
@@ -121,11 +110,11 @@ def test_array_point_cloud_formats(model_path, scene, tmp_path, ext):
         np.save(path, cloud[:, :3])                         # xyz only: grey 128 colours
     else:
         np.savetxt(path, cloud, fmt="%.9g")
-    _predict(model_path, tmp_path / "out", path)
+    _predict(tiny_model_path, tmp_path / "out", path)
     _check_outputs(tmp_path / "out", "scan", cloud)
 
 
-def test_posed_rgbd_folder_is_fused(model_path, scene, tmp_path, capsys):
+def test_posed_rgbd_folder_is_fused(tiny_model_path, scene, tmp_path, capsys):
     K = SCANNET_K.copy()
     K[:2] /= 4
     K[:2, 2] = (SCANNET_K[:2, 2] + 0.5) / 4 - 0.5              # 160 x 120 frames
@@ -133,7 +122,7 @@ def test_posed_rgbd_folder_is_fused(model_path, scene, tmp_path, capsys):
     frames = render_frames(scene, poses, K=K, size=(160, 120))
     folder = tmp_path / "scene0007_00"
     write_posed_images(str(folder), frames["color"], frames["depth"], poses, K=K)
-    _predict(model_path, tmp_path / "out", str(folder))
+    _predict(tiny_model_path, tmp_path / "out", str(folder))
     assert "TSDF fusion" in capsys.readouterr().out
     fused = _read_ply(tmp_path / "out" / "scene0007_00.ply")
     assert len(fused) > 500
@@ -144,8 +133,8 @@ def test_posed_rgbd_folder_is_fused(model_path, scene, tmp_path, capsys):
     _check_outputs(tmp_path / "out", "scene0007_00", fused)
 
 
-def test_demo(model_path, tmp_path, capsys):
-    _predict(model_path, tmp_path, "--demo", "--seed", "5")
+def test_demo(tiny_model_path, tmp_path, capsys):
+    _predict(tiny_model_path, tmp_path, "--demo", "--seed", "5")
     demo = generate_scene(5)
     assert f"demo: generated synthetic room {demo['name']}" in capsys.readouterr().out
     _check_outputs(tmp_path, demo["name"], demo["points"])
@@ -168,8 +157,8 @@ def _exit_message(args):
     return message
 
 
-def test_bad_inputs_exit_with_a_message(model_path, tmp_path):
-    out = ["--checkpoint", model_path, "--out", str(tmp_path / "out")]
+def test_bad_inputs_exit_with_a_message(tiny_model_path, tmp_path):
+    out = ["--checkpoint", tiny_model_path, "--out", str(tmp_path / "out")]
     assert "does not exist" in _exit_message([str(tmp_path / "missing.ply"), *out])
     (tmp_path / "room.obj").write_text("v 0 0 0\n")
     assert "unknown point-cloud extension '.obj'" in _exit_message([str(tmp_path / "room.obj"), *out])
@@ -201,7 +190,7 @@ def test_bad_inputs_exit_with_a_message(model_path, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_bad_checkpoint_device_and_overwrite(model_path, scene, tmp_path):
+def test_bad_checkpoint_device_and_overwrite(tiny_model_path, scene, tmp_path):
     cloud = tmp_path / "room.npy"
     np.save(cloud, scene["points"][:100])
     junk = tmp_path / "junk.safetensors"
@@ -209,10 +198,10 @@ def test_bad_checkpoint_device_and_overwrite(model_path, scene, tmp_path):
     out = ["--out", str(tmp_path / "o")]
     assert "cannot load checkpoint" in _exit_message([str(cloud), "--checkpoint", str(junk), *out])
     assert "not found" in _exit_message([str(cloud), "--checkpoint", str(tmp_path / "none"), *out])
-    assert "--device" in _exit_message([str(cloud), "--device", "tpu", "--checkpoint", model_path])
+    assert "--device" in _exit_message([str(cloud), "--device", "tpu", "--checkpoint", tiny_model_path])
     ply = tmp_path / "scan.ply"
     trimesh.PointCloud(scene["points"][:100, :3]).export(ply)
-    message = _exit_message([str(ply), "--checkpoint", model_path, "--out", str(tmp_path)])
+    message = _exit_message([str(ply), "--checkpoint", tiny_model_path, "--out", str(tmp_path)])
     assert "would overwrite the input" in message
 
 

@@ -68,15 +68,6 @@ def _recalibrate_batchnorm(model, scenes, passes=3):
             model(scenes)
 
 
-@pytest.fixture
-def one_thread():
-    """Small sparse ops run ~3x faster on one torch thread than on two (measured on the 2-core box)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_overfit_one_room(one_thread):
     torch.manual_seed(0)
     scene = hand_built_room()

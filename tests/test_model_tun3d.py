@@ -12,13 +12,7 @@ TINY = dict(backbone_planes=(16, 32, 32, 32), backbone_blocks=(1, 1, 1, 1), neck
 KEYS = ("name", "points", "boxes", "labels", "walls", "classes")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small sparse ops run ~3x faster on one torch thread than on two (measured on the 2-core box)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

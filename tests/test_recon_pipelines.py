@@ -12,14 +12,7 @@ from tun3d.recon.dust3r import DUSt3R
 
 from test_align import BOXES, ROOM, _predictions, _scene  # synthetic room, analytic depth
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The alignment runs many tiny ops: one intra-op thread is faster (much faster on a busy
-    2-core box); restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 SIZE = (5.0, 4.0, 2.7)

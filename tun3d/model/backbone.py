@@ -5,7 +5,18 @@ from torch import nn
 
 from kernels.sparse import BatchNorm, Conv3d, MaxPool3d, ReLU, SparseTensor
 
-__all__ = ["BasicBlock", "MinkResNet"]
+__all__ = ["BasicBlock", "MinkResNet", "init_convs_and_norms"]
+
+
+def init_convs_and_norms(module: nn.Module) -> None:
+    """MinkowskiEngine / mmdet3d init of every sparse conv and norm inside ``module``: kaiming
+    normal (fan_out, relu) conv kernels, BatchNorm weight 1 and bias 0."""
+    for m in module.modules():
+        if isinstance(m, Conv3d):
+            nn.init.kaiming_normal_(m.kernel, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, BatchNorm):
+            nn.init.ones_(m.bn.weight)
+            nn.init.zeros_(m.bn.bias)
 
 
 class BasicBlock(nn.Module):
@@ -56,12 +67,7 @@ class MinkResNet(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        for m in self.modules():
-            if isinstance(m, Conv3d):
-                nn.init.kaiming_normal_(m.kernel, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, BatchNorm):
-                nn.init.ones_(m.bn.weight)
-                nn.init.zeros_(m.bn.bias)
+        init_convs_and_norms(self)
 
     def forward(self, x: SparseTensor) -> list:
         """x: input voxels (stride 1) -> the 4 stage outputs."""

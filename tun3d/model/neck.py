@@ -7,6 +7,8 @@ from torch import nn
 
 from kernels.sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU
 
+from .backbone import init_convs_and_norms
+
 __all__ = ["TR3DNeck"]
 
 
@@ -40,15 +42,11 @@ class TR3DNeck(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
+        init_convs_and_norms(self)
         for m in self.modules():
             if isinstance(m, ConvTranspose3d):
                 bound = 1.0 / math.sqrt(m.kernel.shape[0] * m.out_channels)
                 nn.init.uniform_(m.kernel, -bound, bound)
-            elif isinstance(m, Conv3d):
-                nn.init.kaiming_normal_(m.kernel, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, BatchNorm):
-                nn.init.ones_(m.bn.weight)
-                nn.init.zeros_(m.bn.bias)
 
     def forward(self, stages: list) -> list:
         _, l2, l3, l4 = stages
