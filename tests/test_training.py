@@ -2,6 +2,7 @@
 import json
 import os
 
+import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
@@ -83,3 +84,29 @@ def test_ddp_gloo_matches_one_process(tmp_path):
     assert single.keys() == ddp.keys() and len(single) > 10
     for name in single:
         torch.testing.assert_close(ddp[name], single[name], rtol=1e-4, atol=1e-6, msg=name)
+
+
+def _eval_worker(rank, world, init_file, model_file, out_file):
+    from eval.run import evaluate_scenes
+    from tun3d.data.synthetic import SCANNET18
+    from tun3d.model import TUN3D
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    metrics = evaluate_scenes(TUN3D.from_checkpoint(model_file), _scenes(), SCANNET18,
+                              rank=rank, world=world, progress=False)
+    if rank == 0:
+        torch.save(metrics, out_file)
+    dist.destroy_process_group()
+
+
+def test_distributed_evaluation_matches_one_process(tmp_path, tiny_model_path):
+    """Two gloo ranks, one scene each, merge into the metrics of one process over both scenes."""
+    from eval.run import evaluate_scenes
+    from tun3d.data.synthetic import SCANNET18
+    from tun3d.model import TUN3D
+    out_file = str(tmp_path / "metrics.pt")
+    mp.spawn(_eval_worker, args=(2, str(tmp_path / "init"), tiny_model_path, out_file), nprocs=2, join=True)
+    merged = torch.load(out_file, weights_only=False)
+    single = evaluate_scenes(TUN3D.from_checkpoint(tiny_model_path), _scenes(), SCANNET18, progress=False)
+    assert merged["n_scenes"] == single["n_scenes"] == 2
+    for key in ("mAP@0.25", "mAP@0.5", "AP@0.25", "AP@0.5", "layout_f1"):
+        np.testing.assert_equal(merged[key], single[key], err_msg=key)  # NaN AP (no GT) == NaN
