@@ -51,6 +51,14 @@ def test_missing_data_root_is_a_clear_error(tmp_path):
         run.main(["scannet", "--data-root", str(tmp_path / "nowhere"), "--out", str(tmp_path)])
 
 
+def test_bad_config_override_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="bogus"):
+        run.main(TINY + ["--out", str(tmp_path), "--set", "bogus=1"])
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        run.main(TINY + ["--out", str(tmp_path), "--set", "wall_param"])
+    assert not os.path.exists(tmp_path / "synthetic-data")  # checked before any data is made
+
+
 def _scenes():
     from tun3d.data.synthetic import generate_scene
     return [generate_scene(seed, max_points=8000) for seed in (3, 4)]

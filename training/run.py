@@ -194,17 +194,25 @@ def main(argv=None):
     torch.manual_seed(args.seed + ddp.rank)
     out = args.out or os.path.join("runs", args.dataset)
     os.makedirs(out, exist_ok=True)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            sys.exit(f"error: --set takes KEY=VALUE, got {item!r}")
+        try:
+            overrides[key] = json.loads(value)  # numbers, lists, true/false
+        except json.JSONDecodeError:
+            overrides[key] = value  # plain strings such as wall_param=4x3d
+    try:
+        model = TUN3D.from_config(args.config or RECIPES[args.dataset][0], **overrides).to(ddp.device)
+    except (TypeError, ValueError, KeyError) as err:
+        sys.exit(f"error: bad model config override {overrides}: {err}")
     if ddp.main:
         roots = data_roots(args, out)
     if ddp.world > 1:
         dist.barrier()
     roots = data_roots(args, out) if not ddp.main else roots
 
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = json.loads(value) if value[:1] in "[{0123456789-tf" else value
-    model = TUN3D.from_config(args.config or RECIPES[args.dataset][0], **overrides).to(ddp.device)
     loader, sampler, train_sets, val_sets = build_loaders(args, roots, ddp)
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
