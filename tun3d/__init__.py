@@ -2,10 +2,8 @@
 
 ``tun3d.TUN3D`` (the network, ``tun3d.model.tun3d``) is imported lazily on first use.
 """
+from tun3d.lazy import lazy_getattr
 
-
-def __getattr__(name):
-    if name == "TUN3D":
-        from .model.tun3d import TUN3D
-        return TUN3D
-    raise AttributeError(f"module 'tun3d' has no attribute {name!r}")
+_EXPORTS = {"TUN3D": "tun3d.model.tun3d"}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_getattr("tun3d", _EXPORTS)

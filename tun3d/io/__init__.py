@@ -2,7 +2,7 @@
 
 Names are imported lazily, so `tun3d.io.spatiallm` or `tun3d.io.arrays` do not pull in trimesh/OpenCV.
 """
-from importlib import import_module
+from tun3d.lazy import lazy_getattr
 
 _EXPORTS = {
     "to_json": "tun3d.io.export", "from_json": "tun3d.io.export", "write_ply": "tun3d.io.export",
@@ -13,8 +13,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'tun3d.io' has no attribute {name!r}")
-    return getattr(import_module(module), name)
+__getattr__ = lazy_getattr("tun3d.io", _EXPORTS)

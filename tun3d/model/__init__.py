@@ -2,7 +2,7 @@
 
 Names are imported lazily so that ``import tun3d.model`` stays cheap.
 """
-from importlib import import_module
+from tun3d.lazy import lazy_getattr
 
 _EXPORTS = {
     "TUN3D": "tun3d.model.tun3d",
@@ -18,8 +18,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'tun3d.model' has no attribute {name!r}")
-    return getattr(import_module(module), name)
+__getattr__ = lazy_getattr("tun3d.model", _EXPORTS)
