@@ -59,6 +59,20 @@ def test_bad_config_override_is_a_clear_error(tmp_path):
     assert not os.path.exists(tmp_path / "synthetic-data")  # checked before any data is made
 
 
+def test_each_epoch_draws_new_augmentations(tmp_path):
+    """With dataloader workers, epoch e's scenes come from set_epoch(e), not from epoch 0 again."""
+    args = run.parse_args(TINY + ["--workers", "1", "--out", str(tmp_path), "--synthetic-points", "3000"])
+    roots = run.data_roots(args, str(tmp_path))
+    loader, sampler, train_sets, _ = run.build_loaders(args, roots, run.Dist("cpu"))
+    seen = []
+    for epoch in range(2):
+        run.set_epoch(loader, sampler, train_sets, epoch)
+        seen.append({s["name"]: s["points"] for batch in loader for s in batch})
+    assert seen[0].keys() == seen[1].keys()
+    for name in seen[0]:
+        assert not np.array_equal(seen[0][name], seen[1][name])
+
+
 def _scenes():
     from tun3d.data.synthetic import generate_scene
     return [generate_scene(seed, max_points=8000) for seed in (3, 4)]
