@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from kernels.runtime import check_positive, check_tensor, launch, warp, warp_device
+from kernels.runtime import check_positive, check_tensor, launch, small_matrix, warp, warp_device
 
 __all__ = ["RayCaster", "render"]
 
@@ -108,18 +108,6 @@ def _as_tensor(name, value, device, dtype):
     return value.to(device=device if device is not None else value.device, dtype=dtype).contiguous()
 
 
-def _small_matrix(name, value, shape) -> np.ndarray:
-    """A small camera matrix as float64 numpy (read on the host; it is a handful of numbers)."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    value = np.asarray(value, dtype=np.float64)
-    if value.shape != shape:
-        raise ValueError(f"{name} must have shape {list(shape)}, got {list(value.shape)}")
-    if not np.isfinite(value).all():
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return value
-
-
 class RayCaster:
     """A triangle mesh with a BVH, built once, for rendering and ray queries.
 
@@ -170,8 +158,8 @@ class RayCaster:
             dict ``depth`` [H,W] float32 z-depth (0 = no hit), ``color`` [H,W,3] uint8,
             ``face_id`` [H,W] int32 (-1 = no hit), on the caster's device.
         """
-        K = _small_matrix("K", K, (3, 3))
-        pose = _small_matrix("cam2world", cam2world, (4, 4))
+        K = small_matrix("K", K, (3, 3))
+        pose = small_matrix("cam2world", cam2world, (4, 4))
         width, height = int(width), int(height)
         if width <= 0 or height <= 0:
             raise ValueError(f"width and height must be positive, got {width}x{height}")

@@ -14,11 +14,12 @@ import os
 import tempfile
 from typing import Iterable, Sequence
 
+import numpy as np
 import torch
 
 __all__ = [
     "warp", "taichi", "warp_device", "to_warp", "launch",
-    "check_tensor", "check_same_device", "check_positive",
+    "check_tensor", "check_same_device", "check_positive", "small_matrix",
 ]
 
 _warp_module = None
@@ -163,4 +164,21 @@ def check_positive(name: str, value: float) -> float:
         raise TypeError(f"{name} must be a number, got {type(value).__name__}") from None
     if not value > 0 or value == float("inf"):
         raise ValueError(f"{name} must be a positive finite number, got {value}")
+    return value
+
+
+def small_matrix(name: str, value, shape) -> np.ndarray:
+    """A small parameter matrix (intrinsics, a pose; torch on any device or numpy) as a finite
+    float64 numpy array of ``shape``: it is read on the host, being a handful of numbers."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().double().numpy()
+    elif not isinstance(value, np.ndarray):
+        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
+    if value.shape != shape:
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(value.shape)}")
+    if not np.issubdtype(value.dtype, np.number):
+        raise TypeError(f"{name} must be numeric, got {value.dtype}")
+    value = value.astype(np.float64)
+    if not np.isfinite(value).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
     return value

@@ -26,7 +26,7 @@ import warnings
 import numpy as np
 import torch
 
-from .runtime import check_positive, check_tensor, launch, warp
+from .runtime import check_positive, check_tensor, launch, small_matrix, warp
 from .hashing import hash_slot
 
 wp = warp()
@@ -332,22 +332,6 @@ def _as_tensor(name: str, value, device: torch.device) -> torch.Tensor:
     raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
 
 
-def _small_matrix(name: str, value, shape) -> np.ndarray:
-    """A small parameter matrix (any device) as a finite float64 numpy array of ``shape``."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().double().numpy()
-    elif not isinstance(value, np.ndarray):
-        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
-    if value.shape != shape:
-        raise ValueError(f"{name} must have shape {list(shape)}, got {list(value.shape)}")
-    if not np.issubdtype(value.dtype, np.number):
-        raise TypeError(f"{name} must be numeric, got {value.dtype}")
-    value = value.astype(np.float64)
-    if not np.isfinite(value).all():
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return value
-
-
 class TSDFVolume:
     """Sparse TSDF volume with colour, fused from posed RGB-D frames.
 
@@ -499,8 +483,8 @@ class TSDFVolume:
         if tuple(color.shape[:2]) != tuple(depth.shape):
             raise ValueError(f"color is {tuple(color.shape[:2])} pixels but depth is {tuple(depth.shape)}")
         depth_trunc = check_positive("depth_trunc", depth_trunc)
-        K = _small_matrix("K", K, (3, 3))
-        pose = _small_matrix("cam2world", cam2world, (4, 4))
+        K = small_matrix("K", K, (3, 3))
+        pose = small_matrix("cam2world", cam2world, (4, 4))
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 or K[1, 0] != 0 or not np.allclose(K[2], [0, 0, 1]):
             raise ValueError(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}")
         rot = pose[:3, :3]
