@@ -32,10 +32,12 @@ def test_train_checkpoint_resume(tmp_path):
     assert state["step"] == 4 and state["epoch"] == 1  # epoch 0 finished (3 steps), epoch 1 was cut
     assert os.path.isfile(os.path.join(out, "model.safetensors"))
 
-    run.main(TINY + data + ["--epochs", "2", "--repeat", "3", "--milestones", "100", "--lr", "3e-3",
+    # resumed with the milestone moved to epoch 1: the redone epoch runs at lr x0.1
+    run.main(TINY + data + ["--epochs", "2", "--repeat", "3", "--milestones", "1", "--lr", "3e-3",
                             "--resume"])
     steps = [r for r in _log(out) if "loss" in r]
     assert [r["step"] for r in steps][4:] == [5, 6, 7]  # epoch 1 redone in full after the cut
+    assert [r["lr"] for r in steps] == pytest.approx([3e-3] * 4 + [3e-4] * 3)
     assert steps[-1]["loss"] < steps[0]["loss"]
 
 

@@ -13,6 +13,7 @@ gloo on CPU), shards the data, synchronises BatchNorm and lets rank 0 alone writ
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import json
 import math
@@ -51,7 +52,7 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None, help="run folder (default runs/<dataset>)")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--milestones", type=int, nargs="*", default=[8, 11],
-                   help="epochs at which the learning rate is multiplied by 0.1")
+                   help="epochs at which the learning rate is multiplied by 0.1 (may change on --resume)")
     p.add_argument("--batch-size", type=int, default=16, help="scenes per step (global, over all ranks)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=1e-4)
@@ -229,6 +230,11 @@ def main(argv=None):
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, step = state["epoch"], state["step"]
+        # the command line defines the schedule: a resumed run may move its milestones
+        scheduler.milestones = collections.Counter(args.milestones)
+        decays = sum(m <= scheduler.last_epoch for m in args.milestones)
+        for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs):
+            group["lr"] = base_lr * 0.1 ** decays
 
     net = model
     if ddp.world > 1:
