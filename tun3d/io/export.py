@@ -3,6 +3,7 @@
 All inputs are in the project frame (metres, z up, floor at z = 0); boxes are axis-aligned
 (cx, cy, cz, dx, dy, dz), walls are quads [W,4,3] = [a_bottom, b_bottom, a_top, b_top].
 """
+import functools
 import json
 import os
 
@@ -113,23 +114,33 @@ def write_ply(path, points):
         f.write(data.tobytes())
 
 
+@functools.cache
+def _unit_cube():
+    """Vertices [8,3] (corners at +-0.5) and outward faces [12,3] of a unit cube."""
+    cube = trimesh.creation.box()
+    return np.asarray(cube.vertices), np.asarray(cube.faces)
+
+
 def box_wireframe(box, thickness=0.02):
     """Trimesh of an AABB (cx,cy,cz,dx,dy,dz)'s 12 edges as thin square prisms (12 x 8 vertices,
     12 x 12 triangles), `thickness` metres wide."""
     c, half = np.asarray(box[:3], dtype=np.float64), np.asarray(box[3:], dtype=np.float64) / 2
-    prisms = []
+    centres, extents = [], []
     for axis in range(3):
-        extents = np.full(3, thickness)
-        extents[axis] = 2 * half[axis] + thickness
         others = [a for a in range(3) if a != axis]
         for s0 in (-1, 1):
             for s1 in (-1, 1):
                 centre = c.copy()
                 centre[others[0]] += s0 * half[others[0]]
                 centre[others[1]] += s1 * half[others[1]]
-                prisms.append(trimesh.creation.box(extents=extents,
-                                                   transform=trimesh.transformations.translation_matrix(centre)))
-    return trimesh.util.concatenate(prisms)
+                extent = np.full(3, thickness)
+                extent[axis] = 2 * half[axis] + thickness
+                centres.append(centre)
+                extents.append(extent)
+    cube_vertices, cube_faces = _unit_cube()
+    vertices = cube_vertices[None] * np.array(extents)[:, None] + np.array(centres)[:, None]  # [12,8,3]
+    faces = cube_faces[None] + 8 * np.arange(12)[:, None, None]                              # [12,12,3]
+    return trimesh.Trimesh(vertices=vertices.reshape(-1, 3), faces=faces.reshape(-1, 3), process=False)
 
 
 def quad_mesh(quads):
