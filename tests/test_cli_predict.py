@@ -133,11 +133,18 @@ def test_posed_rgbd_folder_is_fused(tiny_model_path, scene, tmp_path, capsys):
     _check_outputs(tmp_path / "out", "scene0007_00", fused)
 
 
-def test_demo(tiny_model_path, tmp_path, capsys):
+def test_demo(tiny_model_path, tmp_path, capsys, monkeypatch):
+    from tun3d.io import plots
+    drawn = {}
+    bev_png = plots.bev_png
+    monkeypatch.setattr(plots, "bev_png", lambda *a, gt=None, **k: drawn.update(gt=gt) or bev_png(*a, gt=gt, **k))
     _predict(tiny_model_path, tmp_path, "--demo", "--seed", "5")
     demo = generate_scene(5)
     assert f"demo: generated synthetic room {demo['name']}" in capsys.readouterr().out
     _check_outputs(tmp_path, demo["name"], demo["points"])
+    # the BEV shows the room's ground truth under the prediction
+    for key in ("boxes", "labels", "walls"):
+        np.testing.assert_array_equal(drawn["gt"][key], demo[key])
 
 
 def test_demo_with_the_shipped_model(tmp_path):

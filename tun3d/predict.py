@@ -204,8 +204,9 @@ def reconstruct_video(path: str, dust3r: str | None, n_frames: int, device="cpu"
     return _dust3r_points(frames, dust3r, n_frames, device)
 
 
-def load_input(args, device="cpu") -> tuple[str, np.ndarray]:
-    """(scene name, float32 [N,6] cloud, as read) from whatever INPUT is."""
+def load_input(args, device="cpu") -> tuple[str, np.ndarray, dict | None]:
+    """(scene name, float32 [N,6] cloud as read, ground truth) from whatever INPUT is; the ground
+    truth (dict with boxes, labels, walls, in the cloud's frame) is known only for ``--demo``."""
     if args.demo and args.input is not None:
         raise ValueError("give either an INPUT or --demo, not both")
     if args.frames < 1:
@@ -215,7 +216,7 @@ def load_input(args, device="cpu") -> tuple[str, np.ndarray]:
         scene = generate_scene(args.seed)
         print(f"demo: generated synthetic room {scene['name']} ({len(scene['points'])} points, "
               f"{len(scene['boxes'])} objects, {len(scene['walls'])} walls)")
-        return scene["name"], scene["points"]
+        return scene["name"], scene["points"], {k: scene[k] for k in ("boxes", "labels", "walls")}
     path = args.input
     if path is None:
         raise ValueError("give an INPUT (point cloud, image folder or video) or --demo")
@@ -225,11 +226,11 @@ def load_input(args, device="cpu") -> tuple[str, np.ndarray]:
     ext = os.path.splitext(path)[1].lower()
     if os.path.isdir(path):
         print(f"reconstructing {path} ...")
-        return name, reconstruct_folder(path, dust3r=args.dust3r, n_frames=args.frames, device=device)
+        return name, reconstruct_folder(path, dust3r=args.dust3r, n_frames=args.frames, device=device), None
     if ext in VIDEO_EXTENSIONS:
         print(f"reconstructing video {path} ...")
-        return name, reconstruct_video(path, dust3r=args.dust3r, n_frames=args.frames, device=device)
-    return name, read_point_cloud(path)
+        return name, reconstruct_video(path, dust3r=args.dust3r, n_frames=args.frames, device=device), None
+    return name, read_point_cloud(path), None
 
 
 OUTPUT_SUFFIXES = (".json", ".txt", ".glb", ".ply", "_bev.png")
@@ -240,7 +241,9 @@ def output_paths(out_dir: str, name: str) -> list:
     return [os.path.join(out_dir, name + suffix) for suffix in OUTPUT_SUFFIXES]
 
 
-def write_outputs(out_dir, name, cloud, pred, class_names) -> list:
+def write_outputs(out_dir, name, cloud, pred, class_names, gt=None) -> list:
+    """Write every output of ``OUTPUT_SUFFIXES``; the BEV draws ``gt`` (boxes, labels, walls)
+    underneath the prediction when given. Returns the paths."""
     from tun3d.io.export import to_json, write_ply, write_scene_glb
     from tun3d.io.plots import bev_png
     from tun3d.io.spatiallm import format_layout
@@ -251,7 +254,7 @@ def write_outputs(out_dir, name, cloud, pred, class_names) -> list:
         f.write(format_layout(pred["walls"], pred["boxes"], pred["labels"], class_names))
     write_scene_glb(glb_path, cloud, pred["boxes"], pred["labels"], pred["walls"], class_names)
     write_ply(ply_path, cloud)
-    bev_png(bev_path, cloud, pred["boxes"], pred["labels"], pred["walls"], class_names)
+    bev_png(bev_path, cloud, pred["boxes"], pred["labels"], pred["walls"], class_names, gt=gt)
     return paths
 
 
@@ -285,8 +288,9 @@ def main(argv=None):
             sys.exit(f"error: writing the outputs to {args.out!r} would overwrite the input {args.input!r}; "
                      "choose another --out")
     try:
-        name, cloud = load_input(args, device)
-        cloud = check_units_and_floor(cloud, args.align, args.scale)
+        name, cloud, gt = load_input(args, device)
+        # the demo room is generated in the project frame: aligning it could only move it off its GT
+        cloud = check_units_and_floor(cloud, "none" if args.demo else args.align, args.scale)
     except (FileNotFoundError, ValueError) as err:
         sys.exit(f"error: {err}")
     model = load_model(args.checkpoint, device)
@@ -298,7 +302,7 @@ def main(argv=None):
     confident = pred["scores"] >= args.min_score
     for key in ("boxes", "scores", "labels"):
         pred[key] = pred[key][confident]
-    files = write_outputs(args.out, name, cloud, pred, class_names)
+    files = write_outputs(args.out, name, cloud, pred, class_names, gt)
     print(f"{name}: {len(pred['boxes'])} objects, {len(pred['walls'])} walls in {seconds * 1e3:.0f} ms on {device}")
     for label in np.unique(pred["labels"]).tolist():
         print(f"  {class_names[label]}: {int((pred['labels'] == label).sum())}")
