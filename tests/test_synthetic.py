@@ -9,8 +9,8 @@ import pytest
 import shapely
 
 from tun3d.data.dataset import build_dataset
-from tun3d.data.synthetic import (SCANNET18, SCANNET_K, ensure_synthetic_tree, generate_scene,
-                                  render_frames, trajectory, write_scannet_tree)
+from tun3d.data.synthetic import (OUTSIDE_COLOR, SCANNET18, SCANNET_K, ensure_synthetic_tree, generate_scene,
+                                  look_pose, render_frames, trajectory, write_scannet_tree)
 from tun3d.data.synthetic.__main__ import main as cli_main
 from tun3d.data.synthetic.mesh import KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KIND_WALL
 
@@ -41,6 +41,9 @@ def test_keys_types_and_counts(scenes):
         assert s["walls"].dtype == np.float32 and s["walls"].shape[1:] == (4, 3)
         assert s["horizontal"].shape == (2, 4, 3)
         assert s["n_quads_eval"] == len(s["walls"]) + 2
+        o = len(s["openings"])
+        assert s["openings"].dtype == np.float32 and s["openings"].shape == (o, 4, 3)
+        assert s["opening_wall"].shape == s["opening_instance"].shape == (o,)
         assert s["classes"] == SCANNET18 and np.all((0 <= s["labels"]) & (s["labels"] < 18))
         assert s["instance_mask"].shape == (n,) and s["semantic_mask"].shape == (n,)
         assert np.all((s["points"][:, 3:] >= 0) & (s["points"][:, 3:] <= 255))
@@ -122,6 +125,56 @@ def test_walls_floor_ceiling_lie_on_their_points(scenes):
         assert shapely.contains_xy(room, xyz[:, 0], xyz[:, 1]).all()
 
 
+def test_doors_and_windows_are_openings_in_the_walls(scenes):
+    for s in scenes:
+        xyz, inst = s["points"][:, :3].astype(np.float64), s["instance_mask"]
+        kind = s["face_kind"][s["point_face"]]
+        names = [SCANNET18[k] for k in s["labels"]]
+        walls, boxes = s["walls"].astype(np.float64), s["boxes"].astype(np.float64)
+        # every door and window box has its opening, every opening belongs to a door or window
+        assert sorted(i for i in s["opening_instance"] if i >= 0) == \
+            [i for i, n in enumerate(names) if n in ("door", "window")]
+        cut = 0.0
+        for op, w, i in zip(s["openings"].astype(np.float64), s["opening_wall"], s["opening_instance"]):
+            a, t = op[0, :2], op[1, :2] - op[0, :2]
+            length = np.linalg.norm(t)
+            t /= length
+            n = np.array([t[1], -t[0]])  # into the room
+            z0, z1 = op[0, 2], op[2, 2]
+            np.testing.assert_allclose(op[2:, :2], op[:2, :2])
+            np.testing.assert_allclose(op[1, 2], z0)
+            np.testing.assert_allclose(op[3, 2], z1)
+            cut += length * (z1 - z0)
+            # the opening lies on its wall, inside the wall's rectangle
+            wa, wb = walls[w, 0, :2], walls[w, 1, :2]
+            for p in op[:2, :2]:
+                d, r = wb - wa, p - wa
+                assert abs(d[0] * r[1] - d[1] * r[0]) / np.linalg.norm(d) < 1e-5
+                assert -1e-5 < (p - wa) @ (wb - wa) / np.linalg.norm(wb - wa) < np.linalg.norm(wb - wa) + 1e-5
+            assert z0 >= 0 and z1 < s["height"]
+            # no wall point in the hole; near its plane only the door's (window's) own points
+            rel = xyz[:, :2] - a
+            along, off = rel @ t, rel @ n
+            hole = ((along > TOL) & (along < length - TOL) & (xyz[:, 2] > z0 + TOL) & (xyz[:, 2] < z1 - TOL)
+                    & (np.abs(off) < 0.01))
+            assert not np.any(hole & (kind == KIND_WALL)), (s["name"], w)
+            assert np.all(inst[hole] == i), (s["name"], np.unique(inst[hole]))
+            if i < 0:
+                continue
+            # the object's box spans its opening and stands on the wall, on the room side
+            lo, hi = boxes[i, :3] - boxes[i, 3:] / 2, boxes[i, :3] + boxes[i, 3:] / 2
+            assert np.all(op >= lo - 1e-5) and np.all(op <= hi + 1e-5)
+            k = int(np.argmax(np.abs(n)))  # walls with openings are axis-aligned
+            wall_side = lo[k] if n[k] > 0 else hi[k]
+            assert abs(wall_side - a[k]) < 1e-5 and boxes[i, 3 + k] > 0.01
+            # casing (frame) on both sides of the opening
+            assert np.all(boxes[i, 3 + 1 - k] > length + 0.07)
+        # the wall mesh is the wall rectangles less the openings
+        wall_area = np.sum(np.linalg.norm(walls[:, 1, :2] - walls[:, 0, :2], axis=1) * s["height"])
+        mesh_area = s["mesh"].area_faces[s["face_kind"] == KIND_WALL].sum()
+        assert np.isclose(mesh_area, wall_area - cut, rtol=1e-6), (s["name"], mesh_area, wall_area, cut)
+
+
 def test_wall_quads_follow_the_conventions(scenes):
     for s in scenes:
         walls = s["walls"].astype(np.float64)
@@ -166,8 +219,11 @@ def test_sizes_and_placement_are_plausible(scenes):
                 assert 0.7 <= box[5] <= 1.0
             if name in ("table", "desk"):
                 assert 0.69 <= box[5] <= 0.79
-            if name == "door":
-                assert 1.99 <= box[5] <= 2.16 and min(box[3], box[4]) <= 0.051
+            if name == "door":  # casing and leaf: closed (thin) or open by 90 degrees (deep)
+                assert 2.04 <= box[5] <= 2.24 and (min(box[3], box[4]) <= 0.046
+                                                   or 0.78 <= min(box[3], box[4]) <= 1.0)
+            if name == "window":  # frame and sill board, 0.73-1.0 m above the floor
+                assert 0.7 <= box[2] - box[5] / 2 <= 1.0 and min(box[3], box[4]) <= 0.18 + 1e-6
 
 
 def test_reproducible_and_knobs():
@@ -211,17 +267,42 @@ def test_trajectory_walks_the_room(scenes):
     np.testing.assert_array_equal(poses, trajectory(s, 30, seed=5))
 
 
+def _through_openings(scene, eye, dirs):
+    """Rays eye [3] + s dirs [R,3] (s > 0) that pass through one of the scene's openings -> bool [R]."""
+    out = np.zeros(len(dirs), bool)
+    for op in scene["openings"].astype(np.float64):
+        a, t = op[0], op[1] - op[0]
+        length = np.linalg.norm(t)
+        t /= length
+        n = np.array([t[1], -t[0], 0.0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((a - eye) @ n) / (dirs @ n)
+        hit = eye + s[:, None] * dirs
+        along = (hit - a) @ t
+        out |= ((s > 0) & (along >= -1e-3) & (along <= length + 1e-3)
+                & (hit[:, 2] >= op[0, 2] - 1e-3) & (hit[:, 2] <= op[2, 2] + 1e-3))
+    return out
+
+
 def test_rendered_frames_project_back_onto_the_scene(scenes):
     s = scenes[1]
     poses = trajectory(s, 3, seed=2)
     K = SCANNET_K / 8.0
     K[2, 2] = 1.0
+    # and a camera 1 m in front of a window, looking at it level (a third of the way across)
+    names = [SCANNET18[s["labels"][i]] if i >= 0 else "" for i in s["opening_instance"]]
+    w = names.index("window")
+    op = s["openings"][w].astype(np.float64)
+    t = (op[1, :2] - op[0, :2]) / np.linalg.norm(op[1, :2] - op[0, :2])
+    target = np.r_[op[0, :2] + (op[1, :2] - op[0, :2]) / 3, (op[0, 2] + op[2, 2]) / 2]
+    eye = target + np.r_[t[1], -t[0], 0.0]
+    poses = np.concatenate([poses, look_pose(eye, np.arctan2(t[0], -t[1]), 0.0)[None].astype(np.float32)])
     frames = render_frames(s, poses, K=K, size=(80, 60))
-    assert frames["depth"].shape == (3, 60, 80) and frames["color"].shape == (3, 60, 80, 3)
+    assert frames["depth"].shape == (4, 60, 80) and frames["color"].shape == (4, 60, 80, 3)
     room = shapely.Polygon(s["floor_polygon"]).buffer(1e-3)
     mesh = s["mesh"]
-    for depth, face, pose in zip(frames["depth"], frames["face_id"], poses.astype(np.float64)):
-        assert (depth > 0).mean() > 0.99  # a closed room
+    for depth, face, color, pose in zip(frames["depth"], frames["face_id"], frames["color"],
+                                        poses.astype(np.float64)):
         v, u = np.nonzero(depth > 0)
         z = depth[v, u]
         cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
@@ -232,6 +313,15 @@ def test_rendered_frames_project_back_onto_the_scene(scenes):
         np.testing.assert_array_less(np.abs(np.einsum("ij,ij->i", world - tri[:, 0], normal)), 1e-3)
         # the camera sees the front of every surface it hits
         assert np.all(np.einsum("ij,ij->i", world - pose[:3, 3], normal) < 1e-6)
+        # a pixel without depth looks outside through a door or window, and shows the outside colour
+        v, u = np.nonzero(depth == 0)
+        assert np.all(face[v, u] == -1) and np.all(color[v, u] == OUTSIDE_COLOR)
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], 1)
+        rays = rays @ pose[:3, :3].T
+        assert _through_openings(s, pose[:3, 3], rays).all()
+    # through the window: the outside, around the image centre
+    centre = frames["depth"][-1, 25:35, 35:45]
+    assert np.all(centre == 0) and (frames["depth"][-1] == 0).mean() > 0.1
 
 
 def test_tree_round_trip(scenes, tmp_path):

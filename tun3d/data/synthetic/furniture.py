@@ -3,6 +3,8 @@
 Each builder takes a numpy Generator and returns ``(parts, palette)``: ``parts`` a list of
 ``(lo, hi, colour_index)`` boxes in the object's local frame (footprint centred on the origin,
 x = width, y = depth with the back at +y, floor at z = 0) and ``palette`` a list of RGB colours.
+Doors, windows, pictures and curtains (``WALL_MOUNTED``) are built in the frame of their wall and
+also say which opening they cut in it (doors and windows are holes in the wall mesh).
 """
 from __future__ import annotations
 
@@ -156,32 +158,57 @@ def garbagebin(rng):
     return [_box(-w / 2, -w / 2, 0, w / 2, w / 2, h, 0)], [_pick(rng, METALS + FABRICS)]
 
 
-# wall-mounted: (width range, depth, z range of the box given the wall height h)
+# Wall-mounted things: ``f(rng, h) -> (parts, palette, opening)`` for a wall of height ``h``. The
+# parts are boxes in the wall's frame: x along the wall (centred on 0), y the distance from the wall
+# into the room (>= 0), z the height above the floor. ``opening`` (x0, x1, z0, z1) is the hole the
+# thing needs in the wall (None for things hung on it).
 def door(rng, h):
-    w, top = rng.uniform(0.8, 1.0), rng.uniform(2.0, min(2.15, h - 0.15))
-    return w, 0.05, (0.0, top)
+    """A door opening 0.8-1.0 x 2.0-2.15 m with its casing (jambs and head on the room side) and a
+    leaf, closed in the opening or swung open by 90 degrees into the room (hinged at either jamb)."""
+    w, top = rng.uniform(0.8, 1.0), rng.uniform(2.0, min(2.15, h - 0.25))
+    c, cd, t = rng.uniform(0.05, 0.08), rng.uniform(0.012, 0.025), rng.uniform(0.035, 0.045)
+    parts = [_box(-w / 2 - c, 0, 0, -w / 2, cd, top), _box(w / 2, 0, 0, w / 2 + c, cd, top),
+             _box(-w / 2 - c, 0, top, w / 2 + c, cd, top + c)]
+    if rng.random() < 0.5:  # closed
+        parts.append(_box(-w / 2, 0, 0, w / 2, t, top - 0.005, 1))
+    else:
+        hinge = -w / 2 if rng.random() < 0.5 else w / 2 - t
+        parts.append(_box(hinge, 0, 0, hinge + t, w - 0.01, top - 0.005, 1))
+    return parts, [_pick(rng, WHITES + WOODS), _pick(rng, WOODS + WHITES)], (-w / 2, w / 2, 0.0, top)
 
 
 def window(rng, h):
+    """A window opening 0.7-1.6 m wide from a 0.75-1.0 m sill, framed on the room side (side and top
+    bars, a mullion when wider than 1.1 m) above a sill board; no glass (a depth camera sees through)."""
     w, sill = rng.uniform(0.7, 1.6), rng.uniform(0.75, 1.0)
-    return w, 0.06, (sill, min(sill + rng.uniform(0.9, 1.4), h - 0.2))
+    top = min(sill + rng.uniform(0.9, 1.4), h - 0.3)
+    f, fd = rng.uniform(0.04, 0.07), rng.uniform(0.03, 0.05)
+    ledge, lt = rng.uniform(0.08, 0.18), rng.uniform(0.025, 0.04)
+    parts = [_box(-w / 2 - f, 0, sill, -w / 2, fd, top), _box(w / 2, 0, sill, w / 2 + f, fd, top),
+             _box(-w / 2 - f, 0, top, w / 2 + f, fd, top + f),
+             _box(-w / 2 - f - 0.03, 0, sill - lt, w / 2 + f + 0.03, ledge, sill, 1)]
+    if w > 1.1:
+        parts.append(_box(-f / 2, 0, sill, f / 2, fd, top))
+    return parts, [_pick(rng, WHITES + METALS), _pick(rng, WHITES + WOODS)], (-w / 2, w / 2, sill, top)
 
 
 def picture(rng, h):
     w, z0 = rng.uniform(0.3, 1.0), rng.uniform(1.2, 1.5)
-    return w, 0.025, (z0, z0 + rng.uniform(0.3, 0.7))
+    parts = [_box(-w / 2, 0, z0, w / 2, 0.025, z0 + rng.uniform(0.3, 0.7))]
+    return parts, [_pick(rng, FABRICS + WOODS)], None
 
 
 def curtain(rng, h):
-    return rng.uniform(0.3, 0.6), 0.08, (0.05, h - rng.uniform(0.1, 0.25))
+    """A curtain 2 cm off the wall (hung beside a window)."""
+    w = rng.uniform(0.3, 0.6)
+    parts = [_box(-w / 2, 0.02, 0.05, w / 2, 0.1, h - rng.uniform(0.1, 0.25))]
+    return parts, [_pick(rng, FABRICS + WHITES)], None
 
 
 BUILDERS = {"bed": bed, "chair": chair, "sofa": sofa, "table": table, "desk": desk, "cabinet": cabinet,
             "bookshelf": bookshelf, "counter": counter, "refrigerator": refrigerator, "toilet": toilet,
             "sink": sink, "bathtub": bathtub, "garbagebin": garbagebin}
 WALL_MOUNTED = {"door": door, "window": window, "picture": picture, "curtain": curtain}
-WALL_COLORS = {"door": WOODS + WHITES, "window": [(170, 200, 230), (150, 180, 210), (200, 220, 240)],
-               "picture": FABRICS + WOODS, "curtain": FABRICS + WHITES}
 
 # room type -> [(class, (min, max) count, placement)], placement "wall" (back against a wall),
 # "free" (standing in the room) or "table" (chairs around the last table/desk); big things first

@@ -5,6 +5,11 @@ wall), 2.4-3.2 m high, puts ScanNet-18 furniture in it (against walls or free st
 overlapping), doors, windows, curtains and pictures on its walls, meshes it with textured tiles, and
 samples a point cloud of what a camera walking through the room sees (shadow rays to the cameras
 of a walk; no points inside objects or behind walls), with noise, holes and a dedupe grid.
+
+Doors and windows are openings cut in the wall mesh (the door's casing and leaf, the window's frame
+and sill board are the object); outside the room there is nothing, so a camera looking through an
+opening gets no depth (``render_frames`` paints it ``OUTSIDE_COLOR``). The wall quads stay the
+full wall rectangles (as SceneCAD's).
 """
 from __future__ import annotations
 
@@ -14,8 +19,7 @@ import shapely.affinity
 import torch
 from shapely.geometry.polygon import orient
 
-from tun3d.data.synthetic.furniture import (BUILDERS, ROOM_RECIPES, SCANNET18, WALL_COLORS,
-                                            WALL_MOUNTED)
+from tun3d.data.synthetic.furniture import BUILDERS, ROOM_RECIPES, SCANNET18, WALL_MOUNTED
 from tun3d.data.synthetic.mesh import (KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KIND_WALL,
                                        MeshBuilder)
 from tun3d.data.synthetic.trajectory import trajectory
@@ -98,12 +102,12 @@ class _Room:
         self.occupied = []  # (lo, hi) boxes that nothing may intersect (objects + door clearances)
         self._shrunk = {}
         self.axis_edges = []
-        for a, b in _edges(poly):
+        for index, (a, b) in enumerate(_edges(poly)):
             e = b - a
             length = float(np.linalg.norm(e))
             if min(abs(e[0]), abs(e[1])) < 1e-9 and length > 0.5:
-                e = e / length
-                self.axis_edges.append((a, e, np.array([e[1], -e[0]]), length))
+                e = e / length  # (start, direction, inward normal, length, wall index)
+                self.axis_edges.append((a, e, np.array([e[1], -e[0]]), length, index))
 
     def free(self, lo, hi, margin):
         for olo, ohi in self.occupied:
@@ -144,37 +148,40 @@ def _facing(direction):
     return int(np.argmax(ROTATIONS[:, :, 1] @ direction))
 
 
-def _place_wall_mounted(room, label, s_choice=None, tries=30):
+def _place_wall_mounted(room, label, beside=None, tries=30):
+    """Hang a door, window, picture or curtain on a random axis-aligned wall (a curtain: ``beside``
+    = (edge, s, width) of a window, next to it) -> (edge, s, width) or None. ``s`` is the distance
+    of its centre from the wall's start (m); doors and windows record their wall opening."""
     rng = room.rng
     if not room.axis_edges:
         return None
     for _ in range(tries):
-        if s_choice is None:
-            a, e, n, length = room.axis_edges[int(rng.integers(len(room.axis_edges)))]
-            w, depth, (z0, z1) = WALL_MOUNTED[label](rng, room.height)
-            if length < w + 0.3:
+        parts, palette, opening = WALL_MOUNTED[label](rng, room.height)
+        x0, x1 = min(p[0][0] for p in parts), max(p[1][0] for p in parts)
+        if beside is None:
+            edge = room.axis_edges[int(rng.integers(len(room.axis_edges)))]
+            if edge[3] < x1 - x0 + 0.3:
                 continue
-            s = rng.uniform(0.15 + w / 2, length - 0.15 - w / 2)
-            gap = 0.0
-        else:  # a curtain beside a window
-            (a, e, n, length), s_window, w_window = s_choice
-            w, depth, (z0, z1) = WALL_MOUNTED[label](rng, room.height)
-            s = s_window + rng.choice([-1, 1]) * (w_window / 2 + w / 2 + 0.03)
-            if s - w / 2 < 0.02 or s + w / 2 > length - 0.02:
+            s = rng.uniform(0.15 - x0, edge[3] - 0.15 - x1)
+        else:
+            edge, s_window, w_window = beside
+            s = s_window + rng.choice([-1, 1]) * (w_window / 2 + (x1 - x0) / 2 + 0.03)
+            if s + x0 < 0.02 or s + x1 > edge[3] - 0.02:
                 continue
-            gap = 0.02
-        p0, p1 = a + e * (s - w / 2), a + e * (s + w / 2)
-        corners = np.stack([p0 + n * gap, p1 + n * (gap + depth)])
-        lo, hi = np.r_[corners.min(0), z0], np.r_[corners.max(0), z1]
+        a, e, n, _, index = edge
+        world = []
+        for lo, hi, c in parts:  # wall frame (along, off the wall, z) -> world
+            corners = np.stack([a + e * (s + lo[0]) + n * lo[1], a + e * (s + hi[0]) + n * hi[1]])
+            world.append((np.r_[corners.min(0), lo[2]], np.r_[corners.max(0), hi[2]], c))
         keepout = None
         if label == "door":  # keep the way through the door clear
-            far = np.stack([p0, p1 + n * 0.9])
-            keepout = (np.r_[far.min(0), 0.0], np.r_[far.max(0), z1])
-        palette = [np.clip(np.asarray(WALL_COLORS[label][int(rng.integers(len(WALL_COLORS[label])))], float)
-                           * rng.uniform(0.85, 1.15, 3), 0, 255)]
-        if room.add(label, [(lo, hi, 0)], palette, margin=0.01 if s_choice else 0.05, clearance=-1e-3,
+            far = np.stack([a + e * (s + opening[0]), a + e * (s + opening[1]) + n * 0.9])
+            keepout = (np.r_[far.min(0), 0.0], np.r_[far.max(0), opening[3]])
+        if room.add(label, world, palette, margin=0.01 if beside else 0.05, clearance=-1e-3,
                     keepout=keepout):
-            return (a, e, n, length), s, w
+            if opening is not None:
+                room.objects[-1]["opening"] = (index, s + opening[0], s + opening[1], opening[2], opening[3])
+            return edge, s, x1 - x0
     return None
 
 
@@ -186,7 +193,7 @@ def _place_furniture(room, label, mode, anchor, tries=40):
         hi = np.max([p[1] for p in parts], axis=0)
         w, back = hi[0] - lo[0], hi[1]
         if mode == "wall" and room.axis_edges:
-            a, e, n, length = room.axis_edges[int(rng.integers(len(room.axis_edges)))]
+            a, e, n, length, _ = room.axis_edges[int(rng.integers(len(room.axis_edges)))]
             if length < w + 0.1:
                 continue
             s = rng.uniform(0.03 + w / 2, length - 0.03 - w / 2)
@@ -226,7 +233,7 @@ def _furnish(room, kind):
     for _ in range(int(rng.integers(0, 4)) if kind != "bathroom" else int(rng.integers(0, 2))):
         placed = _place_wall_mounted(room, "window")
         if placed is not None and rng.random() < 0.4:
-            _place_wall_mounted(room, "curtain", s_choice=placed)
+            _place_wall_mounted(room, "curtain", beside=placed)
     anchor = None
     for label, (lo, hi), mode in ROOM_RECIPES[kind]:
         for _ in range(int(rng.integers(lo, hi + 1))):
@@ -249,9 +256,11 @@ def _build_mesh(room, rng):
     builder = MeshBuilder(rng)
     wall_c, floor_c, ceil_c = _structure_colors(rng)
     h = room.height
+    openings = [o["opening"] for o in room.objects if "opening" in o]
     for w, (a, b) in enumerate(_edges(room.poly)):
         builder.add_rect((a[0], a[1], 0.0), (b[0] - a[0], b[1] - a[1], 0.0), (0.0, 0.0, h),
-                         wall_c * rng.uniform(0.93, 1.07), 0.15, KIND_WALL, wall=w)
+                         wall_c * rng.uniform(0.93, 1.07), 0.15, KIND_WALL, wall=w,
+                         holes=[o[1:] for o in openings if o[0] == w])
     builder.add_horizontal(room.poly, 0.0, True, floor_c, 0.15, KIND_FLOOR, texture=0.12)
     builder.add_horizontal(room.poly, h, False, ceil_c, 0.2, KIND_CEILING, texture=0.05)
     for i, obj in enumerate(room.objects):
@@ -290,11 +299,16 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
         with_points: False skips the point cloud (mesh and ground truth only, fast).
     Returns:
         the common keys plus ``mesh`` (trimesh.Trimesh, face colours), ``face_kind`` [F] (0 wall,
-        1 floor, 2 ceiling, 3 object), ``face_instance`` [F] (box index, -1 structure), ``face_wall``
-        [F] (index into ``walls``, -1 otherwise), ``floor_polygon`` [P,2] (clockwise), ``height``,
-        ``room_type``, ``parts`` [Q,6] (the solid boxes objects are made of, as lo xyz, hi xyz)
-        with ``part_instance`` [Q] (their box index), and with points ``instance_mask`` [N] (box index, -1 structure),
-        ``semantic_mask`` [N] (class index, -1 structure), ``point_face`` [N] (mesh face).
+        1 floor, 2 ceiling, 3 object), ``face_instance`` [F] (box index, -1 structure),
+        ``face_wall`` [F] (index into ``walls``, -1 otherwise),
+        ``floor_polygon`` [P,2] (clockwise), ``height``, ``room_type``, ``parts`` [Q,6] (the
+        solid boxes objects are made of, as lo xyz, hi xyz) with ``part_instance`` [Q] (their
+        box index), ``openings`` [O,4,3] (the holes doors and windows cut in the walls, as quads
+        a_bottom, b_bottom, a_top, b_top along their wall) with ``opening_wall`` [O] (index into
+        ``walls``) and ``opening_instance`` [O] (box index; -1 when the object was dropped: the
+        hole stays, a doorway without a door), and with points
+        ``instance_mask`` [N] (box index, -1 structure), ``semantic_mask`` [N] (class index, -1
+        structure), ``point_face`` [N] (mesh face).
     """
     rng = np.random.default_rng(seed)
     room_type = room_type or sorted(ROOM_RECIPES)[int(rng.integers(len(ROOM_RECIPES)))]
@@ -317,6 +331,12 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
     x0, y0, x1, y1 = poly.bounds
     rect = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
     horizontal = np.array([[(x, y, z) for x, y in rect] for z in (0.0, height)], dtype=np.float32)
+    openings = [(o["opening"], i) for i, o in enumerate(room.objects) if "opening" in o]
+    opening_quads = []
+    for (w, s0, s1, z0, z1), _ in openings:
+        a, b = edges[w]
+        p0, p1 = (a + (b - a) * s / np.linalg.norm(b - a) for s in (s0, s1))
+        opening_quads.append([(*p0, z0), (*p1, z0), (*p0, z1), (*p1, z1)])
     labels = np.array([SCANNET18.index(o["label"]) for o in room.objects], dtype=np.int64)
     boxes = np.array([np.r_[(o["lo"] + o["hi"]) / 2, o["hi"] - o["lo"]] for o in room.objects],
                      dtype=np.float32).reshape(-1, 6)
@@ -328,7 +348,10 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
              "height": height, "room_type": room_type,
              "parts": np.array([np.r_[lo, hi] for o in room.objects for lo, hi, _ in o["parts"]],
                                np.float32).reshape(-1, 6),
-             "part_instance": np.array([i for i, o in enumerate(room.objects) for _ in o["parts"]], np.int64)}
+             "part_instance": np.array([i for i, o in enumerate(room.objects) for _ in o["parts"]], np.int64),
+             "openings": np.array(opening_quads, np.float32).reshape(-1, 4, 3),
+             "opening_wall": np.array([o[0][0] for o in openings], np.int64),
+             "opening_instance": np.array([i for _, i in openings], np.int64)}
     if not with_points:
         return scene
     eyes = trajectory(scene, n_views, seed=int(rng.integers(2**31)))[:, :3, 3]
@@ -345,6 +368,7 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
     scene["boxes"], scene["labels"] = boxes[keep_obj], labels[keep_obj]
     kept_parts = keep_obj[scene["part_instance"]]
     scene["parts"], scene["part_instance"] = scene["parts"][kept_parts], remap[scene["part_instance"][kept_parts]]
+    scene["opening_instance"] = remap[scene["opening_instance"]]
     scene["points"] = points
     scene["instance_mask"] = np.where(inst >= 0, remap[inst], -1)
     scene["semantic_mask"] = np.r_[labels, -1][np.where(inst >= 0, inst, len(labels))]

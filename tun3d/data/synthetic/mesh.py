@@ -49,18 +49,24 @@ class MeshBuilder:
         tri = tri * (1.0 + 0.02 * rng.standard_normal((len(tri), 1)))
         return np.clip(np.rint(tri), 0, 255).astype(np.uint8)
 
-    def add_rect(self, origin, u, v, color, tile, kind, instance=-1, wall=-1, texture=0.08):
+    def add_rect(self, origin, u, v, color, tile, kind, instance=-1, wall=-1, texture=0.08, holes=()):
         """Rectangle ``origin + s u + t v`` (s, t in [0, 1]) cut in tiles of about ``tile`` metres;
-        seen side = ``cross(u, v)``."""
+        seen side = ``cross(u, v)``. ``holes``: rectangles (s0, s1, t0, t1), in metres along ``u``
+        and ``v``, left open (the tile grid runs along their edges, so the cut is exact)."""
         origin, u, v = (np.asarray(x, dtype=np.float64) for x in (origin, u, v))
-        nu = max(1, int(np.ceil(np.linalg.norm(u) / tile - 1e-9)))
-        nv = max(1, int(np.ceil(np.linalg.norm(v) / tile - 1e-9)))
-        s = np.linspace(0.0, 1.0, nu + 1)
-        t = np.linspace(0.0, 1.0, nv + 1)
+        lu, lv = np.linalg.norm(u), np.linalg.norm(v)
+        holes = np.asarray(holes, dtype=np.float64).reshape(-1, 4)
+        s = _grid(np.r_[0.0, lu, holes[:, 0], holes[:, 1]], tile) / lu
+        t = _grid(np.r_[0.0, lv, holes[:, 2], holes[:, 3]], tile) / lv
+        nu, nv = len(s) - 1, len(t) - 1
         ss, tt = np.meshgrid(s, t, indexing="ij")
         vertices = origin + ss.reshape(-1, 1) * u + tt.reshape(-1, 1) * v
         i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
         i, j = i.reshape(-1), j.reshape(-1)
+        cs, ct = (s[i] + s[i + 1]) / 2 * lu, (t[j] + t[j + 1]) / 2 * lv  # tile centres (m)
+        open_ = np.any((cs[:, None] > holes[:, 0]) & (cs[:, None] < holes[:, 1])
+                       & (ct[:, None] > holes[:, 2]) & (ct[:, None] < holes[:, 3]), axis=1)
+        i, j = i[~open_], j[~open_]
         p00 = i * (nv + 1) + j
         p10, p01, p11 = p00 + (nv + 1), p00 + 1, p00 + nv + 2
         faces = np.stack([np.stack([p00, p10, p11], 1), np.stack([p00, p11, p01], 1)], 1).reshape(-1, 3)

@@ -9,11 +9,12 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-__all__ = ["SCANNET_K", "SCANNET_SIZE", "trajectory", "look_pose", "render_frames"]
+__all__ = ["SCANNET_K", "SCANNET_SIZE", "OUTSIDE_COLOR", "trajectory", "look_pose", "render_frames"]
 
 # ScanNet's depth/colour-at-depth-resolution intrinsics (fx = fy ~ 577.9 at 640x480)
 SCANNET_K = np.array([[577.87, 0.0, 319.5], [0.0, 577.87, 239.5], [0.0, 0.0, 1.0]])
 SCANNET_SIZE = (640, 480)  # width, height
+OUTSIDE_COLOR = (205, 220, 235)  # what a frame shows through a door or window: nothing, pale sky
 
 
 def look_pose(eye, yaw, pitch) -> np.ndarray:
@@ -111,7 +112,8 @@ def trajectory(scene: dict, n_frames: int = 60, seed: int = 0, height: float = 1
 def render_frames(scene: dict, cam2world, K=SCANNET_K, size=SCANNET_SIZE, max_depth: float = 10.0,
                   device="cpu") -> dict:
     """Render RGB-D frames of ``scene["mesh"]`` -> numpy dict ``depth`` float32 [T,H,W] (m, 0 = none),
-    ``color`` uint8 [T,H,W,3], ``face_id`` int32 [T,H,W]."""
+    ``color`` uint8 [T,H,W,3] (``OUTSIDE_COLOR`` where no surface is hit: through the openings),
+    ``face_id`` int32 [T,H,W] (-1 = none)."""
     from kernels.raycast import RayCaster
 
     mesh = scene["mesh"]
@@ -119,8 +121,9 @@ def render_frames(scene: dict, cam2world, K=SCANNET_K, size=SCANNET_SIZE, max_de
                        np.asarray(mesh.visual.face_colors[:, :3]), device=device)
     out = {"depth": [], "color": [], "face_id": []}
     for pose in np.asarray(cam2world):
-        frame = caster.render(K, pose, size[0], size[1], max_depth)
+        frame = {k: v.cpu().numpy() for k, v in caster.render(K, pose, size[0], size[1], max_depth).items()}
+        frame["color"][frame["face_id"] < 0] = OUTSIDE_COLOR
         for key in out:
-            out[key].append(frame[key].cpu().numpy())
+            out[key].append(frame[key])
     return {k: np.stack(v) if v else np.zeros((0, size[1], size[0]) + ((3,) if k == "color" else ()))
             for k, v in out.items()}
