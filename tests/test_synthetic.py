@@ -9,8 +9,9 @@ import pytest
 import shapely
 
 from tun3d.data.dataset import build_dataset
-from tun3d.data.synthetic import (OUTSIDE_COLOR, SCANNET18, SCANNET_K, ensure_synthetic_tree, generate_scene,
-                                  look_pose, render_frames, trajectory, write_scannet_tree)
+from tun3d.data.synthetic import (OUTSIDE_COLOR, SCANNET18, SCANNET_K, ensure_synthetic_tree, floor_plan,
+                                  floor_quads, generate_scene, look_pose, render_frames, trajectory,
+                                  write_scannet_tree)
 from tun3d.data.synthetic.__main__ import main as cli_main
 from tun3d.data.synthetic.mesh import KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KIND_WALL
 
@@ -39,8 +40,9 @@ def test_keys_types_and_counts(scenes):
         assert s["boxes"].dtype == np.float32 and s["boxes"].shape == (g, 6) and g >= 3
         assert s["labels"].dtype == np.int64 and s["labels"].shape == (g,)
         assert s["walls"].dtype == np.float32 and s["walls"].shape[1:] == (4, 3)
-        assert s["horizontal"].shape == (2, 4, 3)
-        assert s["n_quads_eval"] == len(s["walls"]) + 2
+        assert s["horizontal"].dtype == np.float32 and s["horizontal"].shape[1:] == (4, 3)
+        assert len(s["horizontal"]) % 2 == 0 and len(s["horizontal"]) >= 2
+        assert s["n_quads_eval"] == len(s["walls"]) + 2  # SceneCAD: walls + 1 floor + 1 ceiling polygon
         o = len(s["openings"])
         assert s["openings"].dtype == np.float32 and s["openings"].shape == (o, 4, 3)
         assert s["opening_wall"].shape == s["opening_instance"].shape == (o,)
@@ -96,8 +98,6 @@ def test_walls_floor_ceiling_lie_on_their_points(scenes):
         assert np.all(np.abs(xyz[kind == KIND_FLOOR, 2]) <= TOL)  # the floor at z = 0
         assert np.all(np.abs(xyz[kind == KIND_CEILING, 2] - height) <= TOL)
         assert xyz[:, 2].min() >= -TOL and xyz[:, 2].max() <= height + TOL
-        np.testing.assert_allclose(s["horizontal"][0, :, 2], 0.0)
-        np.testing.assert_allclose(s["horizontal"][1, :, 2], height, rtol=1e-6)
         seen = 0
         for w, quad in enumerate(s["walls"].astype(np.float64)):
             pts = xyz[wall == w]
@@ -123,6 +123,82 @@ def test_walls_floor_ceiling_lie_on_their_points(scenes):
         # no point outside the room
         room = shapely.Polygon(s["floor_polygon"]).buffer(TOL)
         assert shapely.contains_xy(room, xyz[:, 0], xyz[:, 1]).all()
+
+
+def _in_convex(quad, xy, eps):
+    """Points xy [N,2] inside a convex counter-clockwise quad [4,2] (by more than -eps m) -> bool [N]."""
+    a, b = quad, np.roll(quad, -1, axis=0)
+    edge = np.linalg.norm(b - a, axis=1)
+    cross = ((b - a)[None, :, 0] * (xy[:, None, 1] - a[None, :, 1])
+             - (b - a)[None, :, 1] * (xy[:, None, 0] - a[None, :, 0]))
+    return np.all((cross > -eps * edge) | (edge < 1e-12), axis=1)  # a repeated vertex: no edge
+
+
+def _check_cover(quads, polygon, rng):
+    """quads [Q,4,2] are convex, counter-clockwise and tile ``polygon`` [P,2] without overlap."""
+    room = shapely.Polygon(polygon)
+    for q in quads:
+        e = np.roll(q, -1, axis=0) - q
+        e = e[np.linalg.norm(e, axis=1) > 1e-12]
+        assert len(e) >= 3
+        assert np.all(e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0] > 0)
+    polys = [shapely.Polygon(q) for q in quads]
+    assert np.isclose(sum(p.area for p in polys), room.area, rtol=1e-9)
+    assert shapely.union_all(polys).symmetric_difference(room).area < 1e-9 * room.area
+    # random points: in the polygon <=> in exactly one quad (numpy half-plane tests)
+    x0, y0, x1, y1 = room.bounds
+    xy = rng.uniform((x0 - 0.5, y0 - 0.5), (x1 + 0.5, y1 + 0.5), size=(20_000, 2))
+    hits = np.stack([_in_convex(q, xy, 0.0) for q in quads]).sum(0)
+    np.testing.assert_array_equal(hits, shapely.contains_xy(room, xy[:, 0], xy[:, 1]).astype(int))
+
+
+def test_floor_and_ceiling_quads_cover_the_plan(scenes):
+    rng = np.random.default_rng(0)
+    for s, expected in zip(scenes, (1, 3, 2, 4)):  # rect, L + cut corner, T, U + cut corner
+        hor = s["horizontal"].astype(np.float64)
+        floor, ceiling = hor[: len(hor) // 2], hor[len(hor) // 2:]
+        assert len(floor) == expected, s["name"]
+        np.testing.assert_allclose(floor[..., 2], 0.0)
+        np.testing.assert_allclose(ceiling[..., 2], s["height"], rtol=1e-6)
+        np.testing.assert_allclose(ceiling[..., :2], floor[..., :2])
+        _check_cover(floor[..., :2], s["floor_polygon"], rng)
+        # every sampled floor (ceiling) point lies on a floor (ceiling) quad
+        kind = s["face_kind"][s["point_face"]]
+        for quads, k in ((floor, KIND_FLOOR), (ceiling, KIND_CEILING)):
+            xy = s["points"][kind == k, :2].astype(np.float64)
+            assert len(xy) > 100
+            assert np.stack([_in_convex(q[:, :2], xy, TOL) for q in quads]).any(0).all()
+        # rectilinear parts of a plan become rectangles
+        if s["name"] in (scenes[0]["name"], scenes[2]["name"]):
+            for q in floor:
+                assert np.all(np.min(np.abs(np.roll(q, -1, 0) - q)[:, :2], axis=1) < 1e-6)
+
+
+def test_floor_quads_of_any_simple_polygon():
+    rng = np.random.default_rng(1)
+    for _ in range(10):  # star-shaped polygons with 5-14 vertices, no two alike in x or y
+        n = int(rng.integers(5, 15))
+        angle = np.sort(rng.uniform(0, 2 * np.pi, n))
+        radius = rng.uniform(1.0, 4.0, n)
+        ring = np.stack([radius * np.cos(angle), radius * np.sin(angle)], 1)
+        quads = floor_quads(shapely.Polygon(ring))
+        _check_cover(quads, ring, rng)
+        assert len(quads) <= n  # slab pieces merged: a handful, not a fine grid
+    # rectilinear plans: rectangles, as few as the plan needs
+    for shape, count in (("rect", 1), ("L", 2), ("T", 2), ("U", 3)):
+        plan = floor_plan(np.random.default_rng(7), shape, slanted=False)
+        quads = floor_quads(plan)
+        assert len(quads) == count
+        _check_cover(quads, np.asarray(plan.exterior.coords)[:-1], rng)
+    # slabs at x = 1 merge back into one rectangle, without the straight-edge vertex (1, 0)
+    np.testing.assert_allclose(floor_quads(shapely.Polygon([(0, 0), (1, 0), (2, 0), (2, 1), (0, 1)])),
+                               [[(0, 0), (2, 0), (2, 1), (0, 1)]], atol=1e-12)
+    triangle = floor_quads(shapely.Polygon([(0, 0), (2, 0), (1, 1.5)]))
+    assert len(triangle) == 1 and len(np.unique(triangle[0], axis=0)) == 3  # a repeated vertex
+    for bad in (shapely.box(0, 0, 2, 2).difference(shapely.box(0.5, 0.5, 1, 1)),  # a hole
+                shapely.Polygon([(0, 0), (1, 1), (1, 0), (0, 1)]), [(0, 0), (1, 0), (1, 1)]):
+        with pytest.raises(ValueError, match="Polygon"):
+            floor_quads(bad)
 
 
 def test_doors_and_windows_are_openings_in_the_walls(scenes):

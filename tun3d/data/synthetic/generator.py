@@ -9,7 +9,7 @@ of a walk; no points inside objects or behind walls), with noise, holes and a de
 Doors and windows are openings cut in the wall mesh (the door's casing and leaf, the window's frame
 and sill board are the object); outside the room there is nothing, so a camera looking through an
 opening gets no depth (``render_frames`` paints it ``OUTSIDE_COLOR``). The wall quads stay the
-full wall rectangles (as SceneCAD's).
+full wall rectangles (as SceneCAD's), and the floor and ceiling quads cover the floor plan exactly.
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from tun3d.data.synthetic.mesh import (KIND_CEILING, KIND_FLOOR, KIND_OBJECT, KI
 from tun3d.data.synthetic.trajectory import trajectory
 from tun3d.data.transforms import orient_walls
 
-__all__ = ["generate_scene", "floor_plan", "scene_name", "SHAPES"]
+__all__ = ["generate_scene", "floor_plan", "floor_quads", "scene_name", "SHAPES"]
 
 SHAPES = ("rect", "L", "T", "U")
 ROTATIONS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], float)
@@ -91,6 +91,68 @@ def _edges(poly):
     """Clockwise edges: list of (a [2], b [2]); the room is on the right walking a -> b."""
     ring = np.asarray(poly.exterior.coords)
     return [(ring[i], ring[i + 1]) for i in range(len(ring) - 1)]
+
+
+def floor_quads(poly) -> np.ndarray:
+    """Cover a simple polygon exactly by a few non-overlapping convex quads -> float64 [Q,4,2].
+
+    The polygon is cut into slabs at its vertices' x (or y, whichever gives fewer pieces): each slab
+    piece is a trapezoid (a triangle where two edges meet, given as a quad with its last vertex
+    repeated), and neighbouring pieces merge while their union is still a convex quad, so a
+    rectilinear plan becomes rectangles (an L two, a T two, a U three). Vertices counter-clockwise,
+    from the lowest (then leftmost) one. ``poly``: a valid shapely Polygon without holes (metres).
+    """
+    if not isinstance(poly, shapely.Polygon) or poly.interiors or not poly.is_valid or poly.area <= 0:
+        raise ValueError("floor_quads needs a valid shapely Polygon with an area and no holes")
+    best = None
+    for axis in (0, 1):
+        pieces = _slab_pieces(poly, axis)
+        if best is None or len(pieces) < len(best):
+            best = pieces
+    quads = []
+    for ring in best:
+        ring = np.roll(ring, -np.lexsort((ring[:, 0], ring[:, 1]))[0], axis=0)
+        quads.append(np.concatenate([ring, ring[-1:]]) if len(ring) == 3 else ring)
+    return np.asarray(quads, np.float64).reshape(-1, 4, 2)
+
+
+def _corners(piece) -> np.ndarray:
+    """Counter-clockwise corners [K,2] of a polygon: no repeated vertex, none on a straight edge."""
+    ring = np.asarray(orient(piece, 1.0).exterior.coords)[:-1]
+    while len(ring) > 3:
+        into, out = ring - np.roll(ring, 1, axis=0), np.roll(ring, -1, axis=0) - ring
+        cross = into[:, 0] * out[:, 1] - into[:, 1] * out[:, 0]
+        straight = np.abs(cross) <= 1e-9 * np.linalg.norm(into, axis=1) * np.linalg.norm(out, axis=1)
+        if not straight.any():
+            break
+        ring = np.delete(ring, int(np.argmax(straight)), axis=0)
+    return ring
+
+
+def _slab_pieces(poly, axis):
+    """Corners of convex pieces (<= 4 corners) of ``poly`` between consecutive vertex coordinates
+    along ``axis``, merged slab to slab while the union stays convex with <= 4 corners."""
+    knots = np.unique(np.asarray(poly.exterior.coords)[:, axis])
+    x0, y0, x1, y1 = poly.bounds
+    done, open_ = [], []
+    for lo, hi in zip(knots[:-1], knots[1:]):
+        slab = shapely.box(lo, y0 - 1, hi, y1 + 1) if axis == 0 else shapely.box(x0 - 1, lo, x1 + 1, hi)
+        cut = shapely.intersection(poly, slab)
+        nxt = []
+        for piece in getattr(cut, "geoms", [cut]):
+            if piece.geom_type != "Polygon" or piece.area <= 1e-12:
+                continue
+            for k, prev in enumerate(open_):
+                union = shapely.union(prev, piece)
+                if (union.geom_type == "Polygon" and len(_corners(union)) <= 4
+                        and union.convex_hull.area - union.area <= 1e-9 * union.area):
+                    piece = union
+                    del open_[k]
+                    break
+            nxt.append(piece)
+        done += open_
+        open_ = nxt
+    return [_corners(p) for p in done + open_]
 
 
 class _Room:
@@ -298,9 +360,11 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
         min_object_points: objects with fewer visible points are removed (box and points).
         with_points: False skips the point cloud (mesh and ground truth only, fast).
     Returns:
-        the common keys plus ``mesh`` (trimesh.Trimesh, face colours), ``face_kind`` [F] (0 wall,
-        1 floor, 2 ceiling, 3 object), ``face_instance`` [F] (box index, -1 structure),
-        ``face_wall`` [F] (index into ``walls``, -1 otherwise),
+        the common keys (``horizontal``: the ``floor_quads`` of the plan at z = 0, then the same at
+        the ceiling height; ``n_quads_eval`` = walls + 2, the floor and the ceiling counting as one
+        annotated polygon each, as SceneCAD's) plus ``mesh`` (trimesh.Trimesh, face colours),
+        ``face_kind`` [F] (0 wall, 1 floor, 2 ceiling, 3 object), ``face_instance`` [F] (box
+        index, -1 structure), ``face_wall`` [F] (index into ``walls``, -1 otherwise),
         ``floor_polygon`` [P,2] (clockwise), ``height``, ``room_type``, ``parts`` [Q,6] (the
         solid boxes objects are made of, as lo xyz, hi xyz) with ``part_instance`` [Q] (their
         box index), ``openings`` [O,4,3] (the holes doors and windows cut in the walls, as quads
@@ -328,9 +392,9 @@ def generate_scene(seed: int, shape: str | None = None, room_type: str | None = 
     edges = _edges(poly)
     walls = np.array([[(a[0], a[1], 0.0), (b[0], b[1], 0.0), (a[0], a[1], height), (b[0], b[1], height)]
                       for a, b in edges], dtype=np.float32)
-    x0, y0, x1, y1 = poly.bounds
-    rect = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
-    horizontal = np.array([[(x, y, z) for x, y in rect] for z in (0.0, height)], dtype=np.float32)
+    quads = floor_quads(poly)
+    horizontal = np.concatenate([np.concatenate([quads, np.full((len(quads), 4, 1), z)], axis=2)
+                                 for z in (0.0, height)]).astype(np.float32)
     openings = [(o["opening"], i) for i, o in enumerate(room.objects) if "opening" in o]
     opening_quads = []
     for (w, s0, s1, z0, z1), _ in openings:
