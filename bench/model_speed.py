@@ -42,7 +42,8 @@ def main():
     p.add_argument("--batch", type=int, default=16, help="scenes per training step")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--no-train", action="store_true", help="skip the training-step rows")
-    p.add_argument("--amp", action="store_true", help="bf16 autocast for ours and the peer")
+    p.add_argument("--amp", choices=("fp16", "bf16"), default=None,
+                   help="autocast dtype for ours and the peer (spconv 2.3 has no bf16 kernels: use fp16 with it)")
     args = p.parse_args()
     device = torch.device(args.device)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
@@ -50,7 +51,8 @@ def main():
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
     model = TUN3D.from_config(args.config).to(device).eval()
     rows = []
-    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=args.amp and device.type == "cuda")
+    amp_dtype = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(args.amp, torch.float32)
+    amp = torch.autocast("cuda", dtype=amp_dtype, enabled=args.amp is not None and device.type == "cuda")
 
     one = collate(scenes[:1], model.config.voxel_size, device=device)
     print(f"scene: {len(scenes[0]['points'])} points -> {len(one.coords)} voxels; card: {card}")

@@ -63,9 +63,9 @@ class SpconvTR3D(nn.Module):
             cin = cout
         self.stages = nn.ModuleList(stages)
         c = planes[-1]
-        self.up_2 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, padding=1, output_padding=1, bias=False),
+        self.up_2 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, padding=1, bias=False),
                                             nn.BatchNorm1d(c), nn.ReLU(inplace=True))
-        self.up_1 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, padding=1, output_padding=1, bias=False),
+        self.up_1 = spconv.SparseSequential(spconv.SparseConvTranspose3d(c, c, 3, stride=2, padding=1, bias=False),
                                             nn.BatchNorm1d(c), nn.ReLU(inplace=True))
         self.lateral = nn.ModuleList([spconv.SparseSequential(
             spconv.SubMConv3d(c, c, 3, bias=False), nn.BatchNorm1d(c), nn.ReLU(inplace=True)) for _ in range(2)])
@@ -81,11 +81,19 @@ class SpconvTR3D(nn.Module):
             x = stage(x)
             feats.append(x)
         _, l2, l3, l4 = feats
-        x = spF.sparse_add(self.up_2(l4), l3)
+        x = _union_add(self.up_2(l4), l3)
         out_1 = self.out[1](self.lateral[1](x))
-        x = spF.sparse_add(self.up_1(out_1), l2)
+        x = _union_add(self.up_1(out_1), l2)
         out_0 = self.out[0](self.lateral[0](x))
         return [(self.cls(o.features), self.reg(o.features)) for o in (out_0, out_1)]
+
+
+def _union_add(a, b):
+    """spconv's sparse_add over the union of two tensors' voxels; it wants one spatial shape, and
+    a generative transposed conv's output reaches one voxel past the finer level's."""
+    shape = [max(i, j) for i, j in zip(a.spatial_shape, b.spatial_shape)]
+    a.spatial_shape = b.spatial_shape = shape
+    return spF.sparse_add(a, b)
 
 
 def to_spconv(coords: torch.Tensor, feats: torch.Tensor, batch_size: int) -> spconv.SparseConvTensor:
