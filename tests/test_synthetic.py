@@ -445,6 +445,18 @@ def test_ensure_synthetic_tree(tmp_path):
     assert os.path.getmtime(tmp_path / "synthetic_infos_train.pkl") == stamp
 
 
+def test_ensure_synthetic_tree_workers_that_cannot_start_are_an_error(tmp_path):
+    """Spawned workers re-import the caller's main script; one read from stdin cannot be: a clear
+    error, not a pool that waits forever for workers that keep dying."""
+    script = ("from tun3d.data.synthetic import ensure_synthetic_tree\n"
+              f"ensure_synthetic_tree({str(tmp_path)!r}, {{'train': (2, 0)}}, max_points=2000, progress=False, workers=2)\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=120,
+                          cwd=root, env={**os.environ, "PYTHONPATH": root})
+    assert done.returncode != 0
+    assert "died while starting" in done.stderr and "workers=1" in done.stderr
+
+
 def test_cli(tmp_path, capsys):
     with pytest.raises(SystemExit) as done:
         cli_main(["--help"])

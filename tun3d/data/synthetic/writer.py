@@ -120,6 +120,25 @@ def _generate_and_write(job) -> dict:
     return _write_scene(generate_scene(seed, max_points=max_points), out_dir, frames, frame_seed, "cpu")
 
 
+def _generate_in_processes(jobs, workers, bar):
+    """``_generate_and_write`` over ``jobs`` in ``workers`` spawned processes, results in job order.
+
+    A worker that dies while starting (spawn re-imports the caller's main script: a script read
+    from stdin cannot be, one without a ``__main__`` guard recurses) is reported, not waited for.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            return list(tqdm(pool.map(_generate_and_write, jobs), **bar))
+    except BrokenProcessPool as err:
+        raise RuntimeError(
+            "the processes generating synthetic scenes died while starting; call this from a script "
+            "file under `if __name__ == \"__main__\":` (spawned workers re-import it), or pass "
+            "workers=1") from err
+
+
 def ensure_synthetic_tree(root: str, splits: dict, frames: int = 0, max_points: int = 100_000,
                           progress: bool = True, workers: int | None = None) -> str:
     """Generate the trees of ``splits`` = ``{split: (n_scenes, first_seed)}`` under ``root`` unless
@@ -142,9 +161,7 @@ def ensure_synthetic_tree(root: str, splits: dict, frames: int = 0, max_points: 
         jobs = [(seed, root, frames, int(first_seed), max_points) for seed in seeds]
         bar = dict(total=len(jobs), desc=f"synthetic {split}", unit="scene", disable=not progress)
         if workers > 1 and len(jobs) > 1:
-            import multiprocessing
-            with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-                data_list = list(tqdm(pool.imap(_generate_and_write, jobs), **bar))
+            data_list = _generate_in_processes(jobs, min(workers, len(jobs)), bar)
         else:
             data_list = [_generate_and_write(job) for job in tqdm(jobs, **bar)]
         _write_infos(data_list, root, split)
