@@ -5,7 +5,7 @@
 
 Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per voxel in 3x3x3.
 Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
-forward+backward given the cached map, fp32 (and fp16 on GPU), for each feature path ("pairs":
+forward+backward given the cached map, fp32 and fp16 (GPU) or bf16 (CPU), for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; the library picks by ``functional.PADDED_MAX_ELEMENTS``). Peers measured in
 the same run:
@@ -132,7 +132,8 @@ def main():
         device = torch.device(name)
         label = (torch.cuda.get_device_name(device) if device.type == "cuda"
                  else f"CPU ({torch.get_num_threads()} threads)")
-        dtypes = [torch.float32] + ([torch.float16] if device.type == "cuda" else [])
+        # the half type each device computes in: fp16 on GPUs, bf16 on CPUs (no fast fp16 GEMM there)
+        dtypes = [torch.float32, torch.float16 if device.type == "cuda" else torch.bfloat16]
         for n, coords in clouds.items():
             for channels in args.channels:
                 for dtype, path in itertools.product(dtypes, args.paths):

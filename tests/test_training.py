@@ -9,6 +9,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from training import run
+from tun3d.model import TUN3D
 
 TINY = ["synthetic", "--config", "synthetic_small", "--synthetic-train", "2", "--synthetic-val", "1",
         "--synthetic-points", "15000", "--batch-size", "2", "--workers", "0", "--device", "cpu",
@@ -39,6 +40,22 @@ def test_train_checkpoint_resume(tmp_path):
     assert [r["step"] for r in steps][4:] == [5, 6, 7]  # epoch 1 redone in full after the cut
     assert [r["lr"] for r in steps] == pytest.approx([3e-3] * 4 + [3e-4] * 3)
     assert steps[-1]["loss"] < steps[0]["loss"]
+
+
+def test_init_from_a_model_file(tmp_path):
+    first = str(tmp_path / "first")
+    run.main(TINY + ["--out", first, "--max-steps", "1"])
+    start = os.path.join(first, "model.safetensors")
+    # lr 0: the fine-tuning run keeps the parameters it started from (BN statistics still move)
+    second = str(tmp_path / "second")
+    run.main(TINY + ["--out", second, "--max-steps", "1", "--init", start, "--lr", "0"])
+    a, b = (TUN3D.from_checkpoint(os.path.join(d, "model.safetensors")) for d in (first, second))
+    for (name, p), q in zip(a.named_parameters(), b.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0, msg=name)
+    with pytest.raises(SystemExit, match="config differs"):
+        run.main(TINY + ["--out", str(tmp_path / "third"), "--init", start, "--set", "n_z_quantiles=5"])
+    with pytest.raises(SystemExit, match="only one"):
+        run.main(TINY + ["--out", second, "--init", start, "--resume"])
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):

@@ -65,6 +65,9 @@ def parse_args(argv=None):
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop (after checkpointing) when this much wall time has passed")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="start from the weights of a TUN3D model file (fine-tuning: optimizer and schedule "
+                        "start fresh); its config must be the run's")
     p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     p.add_argument("--no-amp", action="store_true", help="disable mixed precision on GPU")
     p.add_argument("--seed", type=int, default=0)
@@ -159,6 +162,20 @@ def set_epoch(loader, sampler, datasets, epoch):
 
 # ------------------------------------------------------------------------------------ checkpoints
 
+def init_weights(model, path, resume):
+    """Load the parameters and buffers of the model file ``path`` into ``model`` (same config)."""
+    if resume:
+        sys.exit("error: --init starts a new run; --resume continues one: give only one of them")
+    try:
+        start = TUN3D.from_checkpoint(path)
+    except (OSError, ValueError) as err:
+        sys.exit(f"error: --init {path}: {err}")
+    if start.config != model.config:
+        sys.exit(f"error: --init {path} holds a {start.config.name!r} model whose config differs from this "
+                 f"run's {model.config.name!r} (pass --config {start.config.name} and the same --set overrides)")
+    model.load_state_dict(start.state_dict())
+
+
 def save_checkpoint(path, model, optimizer, scheduler, epoch, step):
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
              "scheduler": scheduler.state_dict(), "epoch": epoch, "step": step,
@@ -210,6 +227,8 @@ def main(argv=None):
         model = TUN3D.from_config(args.config or RECIPES[args.dataset][0], **overrides).to(ddp.device)
     except (TypeError, ValueError, KeyError) as err:
         sys.exit(f"error: bad model config override {overrides}: {err}")
+    if args.init:
+        init_weights(model, args.init, args.resume)
     if ddp.main:
         roots = data_roots(args, out)
     if ddp.world > 1:
