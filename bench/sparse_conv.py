@@ -7,7 +7,9 @@ Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per 
 Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
 forward+backward given the cached map, fp32 (and fp16 on GPU), for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
-gathered elements; the library picks by ``functional.PADDED_MAX_ELEMENTS``). Peers measured in
+gathered elements; "gather": blocks of output rows gathered through the output-side table, one
+GEMM each; the library picks by ``functional.PADDED_MAX_ELEMENTS`` and
+``functional.GATHER_MIN_FILL``). Peers measured in
 the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
 ``fwd/mm`` = forward time over one dense ``mm`` of the same FLOPs ([pairs, C] @ [C, C]), i.e. how
@@ -69,8 +71,10 @@ def torch_kernel_map(coords: torch.Tensor) -> torch.Tensor:
 
 
 def bench_one(coords, channels, device, dtype, path, repeats):
-    limit = 0 if path == "pairs" else _PADDED_CAP
+    limit = _PADDED_CAP if path == "padded" else 0
+    fill = 0.0 if path == "gather" else None
     spf.PADDED_MAX_ELEMENTS = {"cpu": limit, "cuda": limit}
+    spf.GATHER_MIN_FILL = {"cpu": fill, "cuda": fill}
     coords = coords.to(device)
     feats = torch.randn(coords.shape[0], channels, device=device, dtype=dtype)
     conv = sp.Conv3d(channels, channels, 3).to(device)
@@ -78,7 +82,9 @@ def bench_one(coords, channels, device, dtype, path, repeats):
     def build():
         x = sp.SparseTensor(feats, coords)
         kernel_map = x.manager.submanifold_map(x.coord_key, 3)
-        return kernel_map.pairs if path == "pairs" else kernel_map.padded
+        if path == "pairs":
+            return kernel_map.pairs
+        return kernel_map.padded if path == "padded" else kernel_map.gather_table(out_side=True)
 
     build()
     pairs = int((sp.SparseTensor(feats, coords).manager.submanifold_map(0, 3).nbr >= 0).sum())
@@ -116,7 +122,7 @@ def main():
     parser.add_argument("--devices", nargs="+",
                         default=["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     parser.add_argument("--paths", nargs="+", default=["pairs", "padded"],
-                        choices=["pairs", "padded"])
+                        choices=["pairs", "padded", "gather"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args()

@@ -15,11 +15,15 @@ import kernels.sparse.functional as spf
 B, G = 2, 6  # batch items, dense grid cells per axis
 
 
-@pytest.fixture(params=["pairs", "padded"])
+@pytest.fixture(params=["pairs", "padded", "gather"])
 def path(request, monkeypatch):
-    """Runs a conv test with each feature layout (pair lists / padded neighbour table)."""
-    limit = 0 if request.param == "pairs" else 1 << 62
+    """Runs a conv test with each feature layout (pair lists / padded neighbour table / blocks
+    gathered through the destination's table)."""
+    limit = 1 << 62 if request.param == "padded" else 0
+    fill = 0.0 if request.param == "gather" else None
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": limit, "cuda": limit})
+    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": fill, "cuda": fill})
+    monkeypatch.setattr(spf, "_GATHER_BLOCK_ELEMENTS", 100)  # several blocks even on tiny grids
     return request.param
 
 

@@ -1,11 +1,14 @@
 """Sparse conv / transposed conv / max pool as plain functions on SparseTensor (autograd-aware).
 
-Feature math is gather -> GEMM -> scatter, in one of two layouts of the kernel map (chosen by
-size and device, see ``PADDED_MAX_ELEMENTS``): on the pair lists, for each group of offsets one
+Feature math is gather -> GEMM (-> scatter), in one of three layouts of the kernel map (chosen by
+size and device, see :func:`_layout`): on the pair lists, for each group of offsets one
 ``index_select`` of the source rows, one ``mm`` per offset into a shared buffer, one
 ``index_add_`` into the destination, the identity offset (centre tap of a submanifold conv) as a
-plain GEMM; or on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
-(im2col for a conv, its adjoint for a transposed conv). Everything
+plain GEMM; on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
+(im2col for a conv, its adjoint for a transposed conv); or (CPU) the gather layout: blocks of
+destination rows, each one ``index_select`` of its K partners per row (the table of the
+destination side, :meth:`KernelMap.gather_table`) into a reused buffer and one GEMM straight into
+the destination rows: no scatter, forward and both gradients alike. Everything
 runs on the feats' device in the feats' dtype (under autocast: autocast's dtype), with torch's
 accumulation (fp32 inside ``mm``). Weights are ``[K, C_in, C_out]`` with offsets ordered as in
 :mod:`kernels.sparse.kmap` (x fastest).
@@ -20,8 +23,10 @@ from .tensor import SparseTensor
 
 __all__ = ["conv", "conv_transpose", "max_pool", "kernel_from_dense", "kernel_to_dense"]
 
-# rows x channels of one gathered block of the pair path (bounds its temporary memory)
-_BLOCK_ELEMENTS = 1 << 24
+# rows x channels of one gathered block of the pair path, per device type: bounds its temporary
+# memory; on CPU a block of 4 MiB (fp32) stays in cache from its gather through its GEMMs to its
+# scatter (and is not a fresh page-faulted allocation each time), 2-3x faster than 64 MiB blocks.
+_BLOCK_ELEMENTS = {"cuda": 1 << 24, "cpu": 1 << 20}
 
 # Largest K * centres * channels for which a conv runs on the padded neighbour table (one gather
 # and one GEMM over all K offsets, 3-4 launches, but K / neighbours times the FLOPs) instead of
@@ -30,21 +35,42 @@ _BLOCK_ELEMENTS = 1 << 24
 PADDED_MAX_ELEMENTS = {"cuda": 1 << 25, "cpu": 0}
 
 
-def _use_padded(kernel_map: KernelMap, channels: int) -> bool:
-    limit = PADDED_MAX_ELEMENTS.get(kernel_map.device.type, 0)
-    return (kernel_map.nbr is not None and limit > 0
-            and kernel_map.volume * kernel_map.n_centres * channels <= limit)
+# Gather layout (per device type; None: never): used when the pairs fill at least this fraction
+# of the destination table (pairs / (K * destination voxels)), i.e. when at most 1 / fill of its
+# GEMM FLOPs multiply padding zeros. On CPU the pair path's scatter (``index_add_``) and its
+# per-offset temporaries cost more than several times the GEMM FLOPs, and ``mm`` on a few hundred
+# rows x K*C runs near peak. CUDA keeps the pairs / padded choice (atomics make its scatter cheap).
+GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
+
+# elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
+# stays in cache between its gather and its GEMM
+_GATHER_BLOCK_ELEMENTS = 1 << 19
+
+
+def _layout(kernel_map: KernelMap, channels: int) -> str:
+    """"pairs", "padded" or "gather" for one conv through ``kernel_map``."""
+    if kernel_map.nbr is None:
+        return "pairs"  # the identity map: one plain GEMM
+    device_type = kernel_map.device.type
+    fill = GATHER_MIN_FILL.get(device_type)
+    if fill is not None and kernel_map.n_out and kernel_map.n_in:
+        if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
+            return "gather"
+    limit = PADDED_MAX_ELEMENTS.get(device_type, 0)
+    if limit > 0 and kernel_map.volume * kernel_map.n_centres * channels <= limit:
+        return "padded"
+    return "pairs"
 
 
 # ---- pair path
 
-def _blocks(counts, channels: int):
+def _blocks(counts, channels: int, device: torch.device):
     """Split offsets into consecutive groups of at most ``_BLOCK_ELEMENTS`` gathered elements.
 
     Yields ``(first_pair, last_pair, [(offset, start, stop), ...])`` with starts relative to
     ``first_pair``.
     """
-    limit = max(1, _BLOCK_ELEMENTS // max(1, channels))
+    limit = max(1, _BLOCK_ELEMENTS.get(device.type, 1 << 24) // max(1, channels))
     group, begin, pos = [], 0, 0
     for k, n in enumerate(counts):
         if n == 0:
@@ -63,7 +89,7 @@ def _gather_mm_scatter(dst: torch.Tensor, src: torch.Tensor, weight: torch.Tenso
                        transpose: bool) -> None:
     """``dst[dst_idx] += src[src_idx] @ W[k]`` (``W[k].T`` if ``transpose``) per offset k."""
     c_out = dst.shape[1]
-    for a, b, group in _blocks(counts, max(src.shape[1], c_out)):
+    for a, b, group in _blocks(counts, max(src.shape[1], c_out), src.device):
         gathered = src.index_select(0, src_idx[a:b])
         buf = torch.empty(b - a, c_out, dtype=dst.dtype, device=dst.device)
         for k, s, e in group:
@@ -93,7 +119,7 @@ def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tenso
     grad_w = torch.zeros_like(w)
     if kernel_map.identity is not None:
         torch.mm(feats.t(), grad_out, out=grad_w[kernel_map.identity])
-    for a, b, group in _blocks(counts, max(feats.shape[1], grad_out.shape[1])):
+    for a, b, group in _blocks(counts, max(feats.shape[1], grad_out.shape[1]), feats.device):
         gathered_in = feats.index_select(0, in_idx[a:b])
         gathered_out = grad_out.index_select(0, out_idx[a:b])
         for k, s, e in group:
@@ -142,35 +168,85 @@ def _padded_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     return (feats.t() @ _padded_gather(grad_out, idx)).view(c_in, k, c_out).permute(1, 0, 2)
 
 
+# ---- gather layout (``KernelMap.gather_table``: [n_dst, K] partners, misses -> a zero row)
+
+def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
+    """Yield ``(first_row, last_row, gathered [rows, K*C])`` over blocks of ``table``'s rows:
+    row r of a block holds ``src[table[r, k]]`` for each k (zeros for misses). The blocks share
+    one buffer: use each before asking for the next."""
+    n, k = table.shape
+    c = src.shape[1]
+    src = torch.cat([src, src.new_zeros(1, c)])
+    rows = max(1, _GATHER_BLOCK_ELEMENTS // max(1, k * c))
+    buf = src.new_empty(min(rows, n) * k, c)
+    for a in range(0, n, rows):
+        b = min(n, a + rows)
+        block = buf[: (b - a) * k]
+        torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
+        yield a, b, block.view(b - a, k * c)
+
+
+def _gather_mm(src: torch.Tensor, table: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``dst[r] = sum_k src[table[r, k]] @ weight[k]``: src [n, C], table [n_dst, K],
+    weight [K, C, C'] -> dst [n_dst, C']."""
+    w = weight.reshape(-1, weight.shape[2])
+    dst = src.new_empty(table.shape[0], w.shape[1])
+    for a, b, block in _gather_blocks(src, table):
+        torch.mm(block, w, out=dst[a:b])
+    return dst
+
+
+def _gather_weight_grad(feats: torch.Tensor, table: torch.Tensor,
+                        grad_out: torch.Tensor) -> torch.Tensor:
+    """``grad_W[k] = sum_o feats[table[o, k]]^T grad_out[o]`` -> [K, C_in, C_out]."""
+    k, c_in = table.shape[1], feats.shape[1]
+    grad_w = grad_out.new_zeros(k * c_in, grad_out.shape[1])
+    for a, b, block in _gather_blocks(feats, table):
+        grad_w.addmm_(block.t(), grad_out[a:b])
+    return grad_w.view(k, c_in, grad_out.shape[1])
+
+
 class _SparseConvFunction(torch.autograd.Function):
     """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map."""
 
     @staticmethod
     def forward(ctx, feats, weight, kernel_map):
-        padded = _use_padded(kernel_map, max(weight.shape[1], weight.shape[2]))
+        layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]))
         with torch.autocast(feats.device.type, enabled=False):
             w = weight.to(feats.dtype)
-            if padded:
+            if layout == "gather":
+                out = _gather_mm(feats, kernel_map.gather_table(out_side=True), w)
+            elif layout == "padded":
                 out = _padded_forward(feats, w, kernel_map)
             else:
                 out = _pairs_forward(feats, w, kernel_map, transpose=False)
-        ctx.kernel_map, ctx.padded, ctx.weight_dtype = kernel_map, padded, weight.dtype
+        ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
         ctx.save_for_backward(feats, w)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
         feats, w = ctx.saved_tensors
-        kernel_map = ctx.kernel_map
+        kernel_map, layout = ctx.kernel_map, ctx.layout
         grad_out = grad_out.to(feats.dtype).contiguous()
         grad_feats = grad_w = None
         with torch.autocast(grad_out.device.type, enabled=False):
             if ctx.needs_input_grad[0]:
-                grad_feats = (_padded_input_grad(grad_out, w, kernel_map) if ctx.padded
-                              else _pairs_forward(grad_out, w, kernel_map, transpose=True))
+                if layout == "gather":
+                    grad_feats = _gather_mm(grad_out, kernel_map.gather_table(out_side=False),
+                                            w.transpose(1, 2))
+                elif layout == "padded":
+                    grad_feats = _padded_input_grad(grad_out, w, kernel_map)
+                else:
+                    grad_feats = _pairs_forward(grad_out, w, kernel_map, transpose=True)
             if ctx.needs_input_grad[1]:
-                grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if ctx.padded
-                          else _pairs_weight_grad(feats, grad_out, w, kernel_map))
+                if layout == "gather":
+                    grad_w = _gather_weight_grad(feats, kernel_map.gather_table(out_side=True),
+                                                 grad_out)
+                elif layout == "padded":
+                    grad_w = _padded_weight_grad(feats, grad_out, w, kernel_map)
+                else:
+                    grad_w = _pairs_weight_grad(feats, grad_out, w, kernel_map)
                 grad_w = grad_w.to(ctx.weight_dtype)
         return grad_feats, grad_w, None
 

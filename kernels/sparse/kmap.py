@@ -22,7 +22,8 @@ class KernelMap:
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Two layouts are derived on first use and kept: :attr:`pairs` and :attr:`padded`.
+    Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded` and
+    :meth:`gather_table` (one per side).
     """
 
     def __init__(self, nbr: torch.Tensor | None, centre_is_out: bool, identity: int | None,
@@ -35,10 +36,19 @@ class KernelMap:
         self.device = torch.device(device)
         self._pairs = None
         self._padded = None
+        self._inverse = None
+        self._n_pairs = None
 
     @property
     def n_centres(self) -> int:
         return self.n_out if self.centre_is_out else self.n_in
+
+    @property
+    def n_pairs(self) -> int:
+        """Number of (input, output, offset) pairs, the identity offset's included."""
+        if self._n_pairs is None:
+            self._n_pairs = self.n_in if self.nbr is None else int((self.nbr >= 0).sum())
+        return self._n_pairs
 
     @property
     def pairs(self) -> tuple[torch.Tensor, torch.Tensor, tuple]:
@@ -67,6 +77,24 @@ class KernelMap:
             nbr = self.nbr.t().long()
             self._padded = torch.where(nbr < 0, n_partner, nbr).contiguous()
         return self._padded
+
+    def gather_table(self, out_side: bool) -> torch.Tensor:
+        """int64 [n_out, K] (``out_side``) or [n_in, K]: for each voxel of that side and offset k
+        its partner on the other side (the input ``i`` with ``(i, o)`` a pair of offset k for an
+        output ``o``, or vice versa), the partner count where there is none. For a translation
+        each voxel has at most one partner per offset, so every conv and its adjoint is a gather
+        through one of these two tables. The centre side's is :attr:`padded`; the other's is its
+        inversion (built on first use)."""
+        if out_side == self.centre_is_out:
+            return self.padded
+        if self._inverse is None:
+            n_side, n_centre = (self.n_in, self.n_out) if self.centre_is_out else (self.n_out, self.n_in)
+            inverse = torch.full((n_side * self.volume,), n_centre, dtype=torch.int64,
+                                 device=self.device)
+            k, m = (self.nbr >= 0).nonzero(as_tuple=True)
+            inverse[self.nbr[k, m].long() * self.volume + k] = m
+            self._inverse = inverse.view(n_side, self.volume)
+        return self._inverse
 
     def all_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every pair including the identity offset's: (in_idx, out_idx) int64."""
