@@ -3,7 +3,11 @@
 Both NMS flavours share one scheme (as mmcv's GPU NMS): a parallel Warp kernel writes, for every
 score-sorted candidate ``i``, a bit mask of the later candidates ``j > i`` it suppresses; one serial
 Warp kernel then walks the candidates in score order and keeps those no kept candidate suppresses.
-The serial walk touches only the mask rows of kept candidates.
+The serial walk touches only the mask rows of kept candidates. Per-label box NMS first groups the
+candidates by label (score order inside a group): boxes of different labels never suppress each
+other, so each group's greedy walk is independent and both kernels stop at the group's end, which
+cuts the work by about the number of labels (18 ScanNet classes: ~10k candidates of an untrained
+model took 0.3 s on one CPU core without it).
 """
 from __future__ import annotations
 
@@ -40,28 +44,29 @@ def _box_iou(boxes: wp.array2d(dtype=wp.float32), i: int, j: int, use_z: int) ->
 
 
 @wp.kernel
-def _box_suppression_mask(boxes: wp.array2d(dtype=wp.float32), labels: wp.array(dtype=wp.int32),
-                          iou_threshold: float, use_z: int, mask: wp.array2d(dtype=wp.int64)):
-    i, word = wp.tid()
-    n = boxes.shape[0]
+def _box_suppression_mask(boxes: wp.array2d(dtype=wp.float32), iou_threshold: float, use_z: int,
+                          first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
+                          mask: wp.array2d(dtype=wp.int64)):
+    i, w = wp.tid()
+    word = first_word[i] + w
     bits = wp.int64(0)
     first = wp.max(word * 64, i + 1)
-    last = wp.min(word * 64 + 64, n)
+    last = wp.min(word * 64 + 64, group_end[i])
     for j in range(first, last):
-        if labels[i] == labels[j]:
-            if _box_iou(boxes, i, j, use_z) > iou_threshold:
-                bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
-    mask[i, word] = bits
+        if _box_iou(boxes, i, j, use_z) > iou_threshold:
+            bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
+    mask[i, w] = bits
 
 
 @wp.kernel
 def _wall_suppression_mask(quads: wp.array3d(dtype=wp.float32), radius: float,
+                           first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
                            mask: wp.array2d(dtype=wp.int64)):
-    i, word = wp.tid()
-    n = quads.shape[0]
+    i, w = wp.tid()
+    word = first_word[i] + w
     bits = wp.int64(0)
     first = wp.max(word * 64, i + 1)
-    last = wp.min(word * 64 + 64, n)
+    last = wp.min(word * 64 + 64, group_end[i])
     r2 = radius * radius
     for j in range(first, last):
         close = int(1)
@@ -73,36 +78,58 @@ def _wall_suppression_mask(quads: wp.array3d(dtype=wp.float32), radius: float,
                 close = 0
         if close == 1:
             bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
-    mask[i, word] = bits
+    mask[i, w] = bits
 
 
 @wp.kernel
-def _greedy_walk(mask: wp.array2d(dtype=wp.int64), removed: wp.array(dtype=wp.int64),
+def _greedy_walk(mask: wp.array2d(dtype=wp.int64), first_word: wp.array(dtype=wp.int32),
+                 group_end: wp.array(dtype=wp.int32), removed: wp.array(dtype=wp.int64),
                  keep: wp.array(dtype=wp.int32), n_keep: wp.array(dtype=wp.int32)):
     n = mask.shape[0]
-    n_words = mask.shape[1]
     count = int(0)
     for i in range(n):
         word = i // 64
         if (removed[word] >> wp.int64(i - word * 64)) & wp.int64(1) == wp.int64(0):
             keep[count] = i
             count += 1
-            for w in range(word, n_words):
-                removed[w] = removed[w] | mask[i, w]
+            for w in range(word, (group_end[i] + 63) // 64):
+                removed[w] = removed[w] | mask[i, w - first_word[i]]
     n_keep[0] = count
 
 
-def _greedy(order: torch.Tensor, mask_kernel, inputs: list, device: torch.device) -> torch.Tensor:
-    """Run a suppression-mask kernel on score-sorted candidates, then the serial greedy walk."""
+def _score_order(scores: torch.Tensor, groups: torch.Tensor | None):
+    """Candidate order for the greedy walk: by descending score (ties: lower index first), then
+    stably by group when ``groups`` (int [n]) is given. Returns (order int64 [n], group_end int32
+    [n]: one past the last position of each candidate's group; n everywhere without groups)."""
+    n = scores.shape[0]
+    order = torch.argsort(scores, descending=True, stable=True)
+    if groups is None:
+        return order, torch.full((n,), n, dtype=torch.int32, device=scores.device)
+    order = order.index_select(0, torch.argsort(groups.index_select(0, order), stable=True))
+    _, counts = torch.unique_consecutive(groups.index_select(0, order), return_counts=True)
+    return order, torch.repeat_interleave(torch.cumsum(counts, 0), counts).to(torch.int32)
+
+
+def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, mask_kernel,
+            inputs: list, device: torch.device) -> torch.Tensor:
+    """Run a suppression-mask kernel on the candidates in ``order`` (``inputs`` permuted to it,
+    see :func:`_score_order`), then the serial greedy walk. Returns the kept indices by
+    descending score (ties: lower index first).
+
+    Mask row i holds the 64-bit words from the one holding candidate i (``first_word``) to its
+    group's end: as many words as the largest group spans, not n / 64."""
     n = order.shape[0]
-    n_words = (n + 63) // 64
-    mask = torch.empty(n, n_words, dtype=torch.int64, device=device)
-    launch(mask_kernel, (n, n_words), inputs + [mask], device)
-    removed = torch.zeros(n_words, dtype=torch.int64, device=device)
+    first_word = (torch.arange(n, dtype=torch.int32, device=device) // 64)
+    row_words = int(((group_end + 63) // 64 - first_word).max())
+    mask = torch.empty(n, row_words, dtype=torch.int64, device=device)
+    launch(mask_kernel, (n, row_words), inputs + [first_word, group_end, mask], device)
+    removed = torch.zeros((n + 63) // 64, dtype=torch.int64, device=device)
     keep = torch.empty(n, dtype=torch.int32, device=device)
     n_keep = torch.zeros(1, dtype=torch.int32, device=device)
-    launch(_greedy_walk, 1, [mask, removed, keep, n_keep], device)
-    return order.index_select(0, keep[: int(n_keep.item())].long())
+    launch(_greedy_walk, 1, [mask, first_word, group_end, removed, keep, n_keep], device)
+    kept = torch.sort(order.index_select(0, keep[: int(n_keep.item())].long())).values
+    return kept.index_select(0, torch.argsort(scores.index_select(0, kept), descending=True,
+                                              stable=True))
 
 
 def _check_scores(scores, n: int) -> None:
@@ -137,12 +164,10 @@ def nms_boxes(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | 
     device = check_same_device(boxes=boxes, scores=scores, labels=labels)
     if boxes.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=device)
-    order = torch.argsort(scores, descending=True, stable=True)
+    order, group_end = _score_order(scores, labels)
     sorted_boxes = boxes.index_select(0, order).float().contiguous()
-    sorted_labels = (torch.zeros(order.shape[0], dtype=torch.int32, device=device) if labels is None
-                     else labels.index_select(0, order).to(torch.int32))
-    return _greedy(order, _box_suppression_mask,
-                   [sorted_boxes, sorted_labels, iou_threshold, int(mode == "3d")], device)
+    return _greedy(scores, order, group_end, _box_suppression_mask,
+                   [sorted_boxes, iou_threshold, int(mode == "3d")], device)
 
 
 def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch.Tensor:
@@ -163,9 +188,10 @@ def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch
     device = check_same_device(quads=quads, scores=scores)
     if quads.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=device)
-    order = torch.argsort(scores, descending=True, stable=True)
+    order, group_end = _score_order(scores, None)
     sorted_quads = quads.index_select(0, order).float().contiguous()
-    return _greedy(order, _wall_suppression_mask, [sorted_quads, radius], device)
+    return _greedy(scores, order, group_end, _wall_suppression_mask, [sorted_quads, radius],
+                   device)
 
 
 def box_iou(a: torch.Tensor, b: torch.Tensor, mode: str = "3d") -> torch.Tensor:

@@ -132,3 +132,16 @@ def test_box_iou_gradcheck():
 def test_bad_input(call, error, match):
     with pytest.raises(error, match=match):
         call()
+
+
+def test_nms_per_label_score_ties_keep_index_order(device):
+    # equal scores across and within labels: the output is by descending score, lower index first,
+    # exactly as one greedy walk over all candidates (the per-label grouping must not reorder)
+    rng = np.random.default_rng(11)
+    boxes = _boxes(200, rng, spread=2.0)
+    scores = rng.choice(np.array([0.2, 0.5, 0.9], dtype=np.float32), 200)
+    labels = rng.integers(0, 4, 200)
+    expected = reference_nms(boxes, scores, labels, 0.3, 2)
+    kept = kernels.nms_boxes(torch.from_numpy(boxes).to(device), torch.from_numpy(scores).to(device),
+                             torch.from_numpy(labels).to(device), 0.3)
+    assert kept.cpu().tolist() == expected
