@@ -435,3 +435,37 @@ def test_bad_inputs(device):
     x = sp.SparseTensor(f[:1], c[:1])
     with pytest.raises(ValueError, match="weight"):
         sp.Conv3d(4, 2, 3).to(device)(x)
+
+
+@pytest.mark.parametrize("kernel_size,stride", [(1, 2), (2, 2), (3, 2), (3, 3), (5, 2), (4, 4)])
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+@pytest.mark.parametrize("dim", [3, 2])
+def test_strided_map_from_inputs_equals_lookup_per_output(device, kernel_size, stride, tensor_stride,
+                                                         dim):
+    # the CPU builder (from the input side, via each input's parent) gives the very table of the
+    # per-output look-up of every offset (the CUDA builder), on negative coordinates too
+    _, coords = random_sparse(device, 1, tensor_stride, dim, occupancy=0.4, seed=17, grid=8)
+    coords[:, 1:] -= 4 * tensor_stride
+    step = stride * tensor_stride
+    down, parent = sp.kmap.downsample_coords(coords, step)
+    assert torch.equal(down.index_select(0, parent)[:, 1:],
+                       torch.div(coords[:, 1:], step, rounding_mode="floor") * step)
+    ref = sp.kmap.strided_map(sp.hashing.HashTable(coords), coords.shape[0], down, kernel_size,
+                              tensor_stride)
+    got = sp.kmap.strided_map_from_inputs(coords, parent, down, lambda: sp.hashing.HashTable(down),
+                                          kernel_size, tensor_stride, step)
+    assert torch.equal(got.nbr, ref.nbr)
+    assert (got.n_in, got.n_out, got.centre_is_out) == (ref.n_in, ref.n_out, ref.centre_is_out)
+
+
+@pytest.mark.parametrize("kernel_size", [3, 5])
+@pytest.mark.parametrize("dim", [3, 2])
+def test_submanifold_map_half_lookup_equals_full(device, kernel_size, dim):
+    # the CPU builder looks up half the offsets and mirrors them; the table equals the look-up
+    # of every offset (the CUDA builder)
+    _, coords = random_sparse(device, 1, 2, dim, occupancy=0.5, seed=18, grid=7)
+    coords[:, 1:] -= 6
+    table = sp.hashing.HashTable(coords)
+    got = sp.kmap.submanifold_map(coords, table, kernel_size, 2)
+    ref = table.lookup(coords, sp.kernel_offsets(kernel_size, dim, 2, device))
+    assert torch.equal(got.nbr, ref)

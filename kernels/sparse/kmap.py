@@ -88,7 +88,8 @@ class KernelMap:
         if out_side == self.centre_is_out:
             return self.padded
         if self._inverse is None:
-            n_side, n_centre = (self.n_in, self.n_out) if self.centre_is_out else (self.n_out, self.n_in)
+            n_side, n_centre = ((self.n_in, self.n_out) if self.centre_is_out
+                                else (self.n_out, self.n_in))
             inverse = torch.full((n_side * self.volume,), n_centre, dtype=torch.int64,
                                  device=self.device)
             k, m = (self.nbr >= 0).nonzero(as_tuple=True)
@@ -129,13 +130,26 @@ def identity_map(n: int, device) -> KernelMap:
 
 def submanifold_map(coords: torch.Tensor, table: HashTable, kernel_size: int,
                     scale: int) -> KernelMap:
-    """Stride-1 conv on one coordinate set (output coords = input coords)."""
+    """Stride-1 conv on one coordinate set (output coords = input coords).
+
+    CPU, odd kernels: only the offsets before the centre are looked up. Offset ``K-1-j`` is
+    offset ``j`` negated, so its row is the inverse of row j (``m`` is ``j``'s partner of ``p``
+    iff ``p`` is ``K-1-j``'s partner of ``m``) and the centre row is the identity: half the hash
+    look-ups, which run on one core there. CUDA looks up every offset in one launch."""
     dim = coords.shape[1] - 1
-    if kernel_size == 1:
-        return identity_map(coords.shape[0], coords.device)
-    nbr = table.lookup(coords, kernel_offsets(kernel_size, dim, scale, coords.device))
     n = coords.shape[0]
-    return KernelMap(nbr, True, _zero_offset(kernel_size, dim), n, n, coords.device)
+    if kernel_size == 1:
+        return identity_map(n, coords.device)
+    offsets = kernel_offsets(kernel_size, dim, scale, coords.device)
+    centre = _zero_offset(kernel_size, dim)
+    if coords.device.type != "cpu" or kernel_size % 2 == 0:
+        return KernelMap(table.lookup(coords, offsets), True, centre, n, n, coords.device)
+    nbr = torch.full((offsets.shape[0], n), -1, dtype=torch.int32, device=coords.device)
+    nbr[:centre] = table.lookup(coords, offsets[:centre])
+    nbr[centre] = torch.arange(n, dtype=torch.int32, device=coords.device)
+    j, m = (nbr[:centre] >= 0).nonzero(as_tuple=True)
+    nbr[offsets.shape[0] - 1 - j, nbr[j, m].long()] = m.to(torch.int32)
+    return KernelMap(nbr, True, centre, n, n, coords.device)
 
 
 def strided_map(in_table: HashTable, n_in: int, out_coords: torch.Tensor, kernel_size: int,
@@ -144,6 +158,49 @@ def strided_map(in_table: HashTable, n_in: int, out_coords: torch.Tensor, kernel
     dim = out_coords.shape[1] - 1
     nbr = in_table.lookup(out_coords, kernel_offsets(kernel_size, dim, scale, out_coords.device))
     return KernelMap(nbr, True, None, n_in, out_coords.shape[0], out_coords.device)
+
+
+def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
+                            out_coords: torch.Tensor, out_table, kernel_size: int,
+                            scale: int, step: int) -> KernelMap:
+    """The map of :func:`strided_map` onto the downsampled set ``out_coords`` =
+    ``floor(in / step) * step`` (``parent`` int64 [N_in]: each input's row there), built from
+    the input side: input c pairs with ``o = c - offset * scale`` only if o is a multiple of
+    ``step``, i.e. ``o = parent(c) + delta * step`` with ``delta = (r - offset) / (step / scale)``
+    per axis (``r = (c - parent(c)) / scale``). ``delta = 0`` is the parent itself; only the
+    other candidates are looked up in ``out_table()`` (a callable returning the output set's
+    :class:`HashTable`, called only if some candidate needs it): about ``(k * scale / step)^D``
+    look-ups per input instead of ``k^D`` per output (the 3x3x3 stride-2 stem: 0.24M, not 2.4M).
+    """
+    dim = in_coords.shape[1] - 1
+    device = in_coords.device
+    stride = step // scale
+    parent_coords = out_coords.index_select(0, parent)
+    # offset j fits the inputs whose residue is offset_j mod stride on every axis: bucket the
+    # inputs by residue (code = sum r_a * stride^a), then each offset reads one bucket
+    residue = torch.div(in_coords[:, 1:] - parent_coords[:, 1:], scale, rounding_mode="floor")
+    weights = torch.tensor([stride ** a for a in range(dim)], dtype=torch.int32, device=device)
+    code = (residue * weights).sum(dim=1)
+    by_code = torch.argsort(code, stable=True)
+    ends = torch.cumsum(torch.bincount(code, minlength=stride ** dim), 0).tolist()
+    offsets = kernel_offsets(kernel_size, dim, 1, "cpu").tolist()
+    nbr = torch.full((len(offsets), out_coords.shape[0]), -1, dtype=torch.int32, device=device)
+    zero = torch.zeros(1, dim, dtype=torch.int32, device=device)
+    for j, off in enumerate(offsets):
+        r = [o % stride for o in off]
+        c = sum(v * stride ** a for a, v in enumerate(r))
+        rows = by_code[(ends[c - 1] if c else 0):ends[c]]
+        delta = [(v - o) // stride for v, o in zip(r, off)]
+        if not any(delta):
+            out = parent.index_select(0, rows)
+        else:
+            query = parent_coords.index_select(0, rows)
+            query[:, 1:] += torch.tensor(delta, dtype=torch.int32, device=device) * step
+            out = out_table().lookup(query, zero)[0].long()
+            found = out >= 0
+            rows, out = rows[found], out[found]
+        nbr[j, out] = rows.to(torch.int32)
+    return KernelMap(nbr, True, None, in_coords.shape[0], out_coords.shape[0], device)
 
 
 def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, kernel_size: int,
@@ -155,13 +212,15 @@ def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, ke
     return KernelMap(nbr, False, identity, in_coords.shape[0], n_out, in_coords.device)
 
 
-def downsample_coords(coords: torch.Tensor, step: int) -> torch.Tensor:
-    """Unique ``floor(c / step) * step`` of the spatial columns, sorted by (batch, x, y, z)."""
+def downsample_coords(coords: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unique ``floor(c / step) * step`` of the spatial columns, sorted by (batch, x, y, z), and
+    each input row's row among them (int64 [N])."""
     down = coords.clone()
     down[:, 1:] = torch.div(coords[:, 1:], step, rounding_mode="floor") * step
     if step & (step - 1):  # flooring by a non-power of two can leave the key range
         check_coordinate_range(down)
-    return unpack(torch.unique(pack(down)), coords.shape[1])
+    keys, parent = torch.unique(pack(down), return_inverse=True)
+    return unpack(keys, coords.shape[1]), parent
 
 
 def generative_map(in_coords: torch.Tensor, kernel_size: int,

@@ -39,6 +39,7 @@ class CoordinateManager:
         self._sets: list[_CoordSet] = []
         self._default: dict[tuple[int, int], int] = {}
         self._cache: dict[tuple, object] = {}
+        self._parents: dict[tuple[int, int], torch.Tensor] = {}  # (set, its downsampling) -> rows
         self.hits = 0
         self.misses = 0
 
@@ -109,13 +110,29 @@ class CoordinateManager:
         """Key of ``floor(c / (stride * ts)) * (stride * ts)`` of a set (unique, sorted)."""
         s = self._sets[key]
         step = s.stride * stride
-        return self._cached(("down", key, stride), lambda: self.register(
-            _kmap.downsample_coords(s.coords, step), step))
+
+        def build():
+            coords, parent = _kmap.downsample_coords(s.coords, step)
+            out_key = self.register(coords, step)
+            self._parents[(key, out_key)] = parent
+            return out_key
+        return self._cached(("down", key, stride), build)
 
     def strided_map(self, key: int, out_key: int, kernel_size: int) -> _kmap.KernelMap:
-        s = self._sets[key]
-        return self._cached(("strided", key, out_key, kernel_size), lambda: _kmap.strided_map(
-            self.table(key), s.coords.shape[0], self.coords(out_key), kernel_size, s.stride))
+        s, out = self._sets[key], self._sets[out_key]
+        parent = self._parents.get((key, out_key))
+
+        def build():
+            # CPU, onto the set's own downsampling: built from the input side (a few hash
+            # look-ups per input instead of k^D per output; Warp's CPU look-ups are one thread).
+            # CUDA keeps the one-launch look-up of every (offset, output) pair.
+            if parent is not None and s.coords.device.type == "cpu":
+                return _kmap.strided_map_from_inputs(
+                    s.coords, parent, out.coords, lambda: self.table(out_key), kernel_size,
+                    s.stride, out.stride)
+            return _kmap.strided_map(self.table(key), s.coords.shape[0], out.coords, kernel_size,
+                                     s.stride)
+        return self._cached(("strided", key, out_key, kernel_size), build)
 
     def transposed_map(self, key: int, out_key: int, kernel_size: int) -> _kmap.KernelMap:
         out = self._sets[out_key]
