@@ -8,7 +8,7 @@ Columns: kernel-map build (fresh manager: hash table + lookups + the path's layo
 forward+backward given the cached map, fp32 (and fp16 on GPU), for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
-GEMM each; the library picks by ``functional.PADDED_MAX_ELEMENTS`` and
+GEMM each, inference only (its fwd+bwd column is the pair path's backward); the library picks by ``functional.PADDED_MAX_ELEMENTS`` and
 ``functional.GATHER_MIN_FILL``). Peers measured in
 the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
@@ -84,7 +84,7 @@ def bench_one(coords, channels, device, dtype, path, repeats):
         kernel_map = x.manager.submanifold_map(x.coord_key, 3)
         if path == "pairs":
             return kernel_map.pairs
-        return kernel_map.padded if path == "padded" else kernel_map.gather_table(out_side=True)
+        return kernel_map.padded if path == "padded" else kernel_map.out_table
 
     build()
     pairs = int((sp.SparseTensor(feats, coords).manager.submanifold_map(0, 3).nbr >= 0).sum())

@@ -18,7 +18,8 @@ B, G = 2, 6  # batch items, dense grid cells per axis
 @pytest.fixture(params=["pairs", "padded", "gather"])
 def path(request, monkeypatch):
     """Runs a conv test with each feature layout (pair lists / padded neighbour table / blocks
-    gathered through the destination's table)."""
+    gathered through the output side's table: inference only, so the forward tests run their
+    convs under no_grad and gradchecks run the pair path's backward)."""
     limit = 1 << 62 if request.param == "padded" else 0
     fill = 0.0 if request.param == "gather" else None
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": limit, "cuda": limit})
@@ -74,7 +75,7 @@ def test_submanifold_conv_matches_dense(device, path, dim, kernel_size, tensor_s
     conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 4, kernel_size, bias=True).double().to(device)
     with torch.no_grad():
         conv.bias.normal_()
-    y = conv(x)
+        y = conv(x)
     assert torch.equal(y.coords, coords) and y.stride == tensor_stride
     dense = to_dense(feats, coords, tensor_stride, G)
     if kernel_size % 2:
@@ -95,7 +96,8 @@ def test_strided_conv_matches_dense(device, path, dim, kernel_size, tensor_strid
     feats, coords = random_sparse(device, 3, tensor_stride, dim, seed=1)
     x = sp.SparseTensor(feats, coords, tensor_stride)
     conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 5, kernel_size, stride=2).double().to(device)
-    y = conv(x)
+    with torch.no_grad():
+        y = conv(x)
     step = 2 * tensor_stride
     assert y.stride == step
     assert [tuple(r) for r in y.coords.cpu().tolist()] == expected_down(coords, step)
@@ -117,7 +119,8 @@ def test_transposed_conv_onto_known_coords_matches_dense(device, path, kernel_si
     coarse = sp.Conv3d(2, 3, 3, stride=2).double().to(device)(fine) if stride == 2 else fine
     coarse = coarse.replace(torch.randn(len(coarse), 3, dtype=torch.float64, device=device))
     up = sp.ConvTranspose3d(3, 2, kernel_size, stride=stride).double().to(device)
-    y = up(coarse)
+    with torch.no_grad():
+        y = up(coarse)
     assert y.coord_key == fine.coord_key and torch.equal(y.coords, coords)
     assert y.stride == tensor_stride
     ref = F.conv_transpose3d(to_dense(coarse.feats, coarse.coords, stride * tensor_stride,
@@ -137,7 +140,8 @@ def test_generative_transposed_conv(device, path, kernel_size, out_stride):
     feats, coords = random_sparse(device, 3, in_stride, occupancy=0.2, seed=3, grid=4)
     x = sp.SparseTensor(feats, coords, in_stride)
     up = sp.ConvTranspose3d(3, 2, kernel_size, stride=2, generative=True).double().to(device)
-    y = up(x)
+    with torch.no_grad():
+        y = up(x)
     assert y.stride == out_stride
     offsets = sp.kernel_offsets(kernel_size, 3, out_stride, "cpu").tolist()
     expected = sorted({(r[0], r[1] + o[0], r[2] + o[1], r[3] + o[2])
@@ -378,8 +382,9 @@ def test_low_precision_and_autocast(device, path, dtype):
     feats, coords = random_sparse(device, 16, seed=16, dtype=torch.float32)
     x = sp.SparseTensor(feats, coords)
     conv = sp.Conv3d(16, 8, 3, stride=2).to(device)
-    ref = conv(x).feats
-    low = conv(x.replace(feats.to(dtype)))
+    with torch.no_grad():  # (the gather layout runs without gradients only)
+        ref = conv(x).feats
+        low = conv(x.replace(feats.to(dtype)))
     assert low.feats.dtype == dtype
     with torch.autocast(device.type, dtype=dtype):
         auto = conv(x)
@@ -395,6 +400,7 @@ def test_low_precision_and_autocast(device, path, dtype):
 
 # ------------------------------------------------------------------ adversarial inputs
 
+@torch.no_grad()
 def test_empty_single_and_huge_coordinates(device, path):
     conv = sp.Conv3d(2, 3, 3, stride=2).double().to(device)
     empty = sp.SparseTensor(torch.zeros(0, 2, dtype=torch.float64, device=device),

@@ -5,10 +5,10 @@ size and device, see :func:`_layout`): on the pair lists, for each group of offs
 ``index_select`` of the source rows, one ``mm`` per offset into a shared buffer, one
 ``index_add_`` into the destination, the identity offset (centre tap of a submanifold conv) as a
 plain GEMM; on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
-(im2col for a conv, its adjoint for a transposed conv); or (CPU) the gather layout: blocks of
-destination rows, each one ``index_select`` of its K partners per row (the table of the
-destination side, :meth:`KernelMap.gather_table`) into a reused buffer and one GEMM straight into
-the destination rows: no scatter, forward and both gradients alike. Everything
+(im2col for a conv, its adjoint for a transposed conv); or (CPU inference) the gather layout:
+blocks of output rows, each one ``index_select`` of its K partners per row (the output side's
+table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into the output
+rows, no scatter. Everything
 runs on the feats' device in the feats' dtype (under autocast: autocast's dtype), with torch's
 accumulation (fp32 inside ``mm``). Weights are ``[K, C_in, C_out]`` with offsets ordered as in
 :mod:`kernels.sparse.kmap` (x fastest).
@@ -35,11 +35,13 @@ _BLOCK_ELEMENTS = {"cuda": 1 << 24, "cpu": 1 << 20}
 PADDED_MAX_ELEMENTS = {"cuda": 1 << 25, "cpu": 0}
 
 
-# Gather layout (per device type; None: never): used when the pairs fill at least this fraction
-# of the destination table (pairs / (K * destination voxels)), i.e. when at most 1 / fill of its
-# GEMM FLOPs multiply padding zeros. On CPU the pair path's scatter (``index_add_``) and its
-# per-offset temporaries cost more than several times the GEMM FLOPs, and ``mm`` on a few hundred
-# rows x K*C runs near peak. CUDA keeps the pairs / padded choice (atomics make its scatter cheap).
+# Gather layout (per device type; None: never), for inference only: used when the pairs fill at
+# least this fraction of the output table (pairs / (K * outputs)), i.e. when at most 1 - fill of
+# its GEMM FLOPs multiply padding zeros. On CPU it then beats the pair path (no scatter, one GEMM
+# over K*C per block: the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads);
+# at fill ~0.5 the pair path wins. CUDA keeps the pairs / padded choice. Convs that need a
+# gradient keep the pair path, so training computes bit for bit what it did (the overfit test's
+# 200 steps at lr 1e-2 turn last-bit differences into a different wall solution).
 GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 
 # elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
@@ -47,13 +49,14 @@ GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 _GATHER_BLOCK_ELEMENTS = 1 << 19
 
 
-def _layout(kernel_map: KernelMap, channels: int) -> str:
-    """"pairs", "padded" or "gather" for one conv through ``kernel_map``."""
+def _layout(kernel_map: KernelMap, channels: int, training: bool) -> str:
+    """"pairs", "padded" or "gather" for one conv through ``kernel_map``; "gather" only when
+    no gradient is needed (``training`` False)."""
     if kernel_map.nbr is None:
         return "pairs"  # the identity map: one plain GEMM
     device_type = kernel_map.device.type
     fill = GATHER_MIN_FILL.get(device_type)
-    if fill is not None and kernel_map.n_out and kernel_map.n_in:
+    if fill is not None and not training and kernel_map.n_out and kernel_map.n_in:
         if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
             return "gather"
     limit = PADDED_MAX_ELEMENTS.get(device_type, 0)
@@ -168,54 +171,37 @@ def _padded_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     return (feats.t() @ _padded_gather(grad_out, idx)).view(c_in, k, c_out).permute(1, 0, 2)
 
 
-# ---- gather layout (``KernelMap.gather_table``: [n_dst, K] partners, misses -> a zero row)
+# ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
 
-def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
-    """Yield ``(first_row, last_row, gathered [rows, K*C])`` over blocks of ``table``'s rows:
-    row r of a block holds ``src[table[r, k]]`` for each k (zeros for misses). The blocks share
-    one buffer: use each before asking for the next."""
+def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """``out[o] = sum_k feats[table[o, k]] @ w[k]`` over blocks of output rows: each block's
+    partners gathered into one reused buffer [rows, K*C_in], then one GEMM into its rows."""
+    table = kernel_map.out_table
     n, k = table.shape
-    c = src.shape[1]
-    src = torch.cat([src, src.new_zeros(1, c)])
-    rows = max(1, _GATHER_BLOCK_ELEMENTS // max(1, k * c))
-    buf = src.new_empty(min(rows, n) * k, c)
+    c = feats.shape[1]
+    src = torch.cat([feats, feats.new_zeros(1, c)])
+    w2 = w.reshape(k * c, w.shape[2])
+    out = feats.new_empty(n, w.shape[2])
+    rows = max(1, _GATHER_BLOCK_ELEMENTS // (k * c))
+    buf = feats.new_empty(min(rows, n) * k, c)
     for a in range(0, n, rows):
         b = min(n, a + rows)
         block = buf[: (b - a) * k]
         torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
-        yield a, b, block.view(b - a, k * c)
-
-
-def _gather_mm(src: torch.Tensor, table: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """``dst[r] = sum_k src[table[r, k]] @ weight[k]``: src [n, C], table [n_dst, K],
-    weight [K, C, C'] -> dst [n_dst, C']."""
-    w = weight.reshape(-1, weight.shape[2])
-    dst = src.new_empty(table.shape[0], w.shape[1])
-    for a, b, block in _gather_blocks(src, table):
-        torch.mm(block, w, out=dst[a:b])
-    return dst
-
-
-def _gather_weight_grad(feats: torch.Tensor, table: torch.Tensor,
-                        grad_out: torch.Tensor) -> torch.Tensor:
-    """``grad_W[k] = sum_o feats[table[o, k]]^T grad_out[o]`` -> [K, C_in, C_out]."""
-    k, c_in = table.shape[1], feats.shape[1]
-    grad_w = grad_out.new_zeros(k * c_in, grad_out.shape[1])
-    for a, b, block in _gather_blocks(feats, table):
-        grad_w.addmm_(block.t(), grad_out[a:b])
-    return grad_w.view(k, c_in, grad_out.shape[1])
+        torch.mm(block.view(b - a, k * c), w2, out=out[a:b])
+    return out
 
 
 class _SparseConvFunction(torch.autograd.Function):
-    """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map."""
+    """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map, in
+    ``layout`` (see :func:`_layout`)."""
 
     @staticmethod
-    def forward(ctx, feats, weight, kernel_map):
-        layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]))
+    def forward(ctx, feats, weight, kernel_map, layout):
         with torch.autocast(feats.device.type, enabled=False):
             w = weight.to(feats.dtype)
             if layout == "gather":
-                out = _gather_mm(feats, kernel_map.gather_table(out_side=True), w)
+                out = _gather_mm(feats, w, kernel_map)
             elif layout == "padded":
                 out = _padded_forward(feats, w, kernel_map)
             else:
@@ -232,23 +218,13 @@ class _SparseConvFunction(torch.autograd.Function):
         grad_feats = grad_w = None
         with torch.autocast(grad_out.device.type, enabled=False):
             if ctx.needs_input_grad[0]:
-                if layout == "gather":
-                    grad_feats = _gather_mm(grad_out, kernel_map.gather_table(out_side=False),
-                                            w.transpose(1, 2))
-                elif layout == "padded":
-                    grad_feats = _padded_input_grad(grad_out, w, kernel_map)
-                else:
-                    grad_feats = _pairs_forward(grad_out, w, kernel_map, transpose=True)
+                grad_feats = (_padded_input_grad(grad_out, w, kernel_map) if layout == "padded"
+                              else _pairs_forward(grad_out, w, kernel_map, transpose=True))
             if ctx.needs_input_grad[1]:
-                if layout == "gather":
-                    grad_w = _gather_weight_grad(feats, kernel_map.gather_table(out_side=True),
-                                                 grad_out)
-                elif layout == "padded":
-                    grad_w = _padded_weight_grad(feats, grad_out, w, kernel_map)
-                else:
-                    grad_w = _pairs_weight_grad(feats, grad_out, w, kernel_map)
+                grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if layout == "padded"
+                          else _pairs_weight_grad(feats, grad_out, w, kernel_map))
                 grad_w = grad_w.to(ctx.weight_dtype)
-        return grad_feats, grad_w, None
+        return grad_feats, grad_w, None, None
 
 
 def _compute_dtype(feats: torch.Tensor) -> torch.dtype:
@@ -280,7 +256,9 @@ def _check_geometry(kernel_size: int, stride: int) -> None:
 def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
            out_key: int) -> SparseTensor:
     feats = x.feats.to(_compute_dtype(x.feats))
-    out = _SparseConvFunction.apply(feats, weight, kernel_map)
+    training = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
+    layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]), training)
+    out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)
     return SparseTensor._derived(out, x.manager, out_key)

@@ -22,8 +22,7 @@ class KernelMap:
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded` and
-    :meth:`gather_table` (one per side).
+    Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded` and :attr:`out_table`.
     """
 
     def __init__(self, nbr: torch.Tensor | None, centre_is_out: bool, identity: int | None,
@@ -36,7 +35,7 @@ class KernelMap:
         self.device = torch.device(device)
         self._pairs = None
         self._padded = None
-        self._inverse = None
+        self._out_table = None
         self._n_pairs = None
 
     @property
@@ -78,24 +77,21 @@ class KernelMap:
             self._padded = torch.where(nbr < 0, n_partner, nbr).contiguous()
         return self._padded
 
-    def gather_table(self, out_side: bool) -> torch.Tensor:
-        """int64 [n_out, K] (``out_side``) or [n_in, K]: for each voxel of that side and offset k
-        its partner on the other side (the input ``i`` with ``(i, o)`` a pair of offset k for an
-        output ``o``, or vice versa), the partner count where there is none. For a translation
-        each voxel has at most one partner per offset, so every conv and its adjoint is a gather
-        through one of these two tables. The centre side's is :attr:`padded`; the other's is its
-        inversion (built on first use)."""
-        if out_side == self.centre_is_out:
+    @property
+    def out_table(self) -> torch.Tensor:
+        """int64 [n_out, K]: for each output ``o`` and offset k the input ``i`` with ``(i, o)`` a
+        pair of offset k, or ``n_in`` where there is none (a translation gives each output at
+        most one partner per offset). For a conv it is :attr:`padded`; for a transposed conv
+        (centres = inputs) the inversion of ``nbr``, built on first use."""
+        if self.centre_is_out:
             return self.padded
-        if self._inverse is None:
-            n_side, n_centre = ((self.n_in, self.n_out) if self.centre_is_out
-                                else (self.n_out, self.n_in))
-            inverse = torch.full((n_side * self.volume,), n_centre, dtype=torch.int64,
-                                 device=self.device)
+        if self._out_table is None:
+            table = torch.full((self.n_out * self.volume,), self.n_in, dtype=torch.int64,
+                               device=self.device)
             k, m = (self.nbr >= 0).nonzero(as_tuple=True)
-            inverse[self.nbr[k, m].long() * self.volume + k] = m
-            self._inverse = inverse.view(n_side, self.volume)
-        return self._inverse
+            table[self.nbr[k, m].long() * self.volume + k] = m
+            self._out_table = table.view(self.n_out, self.volume)
+        return self._out_table
 
     def all_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every pair including the identity offset's: (in_idx, out_idx) int64."""
