@@ -100,14 +100,15 @@ def _greedy_walk(mask: wp.array2d(dtype=wp.int64), first_word: wp.array(dtype=wp
 def _score_order(scores: torch.Tensor, groups: torch.Tensor | None):
     """Candidate order for the greedy walk: by descending score (ties: lower index first), then
     stably by group when ``groups`` (int [n]) is given. Returns (order int64 [n], group_end int32
-    [n]: one past the last position of each candidate's group; n everywhere without groups)."""
+    [n]: one past the last position of each candidate's group; n everywhere without groups).
+    No host sync (searchsorted, not unique)."""
     n = scores.shape[0]
     order = torch.argsort(scores, descending=True, stable=True)
     if groups is None:
         return order, torch.full((n,), n, dtype=torch.int32, device=scores.device)
     order = order.index_select(0, torch.argsort(groups.index_select(0, order), stable=True))
-    _, counts = torch.unique_consecutive(groups.index_select(0, order), return_counts=True)
-    return order, torch.repeat_interleave(torch.cumsum(counts, 0), counts).to(torch.int32)
+    sorted_groups = groups.index_select(0, order).contiguous()
+    return order, torch.searchsorted(sorted_groups, sorted_groups, right=True, out_int32=True)
 
 
 def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, mask_kernel,
@@ -116,11 +117,14 @@ def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, 
     see :func:`_score_order`), then the serial greedy walk. Returns the kept indices by
     descending score (ties: lower index first).
 
-    Mask row i holds the 64-bit words from the one holding candidate i (``first_word``) to its
-    group's end: as many words as the largest group spans, not n / 64."""
+    Mask row i holds the 64-bit words from the one holding candidate i (``first_word``) on. On
+    CPU it stops at the widest group's end (the threads past a group's end do nothing, but one
+    CPU thread runs them all); on CUDA it keeps all n / 64 words, which costs no host sync."""
     n = order.shape[0]
-    first_word = (torch.arange(n, dtype=torch.int32, device=device) // 64)
-    row_words = int(((group_end + 63) // 64 - first_word).max())
+    first_word = torch.arange(n, dtype=torch.int32, device=device) // 64
+    row_words = (n + 63) // 64
+    if device.type == "cpu":
+        row_words = int(((group_end + 63) // 64 - first_word).max())
     mask = torch.empty(n, row_words, dtype=torch.int64, device=device)
     launch(mask_kernel, (n, row_words), inputs + [first_word, group_end, mask], device)
     removed = torch.zeros((n + 63) // 64, dtype=torch.int64, device=device)

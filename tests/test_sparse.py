@@ -454,6 +454,7 @@ def test_strided_map_from_inputs_equals_lookup_per_output(device, kernel_size, s
     coords[:, 1:] -= 4 * tensor_stride
     step = stride * tensor_stride
     down, parent = sp.kmap.downsample_coords(coords, step)
+    assert torch.equal(sp.kmap.downsample_coords(coords, step, with_parent=False)[0], down)
     assert torch.equal(down.index_select(0, parent)[:, 1:],
                        torch.div(coords[:, 1:], step, rounding_mode="floor") * step)
     ref = sp.kmap.strided_map(sp.hashing.HashTable(coords), coords.shape[0], down, kernel_size,

@@ -208,13 +208,16 @@ def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, ke
     return KernelMap(nbr, False, identity, in_coords.shape[0], n_out, in_coords.device)
 
 
-def downsample_coords(coords: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+def downsample_coords(coords: torch.Tensor, step: int,
+                      with_parent: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Unique ``floor(c / step) * step`` of the spatial columns, sorted by (batch, x, y, z), and
-    each input row's row among them (int64 [N])."""
+    (``with_parent``) each input row's row among them (int64 [N]), else None."""
     down = coords.clone()
     down[:, 1:] = torch.div(coords[:, 1:], step, rounding_mode="floor") * step
     if step & (step - 1):  # flooring by a non-power of two can leave the key range
         check_coordinate_range(down)
+    if not with_parent:
+        return unpack(torch.unique(pack(down)), coords.shape[1]), None
     keys, parent = torch.unique(pack(down), return_inverse=True)
     return unpack(keys, coords.shape[1]), parent
 

@@ -111,10 +111,12 @@ class CoordinateManager:
         s = self._sets[key]
         step = s.stride * stride
 
-        def build():
-            coords, parent = _kmap.downsample_coords(s.coords, step)
+        def build():  # the parents serve strided_map's CPU builder only
+            on_cpu = s.coords.device.type == "cpu"
+            coords, parent = _kmap.downsample_coords(s.coords, step, with_parent=on_cpu)
             out_key = self.register(coords, step)
-            self._parents[(key, out_key)] = parent
+            if on_cpu:
+                self._parents[(key, out_key)] = parent
             return out_key
         return self._cached(("down", key, stride), build)
 
