@@ -25,37 +25,46 @@ def _overlap(lo_a: float, hi_a: float, lo_b: float, hi_b: float) -> float:
     return wp.max(wp.min(hi_a, hi_b) - wp.max(lo_a, lo_b), 0.0)
 
 
-@wp.func
-def _box_iou(boxes: wp.array2d(dtype=wp.float32), i: int, j: int, use_z: int) -> float:
-    inter = float(1.0)
-    vol_i = float(1.0)
-    vol_j = float(1.0)
-    n_axes = 2 + use_z
-    for a in range(n_axes):
-        hi = 0.5 * boxes[i, 3 + a]
-        hj = 0.5 * boxes[j, 3 + a]
-        inter *= _overlap(boxes[i, a] - hi, boxes[i, a] + hi, boxes[j, a] - hj, boxes[j, a] + hj)
-        vol_i *= boxes[i, 3 + a]
-        vol_j *= boxes[j, 3 + a]
-    union = vol_i + vol_j - inter
-    if union <= 0.0:
-        return 0.0
-    return inter / union
-
-
 @wp.kernel
-def _box_suppression_mask(boxes: wp.array2d(dtype=wp.float32), iou_threshold: float, use_z: int,
+def _box_suppression_mask(extent: wp.array2d(dtype=wp.float32), iou_threshold: float,
                           first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
                           mask: wp.array2d(dtype=wp.int64)):
+    """extent [n, 7]: lo (3), hi (3), volume of each box (see :func:`_box_extent`)."""
     i, w = wp.tid()
     word = first_word[i] + w
     bits = wp.int64(0)
     first = wp.max(word * 64, i + 1)
     last = wp.min(word * 64 + 64, group_end[i])
+    lo_x = extent[i, 0]
+    lo_y = extent[i, 1]
+    lo_z = extent[i, 2]
+    hi_x = extent[i, 3]
+    hi_y = extent[i, 4]
+    hi_z = extent[i, 5]
+    vol = extent[i, 6]
     for j in range(first, last):
-        if _box_iou(boxes, i, j, use_z) > iou_threshold:
+        inter = _overlap(lo_x, hi_x, extent[j, 0], extent[j, 3])
+        inter *= _overlap(lo_y, hi_y, extent[j, 1], extent[j, 4])
+        inter *= _overlap(lo_z, hi_z, extent[j, 2], extent[j, 5])
+        union = vol + extent[j, 6] - inter
+        iou = float(0.0)
+        if union > 0.0:
+            iou = inter / union
+        if iou > iou_threshold:
             bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
     mask[i, w] = bits
+
+
+def _box_extent(boxes: torch.Tensor, use_z: bool) -> torch.Tensor:
+    """[n, 7] float32 lo (3), hi (3), volume of boxes [n, 6]; for BEV (``use_z`` False) z spans
+    [0, 1] for every box, so its overlap factor is 1 and the volume is the x-y area."""
+    boxes = boxes.float()
+    half = 0.5 * boxes[:, 3:]
+    lo, hi = boxes[:, :3] - half, boxes[:, :3] + half
+    if not use_z:
+        lo[:, 2], hi[:, 2] = 0.0, 1.0
+    axes = 3 if use_z else 2
+    return torch.cat([lo, hi, boxes[:, 3:3 + axes].prod(dim=1, keepdim=True)], 1).contiguous()
 
 
 @wp.kernel
@@ -169,9 +178,9 @@ def nms_boxes(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | 
     if boxes.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=device)
     order, group_end = _score_order(scores, labels)
-    sorted_boxes = boxes.index_select(0, order).float().contiguous()
-    return _greedy(scores, order, group_end, _box_suppression_mask,
-                   [sorted_boxes, iou_threshold, int(mode == "3d")], device)
+    extent = _box_extent(boxes.index_select(0, order), mode == "3d")
+    return _greedy(scores, order, group_end, _box_suppression_mask, [extent, iou_threshold],
+                   device)
 
 
 def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch.Tensor:
