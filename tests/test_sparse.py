@@ -15,11 +15,16 @@ import kernels.sparse.functional as spf
 B, G = 2, 6  # batch items, dense grid cells per axis
 
 
-@pytest.fixture(params=["pairs", "padded"])
+@pytest.fixture(params=["pairs", "padded", "gather"])
 def path(request, monkeypatch):
-    """Runs a conv test with each feature layout (pair lists / padded neighbour table)."""
-    limit = 0 if request.param == "pairs" else 1 << 62
+    """Runs a conv test with each feature layout (pair lists / padded neighbour table / blocks
+    gathered through the output side's table: inference only, so the forward tests run their
+    convs under no_grad and gradchecks run the pair path's backward)."""
+    limit = 1 << 62 if request.param == "padded" else 0
+    fill = 0.0 if request.param == "gather" else None
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": limit, "cuda": limit})
+    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": fill, "cuda": fill})
+    monkeypatch.setattr(spf, "_GATHER_BLOCK_ELEMENTS", 100)  # several blocks even on tiny grids
     return request.param
 
 
@@ -70,7 +75,7 @@ def test_submanifold_conv_matches_dense(device, path, dim, kernel_size, tensor_s
     conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 4, kernel_size, bias=True).double().to(device)
     with torch.no_grad():
         conv.bias.normal_()
-    y = conv(x)
+        y = conv(x)
     assert torch.equal(y.coords, coords) and y.stride == tensor_stride
     dense = to_dense(feats, coords, tensor_stride, G)
     if kernel_size % 2:
@@ -91,7 +96,8 @@ def test_strided_conv_matches_dense(device, path, dim, kernel_size, tensor_strid
     feats, coords = random_sparse(device, 3, tensor_stride, dim, seed=1)
     x = sp.SparseTensor(feats, coords, tensor_stride)
     conv = (sp.Conv3d if dim == 3 else sp.Conv2d)(3, 5, kernel_size, stride=2).double().to(device)
-    y = conv(x)
+    with torch.no_grad():
+        y = conv(x)
     step = 2 * tensor_stride
     assert y.stride == step
     assert [tuple(r) for r in y.coords.cpu().tolist()] == expected_down(coords, step)
@@ -113,7 +119,8 @@ def test_transposed_conv_onto_known_coords_matches_dense(device, path, kernel_si
     coarse = sp.Conv3d(2, 3, 3, stride=2).double().to(device)(fine) if stride == 2 else fine
     coarse = coarse.replace(torch.randn(len(coarse), 3, dtype=torch.float64, device=device))
     up = sp.ConvTranspose3d(3, 2, kernel_size, stride=stride).double().to(device)
-    y = up(coarse)
+    with torch.no_grad():
+        y = up(coarse)
     assert y.coord_key == fine.coord_key and torch.equal(y.coords, coords)
     assert y.stride == tensor_stride
     ref = F.conv_transpose3d(to_dense(coarse.feats, coarse.coords, stride * tensor_stride,
@@ -133,7 +140,8 @@ def test_generative_transposed_conv(device, path, kernel_size, out_stride):
     feats, coords = random_sparse(device, 3, in_stride, occupancy=0.2, seed=3, grid=4)
     x = sp.SparseTensor(feats, coords, in_stride)
     up = sp.ConvTranspose3d(3, 2, kernel_size, stride=2, generative=True).double().to(device)
-    y = up(x)
+    with torch.no_grad():
+        y = up(x)
     assert y.stride == out_stride
     offsets = sp.kernel_offsets(kernel_size, 3, out_stride, "cpu").tolist()
     expected = sorted({(r[0], r[1] + o[0], r[2] + o[1], r[3] + o[2])
@@ -374,8 +382,9 @@ def test_low_precision_and_autocast(device, path, dtype):
     feats, coords = random_sparse(device, 16, seed=16, dtype=torch.float32)
     x = sp.SparseTensor(feats, coords)
     conv = sp.Conv3d(16, 8, 3, stride=2).to(device)
-    ref = conv(x).feats
-    low = conv(x.replace(feats.to(dtype)))
+    with torch.no_grad():  # (the gather layout runs without gradients only)
+        ref = conv(x).feats
+        low = conv(x.replace(feats.to(dtype)))
     assert low.feats.dtype == dtype
     with torch.autocast(device.type, dtype=dtype):
         auto = conv(x)
@@ -391,6 +400,7 @@ def test_low_precision_and_autocast(device, path, dtype):
 
 # ------------------------------------------------------------------ adversarial inputs
 
+@torch.no_grad()
 def test_empty_single_and_huge_coordinates(device, path):
     conv = sp.Conv3d(2, 3, 3, stride=2).double().to(device)
     empty = sp.SparseTensor(torch.zeros(0, 2, dtype=torch.float64, device=device),
@@ -431,3 +441,38 @@ def test_bad_inputs(device):
     x = sp.SparseTensor(f[:1], c[:1])
     with pytest.raises(ValueError, match="weight"):
         sp.Conv3d(4, 2, 3).to(device)(x)
+
+
+@pytest.mark.parametrize("kernel_size,stride", [(1, 2), (2, 2), (3, 2), (3, 3), (5, 2), (4, 4)])
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+@pytest.mark.parametrize("dim", [3, 2])
+def test_strided_map_from_inputs_equals_lookup_per_output(device, kernel_size, stride, tensor_stride,
+                                                         dim):
+    # the CPU builder (from the input side, via each input's parent) gives the very table of the
+    # per-output look-up of every offset (the CUDA builder), on negative coordinates too
+    _, coords = random_sparse(device, 1, tensor_stride, dim, occupancy=0.4, seed=17, grid=8)
+    coords[:, 1:] -= 4 * tensor_stride
+    step = stride * tensor_stride
+    down, parent = sp.kmap.downsample_coords(coords, step)
+    assert torch.equal(sp.kmap.downsample_coords(coords, step, with_parent=False)[0], down)
+    assert torch.equal(down.index_select(0, parent)[:, 1:],
+                       torch.div(coords[:, 1:], step, rounding_mode="floor") * step)
+    ref = sp.kmap.strided_map(sp.hashing.HashTable(coords), coords.shape[0], down, kernel_size,
+                              tensor_stride)
+    got = sp.kmap.strided_map_from_inputs(coords, parent, down, lambda: sp.hashing.HashTable(down),
+                                          kernel_size, tensor_stride, step)
+    assert torch.equal(got.nbr, ref.nbr)
+    assert (got.n_in, got.n_out, got.centre_is_out) == (ref.n_in, ref.n_out, ref.centre_is_out)
+
+
+@pytest.mark.parametrize("kernel_size", [3, 5])
+@pytest.mark.parametrize("dim", [3, 2])
+def test_submanifold_map_half_lookup_equals_full(device, kernel_size, dim):
+    # the CPU builder looks up half the offsets and mirrors them; the table equals the look-up
+    # of every offset (the CUDA builder)
+    _, coords = random_sparse(device, 1, 2, dim, occupancy=0.5, seed=18, grid=7)
+    coords[:, 1:] -= 6
+    table = sp.hashing.HashTable(coords)
+    got = sp.kmap.submanifold_map(coords, table, kernel_size, 2)
+    ref = table.lookup(coords, sp.kernel_offsets(kernel_size, dim, 2, device))
+    assert torch.equal(got.nbr, ref)

@@ -1,13 +1,15 @@
 """Sparse conv / transposed conv / max pool as plain functions on SparseTensor (autograd-aware).
 
-Feature math is gather -> GEMM -> scatter, in one of two layouts of the kernel map (chosen by
-size and device, see ``PADDED_MAX_ELEMENTS``): on the pair lists, for each group of offsets one
+Feature math is gather -> GEMM (-> scatter), in one of three layouts of the kernel map (chosen by
+size and device, see :func:`_layout`): on the pair lists, for each group of offsets one
 ``index_select`` of the source rows, one ``mm`` per offset into a shared buffer, one
 ``index_add_`` into the destination, the identity offset (centre tap of a submanifold conv) as a
-plain GEMM; or on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
-(im2col for a conv, its adjoint for a transposed conv). Everything
-runs on the feats' device in the feats' dtype (under autocast: autocast's dtype), with torch's
-accumulation (fp32 inside ``mm``). Weights are ``[K, C_in, C_out]`` with offsets ordered as in
+plain GEMM; on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
+(im2col for a conv, its adjoint for a transposed conv); or (CPU inference) the gather layout:
+blocks of output rows, each one ``index_select`` of its K partners per row (the output side's
+table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into the output
+rows, no scatter. Everything runs on the feats' device in the feats' dtype (under autocast:
+autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are ``[K, C_in, C_out]`` with offsets ordered as in
 :mod:`kernels.sparse.kmap` (x fastest).
 """
 from __future__ import annotations
@@ -20,8 +22,10 @@ from .tensor import SparseTensor
 
 __all__ = ["conv", "conv_transpose", "max_pool", "kernel_from_dense", "kernel_to_dense"]
 
-# rows x channels of one gathered block of the pair path (bounds its temporary memory)
-_BLOCK_ELEMENTS = 1 << 24
+# rows x channels of one gathered block of the pair path, per device type: bounds its temporary
+# memory; on CPU a block of 4 MiB (fp32) stays in cache from its gather through its GEMMs to its
+# scatter (and is not a fresh page-faulted allocation each time), 2-3x faster than 64 MiB blocks.
+_BLOCK_ELEMENTS = {"cuda": 1 << 24, "cpu": 1 << 20}
 
 # Largest K * centres * channels for which a conv runs on the padded neighbour table (one gather
 # and one GEMM over all K offsets, 3-4 launches, but K / neighbours times the FLOPs) instead of
@@ -30,21 +34,45 @@ _BLOCK_ELEMENTS = 1 << 24
 PADDED_MAX_ELEMENTS = {"cuda": 1 << 25, "cpu": 0}
 
 
-def _use_padded(kernel_map: KernelMap, channels: int) -> bool:
-    limit = PADDED_MAX_ELEMENTS.get(kernel_map.device.type, 0)
-    return (kernel_map.nbr is not None and limit > 0
-            and kernel_map.volume * kernel_map.n_centres * channels <= limit)
+# Gather layout (per device type; None: never), for inference only: used when the pairs fill at
+# least this fraction of the output table (pairs / (K * outputs)), i.e. when at most 1 - fill of
+# its GEMM FLOPs multiply padding zeros. On CPU it then beats the pair path (no scatter, one GEMM
+# over K*C per block: the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads);
+# at fill ~0.5 the pair path wins. CUDA keeps the pairs / padded choice. Convs that need a
+# gradient keep the pair path, so training computes bit for bit what it did (the overfit test's
+# 200 steps at lr 1e-2 turn last-bit differences into a different wall solution).
+GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
+
+# elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
+# stays in cache between its gather and its GEMM
+_GATHER_BLOCK_ELEMENTS = 1 << 19
+
+
+def _layout(kernel_map: KernelMap, channels: int, training: bool) -> str:
+    """"pairs", "padded" or "gather" for one conv through ``kernel_map``; "gather" only when
+    no gradient is needed (``training`` False)."""
+    if kernel_map.nbr is None:
+        return "pairs"  # the identity map: one plain GEMM
+    device_type = kernel_map.device.type
+    fill = GATHER_MIN_FILL.get(device_type)
+    if fill is not None and not training and kernel_map.n_out and kernel_map.n_in:
+        if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
+            return "gather"
+    limit = PADDED_MAX_ELEMENTS.get(device_type, 0)
+    if limit > 0 and kernel_map.volume * kernel_map.n_centres * channels <= limit:
+        return "padded"
+    return "pairs"
 
 
 # ---- pair path
 
-def _blocks(counts, channels: int):
+def _blocks(counts, channels: int, device: torch.device):
     """Split offsets into consecutive groups of at most ``_BLOCK_ELEMENTS`` gathered elements.
 
     Yields ``(first_pair, last_pair, [(offset, start, stop), ...])`` with starts relative to
     ``first_pair``.
     """
-    limit = max(1, _BLOCK_ELEMENTS // max(1, channels))
+    limit = max(1, _BLOCK_ELEMENTS.get(device.type, 1 << 24) // max(1, channels))
     group, begin, pos = [], 0, 0
     for k, n in enumerate(counts):
         if n == 0:
@@ -63,7 +91,7 @@ def _gather_mm_scatter(dst: torch.Tensor, src: torch.Tensor, weight: torch.Tenso
                        transpose: bool) -> None:
     """``dst[dst_idx] += src[src_idx] @ W[k]`` (``W[k].T`` if ``transpose``) per offset k."""
     c_out = dst.shape[1]
-    for a, b, group in _blocks(counts, max(src.shape[1], c_out)):
+    for a, b, group in _blocks(counts, max(src.shape[1], c_out), src.device):
         gathered = src.index_select(0, src_idx[a:b])
         buf = torch.empty(b - a, c_out, dtype=dst.dtype, device=dst.device)
         for k, s, e in group:
@@ -93,7 +121,7 @@ def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tenso
     grad_w = torch.zeros_like(w)
     if kernel_map.identity is not None:
         torch.mm(feats.t(), grad_out, out=grad_w[kernel_map.identity])
-    for a, b, group in _blocks(counts, max(feats.shape[1], grad_out.shape[1])):
+    for a, b, group in _blocks(counts, max(feats.shape[1], grad_out.shape[1]), feats.device):
         gathered_in = feats.index_select(0, in_idx[a:b])
         gathered_out = grad_out.index_select(0, out_idx[a:b])
         for k, s, e in group:
@@ -142,37 +170,60 @@ def _padded_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     return (feats.t() @ _padded_gather(grad_out, idx)).view(c_in, k, c_out).permute(1, 0, 2)
 
 
+# ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
+
+def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """``out[o] = sum_k feats[table[o, k]] @ w[k]`` over blocks of output rows: each block's
+    partners gathered into one reused buffer [rows, K*C_in], then one GEMM into its rows."""
+    table = kernel_map.out_table
+    n, k = table.shape
+    c = feats.shape[1]
+    src = torch.cat([feats, feats.new_zeros(1, c)])
+    w2 = w.reshape(k * c, w.shape[2])
+    out = feats.new_empty(n, w.shape[2])
+    rows = max(1, _GATHER_BLOCK_ELEMENTS // (k * c))
+    buf = feats.new_empty(min(rows, n) * k, c)
+    for a in range(0, n, rows):
+        b = min(n, a + rows)
+        block = buf[: (b - a) * k]
+        torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
+        torch.mm(block.view(b - a, k * c), w2, out=out[a:b])
+    return out
+
+
 class _SparseConvFunction(torch.autograd.Function):
-    """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map."""
+    """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map, in
+    ``layout`` (see :func:`_layout`)."""
 
     @staticmethod
-    def forward(ctx, feats, weight, kernel_map):
-        padded = _use_padded(kernel_map, max(weight.shape[1], weight.shape[2]))
+    def forward(ctx, feats, weight, kernel_map, layout):
         with torch.autocast(feats.device.type, enabled=False):
             w = weight.to(feats.dtype)
-            if padded:
+            if layout == "gather":
+                out = _gather_mm(feats, w, kernel_map)
+            elif layout == "padded":
                 out = _padded_forward(feats, w, kernel_map)
             else:
                 out = _pairs_forward(feats, w, kernel_map, transpose=False)
-        ctx.kernel_map, ctx.padded, ctx.weight_dtype = kernel_map, padded, weight.dtype
+        ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
         ctx.save_for_backward(feats, w)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
         feats, w = ctx.saved_tensors
-        kernel_map = ctx.kernel_map
+        kernel_map, layout = ctx.kernel_map, ctx.layout
         grad_out = grad_out.to(feats.dtype).contiguous()
         grad_feats = grad_w = None
         with torch.autocast(grad_out.device.type, enabled=False):
             if ctx.needs_input_grad[0]:
-                grad_feats = (_padded_input_grad(grad_out, w, kernel_map) if ctx.padded
+                grad_feats = (_padded_input_grad(grad_out, w, kernel_map) if layout == "padded"
                               else _pairs_forward(grad_out, w, kernel_map, transpose=True))
             if ctx.needs_input_grad[1]:
-                grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if ctx.padded
+                grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if layout == "padded"
                           else _pairs_weight_grad(feats, grad_out, w, kernel_map))
                 grad_w = grad_w.to(ctx.weight_dtype)
-        return grad_feats, grad_w, None
+        return grad_feats, grad_w, None, None
 
 
 def _compute_dtype(feats: torch.Tensor) -> torch.dtype:
@@ -204,7 +255,9 @@ def _check_geometry(kernel_size: int, stride: int) -> None:
 def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
            out_key: int) -> SparseTensor:
     feats = x.feats.to(_compute_dtype(x.feats))
-    out = _SparseConvFunction.apply(feats, weight, kernel_map)
+    training = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
+    layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]), training)
+    out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)
     return SparseTensor._derived(out, x.manager, out_key)
