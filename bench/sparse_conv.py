@@ -8,9 +8,8 @@ Columns: kernel-map build (fresh manager: hash table + lookups + the path's layo
 forward+backward given the cached map, fp32 and fp16 (GPU) or bf16 (CPU), for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
-GEMM each, inference only (its fwd+bwd column is the pair path's backward); the library picks by ``functional.PADDED_MAX_ELEMENTS`` and
-``functional.GATHER_MIN_FILL``). Peers measured in
-the same run:
+GEMM each, inference only (its fwd+bwd column is the pair path's backward); the library picks by
+``functional.PADDED_MAX_ELEMENTS`` and ``functional.GATHER_MIN_FILL``). Peers measured in the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
 ``fwd/mm`` = forward time over one dense ``mm`` of the same FLOPs ([pairs, C] @ [C, C]), i.e. how
 far the gather/scatter is from GEMM-bound.
