@@ -149,3 +149,18 @@ def test_help_renders(capsys):
     text = capsys.readouterr().out
     for phrase in ("--modality {points,posed,unposed}", "--dust3r", "metrics.json", "null", "TSDF"):
         assert phrase in text
+
+
+def test_shipped_demo_model_quality(one_thread):
+    """Regression guard for the shipped demo model on 6 held-out generated rooms (seeds from
+    1,000,000; training used seeds from 0). Measured when it was shipped: mAP@0.25 0.70, layout
+    F1 0.45 on these rooms (0.728 / 0.507 on 50)."""
+    from eval.scenes import SyntheticScenes
+    from tun3d.predict import DEMO_CHECKPOINT
+    if not os.path.isfile(DEMO_CHECKPOINT):
+        pytest.skip("tun3d/weights/synthetic_demo.safetensors is not present")
+    model = TUN3D.from_checkpoint(DEMO_CHECKPOINT).eval()
+    scenes = SyntheticScenes(6, 1_000_000)
+    metrics = run.evaluate_scenes(model, scenes, scenes.classes, progress=False)
+    assert metrics["mAP@0.25"] > 0.6 and metrics["mAP@0.5"] > 0.45, metrics
+    assert metrics["layout_f1"] > 0.35, metrics
