@@ -25,6 +25,13 @@ def _overlap(lo_a: float, hi_a: float, lo_b: float, hi_b: float) -> float:
     return wp.max(wp.min(hi_a, hi_b) - wp.max(lo_a, lo_b), 0.0)
 
 
+@wp.func
+def _word_span(i: int, word: int, group_end: int) -> wp.vec2i:
+    """[first, last): the candidates whose suppression by candidate i is bit ``j - 64 word`` of
+    mask word ``word`` (later candidates of i's group only)."""
+    return wp.vec2i(wp.max(word * 64, i + 1), wp.min(word * 64 + 64, group_end))
+
+
 @wp.kernel
 def _box_suppression_mask(extent: wp.array2d(dtype=wp.float32), iou_threshold: float,
                           first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
@@ -32,9 +39,8 @@ def _box_suppression_mask(extent: wp.array2d(dtype=wp.float32), iou_threshold: f
     """extent [n, 7]: lo (3), hi (3), volume of each box (see :func:`_box_extent`)."""
     i, w = wp.tid()
     word = first_word[i] + w
+    span = _word_span(i, word, group_end[i])
     bits = wp.int64(0)
-    first = wp.max(word * 64, i + 1)
-    last = wp.min(word * 64 + 64, group_end[i])
     lo_x = extent[i, 0]
     lo_y = extent[i, 1]
     lo_z = extent[i, 2]
@@ -42,7 +48,7 @@ def _box_suppression_mask(extent: wp.array2d(dtype=wp.float32), iou_threshold: f
     hi_y = extent[i, 4]
     hi_z = extent[i, 5]
     vol = extent[i, 6]
-    for j in range(first, last):
+    for j in range(span[0], span[1]):
         inter = _overlap(lo_x, hi_x, extent[j, 0], extent[j, 3])
         inter *= _overlap(lo_y, hi_y, extent[j, 1], extent[j, 4])
         inter *= _overlap(lo_z, hi_z, extent[j, 2], extent[j, 5])
@@ -73,11 +79,10 @@ def _wall_suppression_mask(quads: wp.array3d(dtype=wp.float32), radius: float,
                            mask: wp.array2d(dtype=wp.int64)):
     i, w = wp.tid()
     word = first_word[i] + w
+    span = _word_span(i, word, group_end[i])
     bits = wp.int64(0)
-    first = wp.max(word * 64, i + 1)
-    last = wp.min(word * 64 + 64, group_end[i])
     r2 = radius * radius
-    for j in range(first, last):
+    for j in range(span[0], span[1]):
         close = int(1)
         for c in range(4):
             dx = quads[i, c, 0] - quads[j, c, 0]
