@@ -9,8 +9,8 @@ plain GEMM; on the padded [M, K] neighbour table, one gather and one GEMM over a
 blocks of output rows, each one ``index_select`` of its K partners per row (the output side's
 table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into the output
 rows, no scatter. Everything runs on the feats' device in the feats' dtype (under autocast:
-autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are ``[K, C_in, C_out]`` with offsets ordered as in
-:mod:`kernels.sparse.kmap` (x fastest).
+autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are
+``[K, C_in, C_out]`` with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
 """
 from __future__ import annotations
 

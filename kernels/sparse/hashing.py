@@ -3,8 +3,9 @@
 A coordinate row ``(batch, x[, y[, z]])`` (int32) is packed into one int64 key:
 ``batch << 51 | (x + 2^16) << 34 | (y + 2^16) << 17 | (z + 2^16)`` (a 2D row has z = 0), so
 spatial coordinates must lie in ``[-65536, 65535]`` and the batch index in ``[0, 4095]``.
-A row outside that range packs to -2 and is never found. The table is linear probing over a power-of-two capacity (at least twice the number of keys),
-slots claimed with ``atomic_cas``; empty slots hold -1. Every kernel runs on CPU and CUDA.
+A row outside that range packs to -2 and is never found. The table is linear probing over a
+power-of-two capacity (at least twice the number of keys), slots claimed with ``atomic_cas``;
+empty slots hold -1. Every kernel runs on CPU and CUDA.
 """
 from __future__ import annotations
 
