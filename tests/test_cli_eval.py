@@ -153,8 +153,8 @@ def test_help_renders(capsys):
 
 def test_shipped_demo_model_quality(one_thread):
     """Regression guard for the shipped demo model on 6 held-out generated rooms (seeds from
-    1,000,000; training used seeds from 0). Measured when it was shipped: mAP@0.25 0.70, layout
-    F1 0.45 on these rooms (0.728 / 0.507 on 50)."""
+    1,000,000; training used seeds from 0). Measured when it was shipped: mAP@0.25 0.78, mAP@0.5
+    0.62, layout F1 0.49 on these rooms (0.816 / 0.698 / 0.615 on 50)."""
     from eval.scenes import SyntheticScenes
     from tun3d.predict import DEMO_CHECKPOINT
     if not os.path.isfile(DEMO_CHECKPOINT):
@@ -162,5 +162,5 @@ def test_shipped_demo_model_quality(one_thread):
     model = TUN3D.from_checkpoint(DEMO_CHECKPOINT).eval()
     scenes = SyntheticScenes(6, 1_000_000)
     metrics = run.evaluate_scenes(model, scenes, scenes.classes, progress=False)
-    assert metrics["mAP@0.25"] > 0.6 and metrics["mAP@0.5"] > 0.45, metrics
-    assert metrics["layout_f1"] > 0.35, metrics
+    assert metrics["mAP@0.25"] > 0.7 and metrics["mAP@0.5"] > 0.55, metrics
+    assert metrics["layout_f1"] > 0.4, metrics
