@@ -151,7 +151,7 @@ def test_demo_with_the_shipped_model(tmp_path):
     if not os.path.isfile(predict.DEMO_CHECKPOINT):
         pytest.skip("tun3d/weights/synthetic_demo.safetensors is not present")
     predict.main(["--demo", "--out", str(tmp_path), "--device", "cpu"])
-    name = generate_scene(7, with_points=False)["name"]
+    name = generate_scene(predict.DEMO_SEED, with_points=False)["name"]
     pred = from_json(tmp_path / f"{name}.json")
     assert len(pred["boxes"]) and len(pred["walls"])
 

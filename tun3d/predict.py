@@ -32,6 +32,7 @@ import torch
 POINT_EXTENSIONS = (".ply", ".bin", ".npy", ".txt", ".xyz")
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 DEMO_CHECKPOINT = os.path.join(os.path.dirname(__file__), "weights", "synthetic_demo.safetensors")
+DEMO_SEED = 1_000_007  # a held-out room: the demo model trained on seeds from 0 (a few hundred rooms)
 CM_EXTENT, MM_EXTENT = 50.0, 2000.0  # largest extent (units) above which a cloud is read as cm / mm
 
 
@@ -263,7 +264,8 @@ def parse_args(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", nargs="?", help="point cloud file, image folder or video")
     p.add_argument("--demo", action="store_true", help="run on a generated synthetic room")
-    p.add_argument("--seed", type=int, default=7, help="--demo: which synthetic room")
+    p.add_argument("--seed", type=int, default=DEMO_SEED,
+                   help="--demo: which synthetic room (default: one the demo model did not train on)")
     p.add_argument("--checkpoint", default=None, help="model file (default: the shipped demo model)")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
     p.add_argument("--align", choices=("none", "auto"), default="none",
