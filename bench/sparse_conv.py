@@ -5,7 +5,7 @@
 
 Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per voxel in 3x3x3.
 Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
-forward+backward given the cached map, fp32 and fp16 (GPU) or bf16 (CPU), for each feature path ("pairs":
+forward+backward given the cached map, fp32, fp16 and (CPU) bf16, for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
 GEMM each, inference only (its fwd+bwd column is the pair path's backward); the library picks by
@@ -124,6 +124,9 @@ def main():
                         choices=["pairs", "padded", "gather"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float16", "bfloat16"],
+                        choices=["float32", "float16", "bfloat16"],
+                        help="feature dtypes (bfloat16 is timed on CPU only: GPUs use fp16)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -137,8 +140,8 @@ def main():
         device = torch.device(name)
         label = (torch.cuda.get_device_name(device) if device.type == "cuda"
                  else f"CPU ({torch.get_num_threads()} threads)")
-        # the half type each device computes in: fp16 on GPUs, bf16 on CPUs (no fast fp16 GEMM there)
-        dtypes = [torch.float32, torch.float16 if device.type == "cuda" else torch.bfloat16]
+        dtypes = [getattr(torch, name) for name in args.dtypes
+                  if not (name == "bfloat16" and device.type == "cuda")]
         for n, coords in clouds.items():
             for channels in args.channels:
                 for dtype, path in itertools.product(dtypes, args.paths):

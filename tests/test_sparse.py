@@ -377,8 +377,6 @@ def test_batchnorm_relu_match_torch(device):
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_low_precision_and_autocast(device, path, dtype):
-    if device.type == "cpu" and dtype == torch.float16:
-        pytest.skip("fp16 GEMM is a GPU feature")
     feats, coords = random_sparse(device, 16, seed=16, dtype=torch.float32)
     x = sp.SparseTensor(feats, coords)
     conv = sp.Conv3d(16, 8, 3, stride=2).to(device)
