@@ -48,14 +48,14 @@ GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 _GATHER_BLOCK_ELEMENTS = 1 << 19
 
 
-def _layout(kernel_map: KernelMap, channels: int, training: bool) -> str:
+def _layout(kernel_map: KernelMap, channels: int, needs_grad: bool) -> str:
     """"pairs", "padded" or "gather" for one conv through ``kernel_map``; "gather" only when
-    no gradient is needed (``training`` False)."""
+    no gradient is needed."""
     if kernel_map.nbr is None:
         return "pairs"  # the identity map: one plain GEMM
     device_type = kernel_map.device.type
     fill = GATHER_MIN_FILL.get(device_type)
-    if fill is not None and not training and kernel_map.n_out and kernel_map.n_in:
+    if fill is not None and not needs_grad and kernel_map.n_out and kernel_map.n_in:
         if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
             return "gather"
     limit = PADDED_MAX_ELEMENTS.get(device_type, 0)
@@ -255,8 +255,8 @@ def _check_geometry(kernel_size: int, stride: int) -> None:
 def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
            out_key: int) -> SparseTensor:
     feats = x.feats.to(_compute_dtype(x.feats))
-    training = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
-    layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]), training)
+    needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
+    layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]), needs_grad)
     out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)

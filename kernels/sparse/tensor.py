@@ -125,10 +125,11 @@ class CoordinateManager:
         parent = self._parents.get((key, out_key))
 
         def build():
-            # CPU, onto the set's own downsampling: built from the input side (a few hash
-            # look-ups per input instead of k^D per output; Warp's CPU look-ups are one thread).
-            # CUDA keeps the one-launch look-up of every (offset, output) pair.
-            if parent is not None and s.coords.device.type == "cpu":
+            # onto the set's own downsampling on CPU (the only case with recorded parents): built
+            # from the input side (a few hash look-ups per input instead of k^D per output; Warp's
+            # CPU look-ups are one thread). CUDA keeps the one-launch look-up of every
+            # (offset, output) pair.
+            if parent is not None:
                 return _kmap.strided_map_from_inputs(
                     s.coords, parent, out.coords, lambda: self.table(out_key), kernel_size,
                     s.stride, out.stride)
