@@ -44,7 +44,8 @@ def test_level_condition():
     levels = torch.tensor([0] * 10 + [1] * 10)
     boxes = torch.tensor([[2.2, 0, 0, 1, 1, 1], [7.0, 0, 0, 1, 1, 1]])
     labels = torch.tensor([1, 0])
-    out = assign_boxes(loc, levels, boxes, labels, label2level=[0, 1], k=2)
+    label2level = torch.tensor([0, 1])
+    out = assign_boxes(loc, torch.zeros(20, dtype=torch.long), levels, [boxes], [label2level[labels]], k=2)
     # label 1 -> level 1 only (second half), label 0 -> level 0 only
     expected = [-1] * 20
     expected[10 + 2], expected[10 + 3] = 0, 0
@@ -55,15 +56,21 @@ def test_level_condition():
 def test_level_with_fewer_allowed_locations_than_k_keeps_all():
     loc = _line(10)
     levels = torch.tensor([0] * 7 + [1] * 3)
-    out = assign_boxes(loc, levels, torch.tensor([[0.0, 0, 0, 1, 1, 1]]), torch.tensor([0]), [1], k=6)
+    out = assign_boxes(loc, torch.zeros(10, dtype=torch.long), levels, [torch.tensor([[0.0, 0, 0, 1, 1, 1]])],
+                       [torch.tensor([1])], k=6)
     assert out.tolist() == [-1] * 7 + [0, 0, 0]
 
 
 def test_empty_cases():
     assert assign_nearest(_line(3), torch.zeros(0, 3), k=6).tolist() == [-1, -1, -1]
     assert assign_nearest(torch.zeros(0, 3), torch.zeros(2, 3), k=6).shape == (0,)
-    assert assign_boxes(_line(3), torch.zeros(3, dtype=torch.long), torch.zeros(0, 6),
-                        torch.zeros(0, dtype=torch.long), [0], k=6).tolist() == [-1, -1, -1]
+    zeros = torch.zeros(3, dtype=torch.long)
+    assert assign_boxes(_line(3), zeros, zeros, [torch.zeros(0, 6)], [torch.zeros(0, dtype=torch.long)],
+                        k=6).tolist() == [-1, -1, -1]
+    # a batch where one scene has no locations and another no walls
+    # (scene 2's two locations: the farther is dropped, as for one scene with n <= k)
+    walls = [torch.zeros(0, 4, 3), torch.rand(2, 4, 3), torch.rand(1, 4, 3)]  # centre x in [0, 1]
+    assert assign_walls(_line(3)[:, :2], torch.tensor([2, 0, 2]), walls, k=6).tolist() == [2, -1, -1]
 
 
 def test_bad_input():
@@ -102,9 +109,30 @@ def test_walls_on_bev_grid():
     xs, ys = torch.meshgrid(torch.arange(10) * 0.32, torch.arange(10) * 0.32, indexing="ij")
     loc = torch.stack([xs.reshape(-1), ys.reshape(-1)], 1)
     wall = torch.tensor([[[0.0, 1.0, 0], [3.0, 1.0, 0], [0.0, 1.0, 2.5], [3.0, 1.0, 2.5]]])
-    out = assign_walls(loc, wall, k=6)
+    out = assign_walls(loc, torch.zeros(len(loc), dtype=torch.long), [wall], k=6)
     centre = np.array([1.5, 1.0])
     d = ((loc.numpy() - centre) ** 2).sum(1)
     kth = np.sort(d)[6]
     assert (out == 0).sum() == (d < kth).sum() > 0
     assert set(torch.nonzero(out == 0).squeeze(1).tolist()) == set(np.nonzero(d < kth)[0].tolist())
+
+
+def test_batch_equals_each_scene_alone(device):
+    """Scenes of different sizes (one with fewer than k+1 locations), shuffled rows and head levels:
+    the batched assignment is each scene's own assignment, with indices into the concatenated boxes."""
+    rng = np.random.default_rng(1)
+    sizes, n_boxes = (50, 5, 0, 80), (4, 2, 3, 0)
+    scene = torch.tensor(rng.permutation(np.repeat(np.arange(4), sizes)), device=device)
+    loc = torch.tensor(np.round(rng.uniform(0, 4, (len(scene), 3)) / 0.16) * 0.16, device=device)
+    levels = torch.tensor(rng.integers(0, 2, len(scene)), device=device)
+    boxes = [torch.tensor(rng.uniform(0, 4, (g, 6)), device=device) for g in n_boxes]
+    box_levels = [torch.tensor(rng.integers(0, 2, g), device=device) for g in n_boxes]
+    out = assign_boxes(loc, scene, levels, boxes, box_levels, k=6).cpu()
+    first = np.cumsum((0,) + n_boxes)
+    for b in range(4):
+        rows = (scene == b).cpu()
+        alone = assign_nearest(loc[rows.to(device)], boxes[b][:, :3], 6,
+                               levels[rows.to(device)][:, None] == box_levels[b][None, :]).cpu()
+        want = torch.where(alone >= 0, alone + int(first[b]), alone)
+        assert out[rows].tolist() == want.tolist(), b
+    assert (out >= 0).any()

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import torch
 
-from tun3d.model.losses import SceneLossTerms, diou_loss, reduce_losses, sigmoid_focal_loss, wall_l1_loss
+from tun3d.model.losses import LossSums, diou_loss, reduce_losses, sigmoid_focal_loss, wall_l1_loss
 
 
 def test_focal_against_direct_formula(device):
@@ -58,11 +58,9 @@ def test_wall_l1():
 
 
 def test_reduce_losses_hand_values():
-    a = SceneLossTerms(torch.tensor(3.0), 2, torch.tensor([0.5, 0.7]),
-                       torch.tensor(1.0), 1, torch.tensor([2.0]))
-    b = SceneLossTerms(torch.tensor(5.0), 2, torch.tensor([0.1, 0.3]),
-                       torch.tensor(9.0), 0, torch.zeros(0))  # no wall positives: its wall cls is skipped
-    out = reduce_losses([a, b], torch.tensor(0.0))
+    sums = LossSums(torch.tensor(8.0), torch.tensor(4), torch.tensor(1.6),
+                    torch.tensor(1.0), torch.tensor(1), torch.tensor(2.0))
+    out = reduce_losses(sums, torch.tensor(0.0))
     torch.testing.assert_close(out["cls_bbox_loss"], torch.tensor(8.0 / 4))
     torch.testing.assert_close(out["bbox_loss"], torch.tensor(0.4))
     torch.testing.assert_close(out["cls_layout_loss"], torch.tensor(1.0))
@@ -72,8 +70,8 @@ def test_reduce_losses_hand_values():
 
 def test_reduce_losses_without_positives_keeps_graph():
     w = torch.tensor(2.0, requires_grad=True)
-    terms = [SceneLossTerms(w * 3, 0, torch.zeros(0), w * 0, 0, torch.zeros(0))]
-    out = reduce_losses(terms, w)
+    sums = LossSums(w * 3, torch.tensor(0), torch.zeros(0).sum(), w * 0, torch.tensor(0), torch.zeros(0).sum())
+    out = reduce_losses(sums, w)
     torch.testing.assert_close(out["cls_bbox_loss"], torch.tensor(6.0))  # divided by max(0, 1)
     assert out["bbox_loss"].item() == 0 and out["layout_loss"].item() == 0
     out["loss"].backward()

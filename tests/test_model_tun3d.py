@@ -77,6 +77,62 @@ def test_forward_backward_reaches_every_parameter(scene, device):
     assert not missing, missing
 
 
+def _per_scene_losses(model, batch):
+    """Slow reference of ``TUN3D.forward``: every scene assigned and reduced alone, then the
+    batch normalisation by the total positive counts."""
+    from tun3d.model.assign import assign_nearest
+    from tun3d.model.boxes import decode_boxes
+    from tun3d.model.losses import diou_loss, sigmoid_focal_loss, wall_l1_loss
+    det, (wall_loc, wall_batch, wall_cls, wall_reg) = model._run(batch)
+    sums = dict(cls_bbox=0.0, bbox=0.0, cls_layout=0.0, layout=0.0, det_pos=0, layout_pos=0)
+    for b, sc in enumerate(batch.scenes):
+        spec = model.config.dataset_of(sc)
+        det_w, layout_w = spec.det_weight * spec.dataset_weight, spec.layout_weight * spec.dataset_weight
+        loc, lvl, reg, cls = model._scene_det(det, b, model.config.class_columns(spec.name))
+        boxes, labels = batch.boxes[b], batch.labels[b]
+        box_level = torch.tensor(spec.label2level)[labels]
+        out = assign_nearest(loc, boxes[:, :3], model.config.center_k, lvl[:, None] == box_level[None, :])
+        pos = out >= 0
+        target = torch.cat([labels, torch.tensor([cls.shape[1]])])[out]
+        sums["cls_bbox"] += det_w * sigmoid_focal_loss(cls, target).sum()
+        sums["bbox"] += det_w * diou_loss(decode_boxes(loc[pos], reg[pos]), boxes[out[pos]]).sum()
+        sums["det_pos"] += int(pos.sum())
+        m = wall_batch == b
+        centres = batch.walls[b].mean(1)[:, :wall_loc.shape[1]]
+        w_out = assign_nearest(wall_loc[m], centres, model.config.layout_k)
+        w_pos = w_out >= 0
+        if w_pos.any():
+            sums["cls_layout"] += layout_w * sigmoid_focal_loss(wall_cls[m], (~w_pos).long()).sum()
+        target = model.wall_param.encode(batch.walls[b][w_out[w_pos]], wall_loc[m][w_pos])
+        sums["layout"] += layout_w * wall_l1_loss(model.wall_param.activate(wall_reg[m][w_pos]), target).sum()
+        sums["layout_pos"] += int(w_pos.sum())
+    return {"cls_bbox_loss": sums["cls_bbox"] / max(sums["det_pos"], 1),
+            "bbox_loss": sums["bbox"] / sums["det_pos"],
+            "cls_layout_loss": sums["cls_layout"] / max(sums["layout_pos"], 1),
+            "layout_loss": sums["layout"] / sums["layout_pos"]}
+
+
+def test_batched_losses_equal_per_scene_reference():
+    """Three scenes of two datasets (different class columns and weights), one without walls:
+    the batched assignment and reduction give the per-scene losses."""
+    model = _tiny("scannet_s3dis")
+    scenes = []
+    for seed, dataset, shape in ((3, "scannet", "L"), (4, "s3dis", "rect"), (5, "scannet", "rect")):
+        s = {k: v for k, v in generate_scene(seed, shape=shape, max_points=3000, points_spacing=0.03).items()
+             if k in KEYS}
+        s["dataset"] = dataset
+        if dataset == "s3dis":
+            s["labels"] = s["labels"] % len(S3DIS_CLASSES)
+        scenes.append(s)
+    scenes[2]["walls"] = np.zeros((0, 4, 3), np.float32)
+    batch = collate(scenes, model.config.voxel_size, reduce="first")
+    got = model(batch)
+    want = _per_scene_losses(model, batch)
+    assert got["bbox_loss"] > 0 and got["layout_loss"] > 0
+    for key, value in want.items():
+        torch.testing.assert_close(got[key], value.float(), rtol=1e-5, atol=1e-6, msg=key)
+
+
 def test_scene_without_objects_or_walls(scene):
     model = _tiny()
     empty = dict(scene, boxes=np.zeros((0, 6), np.float32), labels=np.zeros(0, np.int64),

@@ -14,10 +14,30 @@ from .walls import wall_centres
 
 __all__ = ["assign_nearest", "assign_boxes", "assign_walls"]
 
+_INF = float("inf")
+
+
+def _nearest_padded(dist: torch.Tensor, n_loc: torch.Tensor, k: int) -> torch.Tensor:
+    """The assignment rule on scene-padded distances.
+
+    dist: float [B,L,G] squared distances, +inf for forbidden pairs and padding; n_loc: int [B]
+    real locations per scene (the ``k+1``-th smallest is taken over them, as if each scene were
+    alone). Returns int64 [B,L]: the scene-local centre index, or -1.
+    """
+    n_scenes, n_rows, n_obj = dist.shape
+    if n_rows == 0 or n_obj == 0:
+        return torch.full((n_scenes, n_rows), -1, dtype=torch.int64, device=dist.device)
+    smallest = torch.topk(dist, min(k + 1, n_rows), dim=1, largest=False).values   # [B,m,G] ascending
+    which = (n_loc.clamp(max=k + 1) - 1).clamp(min=0).to(torch.int64)
+    kth = smallest.gather(1, which[:, None, None].expand(n_scenes, 1, n_obj))       # [B,1,G]
+    dist = torch.where(dist < kth, dist, torch.full_like(dist, _INF))
+    best, index = dist.min(dim=2)
+    return torch.where(torch.isfinite(best), index, torch.full_like(index, -1))
+
 
 def assign_nearest(locations: torch.Tensor, centres: torch.Tensor, k: int,
                    allowed: torch.Tensor | None = None) -> torch.Tensor:
-    """Assign locations to object centres.
+    """Assign the locations of one scene to object centres.
 
     Args:
         locations: float [L,D] (metres).
@@ -32,43 +52,82 @@ def assign_nearest(locations: torch.Tensor, centres: torch.Tensor, k: int,
                          f"{tuple(locations.shape)} and {tuple(centres.shape)}")
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
-    n_loc, n_obj = locations.shape[0], centres.shape[0]
-    if n_loc == 0 or n_obj == 0:
-        return torch.full((n_loc,), -1, dtype=torch.int64, device=locations.device)
     dist = ((locations[:, None, :] - centres[None, :, :].to(locations)) ** 2).sum(-1)
-    inf = torch.tensor(float("inf"), device=dist.device)
     if allowed is not None:
         if allowed.shape != dist.shape:
             raise ValueError(f"allowed must have shape {tuple(dist.shape)}, got {tuple(allowed.shape)}")
-        dist = torch.where(allowed, dist, inf)
-    kth = torch.topk(dist, min(k + 1, n_loc), dim=0, largest=False).values[-1]
-    dist = torch.where(dist < kth[None, :], dist, inf)
-    best, index = dist.min(dim=1)
-    return torch.where(torch.isfinite(best), index, torch.full_like(index, -1))
+        dist = torch.where(allowed, dist, torch.full_like(dist, _INF))
+    n_loc = torch.tensor([locations.shape[0]], device=locations.device)
+    return _nearest_padded(dist[None], n_loc, k)[0]
 
 
-def assign_boxes(locations: torch.Tensor, levels: torch.Tensor, boxes: torch.Tensor,
-                 labels: torch.Tensor, label2level, k: int = 6) -> torch.Tensor:
-    """Detection assignment: a box may use only the head level ``label2level[label]``.
+class _SceneRows:
+    """Rows of a batch (scene id int [L]) laid out as [B, Lmax]: ``slot`` [L] is each row's place
+    in its scene, ``counts`` [B] the rows per scene. Costs one host read-back (Lmax)."""
+
+    def __init__(self, scene: torch.Tensor, n_scenes: int):
+        scene = scene.to(torch.int64)
+        self.scene, self.n_scenes = scene, n_scenes
+        self.counts = torch.bincount(scene, minlength=n_scenes)
+        order = torch.argsort(scene, stable=True)
+        starts = torch.cumsum(self.counts, 0) - self.counts
+        self.slot = torch.empty_like(scene)
+        self.slot[order] = torch.arange(len(scene), device=scene.device) - starts[scene[order]]
+        self.width = int(self.counts.max()) if len(scene) else 0
+
+    def pad(self, values: torch.Tensor) -> torch.Tensor:
+        """[L,...] -> [B,Lmax,...], zeros where a scene has fewer rows."""
+        out = values.new_zeros((self.n_scenes, self.width, *values.shape[1:]))
+        out[self.scene, self.slot] = values
+        return out
+
+    def unpad(self, padded: torch.Tensor) -> torch.Tensor:
+        return padded[self.scene, self.slot]
+
+
+def _assign_batch(locations, scene, centres: list, k: int, loc_groups=None, centre_groups=None):
+    """Batched :func:`assign_nearest` with one object list per scene; a pair is allowed when it is
+    in one scene (and, with groups, when ``loc_groups[l] == centre_groups[b][g]``). Returns int64
+    [L]: the object's index in ``torch.cat(centres)``, or -1."""
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if len(centres) == 0 or sum(len(c) for c in centres) == 0:
+        return torch.full((locations.shape[0],), -1, dtype=torch.int64, device=locations.device)
+    rows = _SceneRows(scene, len(centres))
+    n_cen = torch.tensor([len(c) for c in centres], device=locations.device)
+    loc = rows.pad(locations)                                            # [B,L,D]
+    cen = torch.nn.utils.rnn.pad_sequence([c.to(locations) for c in centres], batch_first=True)
+    dist = ((loc[:, :, None, :] - cen[:, None, :, :]) ** 2).sum(-1)            # [B,L,G]
+    valid = ((torch.arange(loc.shape[1], device=loc.device) < rows.counts[:, None])[:, :, None]
+             & (torch.arange(cen.shape[1], device=loc.device) < n_cen[:, None])[:, None, :])
+    if loc_groups is not None:
+        lg = rows.pad(loc_groups.to(torch.int64))
+        cg = torch.nn.utils.rnn.pad_sequence([g.to(lg) for g in centre_groups], batch_first=True)
+        valid &= lg[:, :, None] == cg[:, None, :]
+    dist = torch.where(valid, dist, torch.full_like(dist, _INF))
+    local = rows.unpad(_nearest_padded(dist, rows.counts, k))
+    first = torch.cumsum(n_cen, 0) - n_cen
+    return torch.where(local >= 0, local + first[rows.scene], local)
+
+
+def assign_boxes(locations: torch.Tensor, scene: torch.Tensor, levels: torch.Tensor, boxes: list,
+                 box_levels: list, k: int = 6) -> torch.Tensor:
+    """Detection assignment of a batch: a box may use only locations of its scene on its head level.
 
     Args:
-        locations: float [L,3] location positions (metres), all levels of one scene.
-        levels: int [L] the level of each location (0 = 0.16 m, 1 = 0.32 m).
-        boxes: float [G,6] ``(cx, cy, cz, dx, dy, dz)``.
-        labels: int [G] labels in the scene's dataset class list.
-        label2level: sequence or int tensor [C].
+        locations: float [L,3] location positions (metres), all levels of all scenes.
+        scene: int [L] the scene of each location; levels: int [L] its level (0 = 0.16 m, 1 = 0.32 m).
+        boxes: B float [G_b,6] ``(cx, cy, cz, dx, dy, dz)``; box_levels: B int [G_b] the head level
+            of each box (``label2level[label]``).
     Returns:
-        int64 [L] assigned box index or -1.
+        int64 [L] index into ``torch.cat(boxes)``, or -1.
     """
-    if boxes.shape[0] == 0:
-        return torch.full((locations.shape[0],), -1, dtype=torch.int64, device=locations.device)
-    label2level = torch.as_tensor(label2level, dtype=torch.int64, device=locations.device)
-    box_levels = label2level[labels.to(locations.device).long()]
-    allowed = levels.to(torch.int64)[:, None] == box_levels[None, :]
-    return assign_nearest(locations, boxes[:, :3].to(locations), k, allowed)
+    return _assign_batch(locations, scene, [b[:, :3] for b in boxes], k, levels, box_levels)
 
 
-def assign_walls(locations: torch.Tensor, walls: torch.Tensor, k: int = 6) -> torch.Tensor:
-    """Wall assignment on the layout grid (no level condition); the centre of a wall is the mean of
-    its corners, in x-y for BEV locations [L,2] or in 3D for locations [L,3]. Returns int64 [L]."""
-    return assign_nearest(locations, wall_centres(walls, locations.shape[1]).to(locations), k)
+def assign_walls(locations: torch.Tensor, scene: torch.Tensor, walls: list, k: int = 6) -> torch.Tensor:
+    """Wall assignment of a batch on the layout grid (no level condition): locations [L,2] (BEV) or
+    [L,3], scene int [L], walls B float [W_b,4,3]; the centre of a wall is the mean of its corners.
+    Returns int64 [L], an index into ``torch.cat(walls)``, or -1."""
+    dim = locations.shape[1]
+    return _assign_batch(locations, scene, [wall_centres(w, dim) for w in walls], k)

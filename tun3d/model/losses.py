@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from .boxes import box_to_corners
 
-__all__ = ["sigmoid_focal_loss", "diou_loss", "wall_l1_loss", "SceneLossTerms", "reduce_losses"]
+__all__ = ["sigmoid_focal_loss", "diou_loss", "wall_l1_loss", "LossSums", "reduce_losses"]
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
@@ -65,37 +65,33 @@ def wall_l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred.float() - target.float()).abs().sum(dim=1)
 
 
-class SceneLossTerms:
-    """One sample's weighted loss terms before the batch reduction.
+class LossSums:
+    """A batch's dataset-weighted loss sums before normalisation.
 
-    ``det_cls``: focal terms summed (scalar); ``det_pos``: #box positives; ``det_reg``: [P] DIoU
-    losses of the positives; the same three for walls.
+    ``det_cls``: focal terms summed over locations, classes and scenes (scalar); ``det_pos``: #box
+    positives (int scalar tensor); ``det_reg``: DIoU losses of the positives summed; the same three
+    for walls (``layout_cls`` counts only scenes that have wall positives).
     """
     __slots__ = ("det_cls", "det_pos", "det_reg", "layout_cls", "layout_pos", "layout_reg")
 
     def __init__(self, det_cls, det_pos, det_reg, layout_cls, layout_pos, layout_reg):
-        self.det_cls, self.det_pos, self.det_reg = det_cls, int(det_pos), det_reg
-        self.layout_cls, self.layout_pos, self.layout_reg = layout_cls, int(layout_pos), layout_reg
+        self.det_cls, self.det_pos, self.det_reg = det_cls, det_pos, det_reg
+        self.layout_cls, self.layout_pos, self.layout_reg = layout_cls, layout_pos, layout_reg
 
 
-def _global_counts(counts: list, device: torch.device) -> list:
-    """Positive counts as the batch normalisers: under DDP, summed over all ranks and divided by
-    the world size, so that DDP's averaging of gradients normalises by the global count (the
-    result equals one process with the whole batch); the local counts otherwise."""
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return [float(c) for c in counts]
-    t = torch.tensor(counts, dtype=torch.float64, device=device)
-    dist.all_reduce(t)
-    return (t / dist.get_world_size()).tolist()
+def _global_counts(counts: torch.Tensor) -> list:
+    """Positive counts (float64 [n]) as the batch normalisers, read back once: under DDP, summed
+    over all ranks and divided by the world size, so that DDP's averaging of gradients normalises
+    by the global count (the result equals one process with the whole batch); the local counts
+    otherwise."""
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        dist.all_reduce(counts)
+        counts = counts / dist.get_world_size()
+    return counts.tolist()
 
 
-def _normalised_sum(parts, count: float, anchor):
-    parts = [p.sum() for p in parts if p.numel()]
-    return sum(parts, anchor * 0.0) / count if count > 0 else anchor * 0.0
-
-
-def reduce_losses(terms: list, anchor: torch.Tensor) -> dict:
-    """Batch reduction of per-sample terms (see the module docstring).
+def reduce_losses(sums: LossSums, anchor: torch.Tensor) -> dict:
+    """Batch normalisation of the loss sums (see the module docstring).
 
     ``anchor`` is any scalar of the graph (e.g. the sum of the outputs) used to make zeros that keep
     the graph. Returns ``{"cls_bbox_loss", "bbox_loss", "cls_layout_loss", "layout_loss", "loss"}``,
@@ -103,15 +99,15 @@ def reduce_losses(terms: list, anchor: torch.Tensor) -> dict:
     ``_global_counts``).
     """
     anchor = anchor.float()
-    det_pos, layout_pos = _global_counts([sum(t.det_pos for t in terms),
-                                          sum(t.layout_pos for t in terms)], anchor.device)
-    cls_bbox = sum((t.det_cls for t in terms), anchor * 0.0) / max(det_pos, 1.0)
-    cls_layout = sum((t.layout_cls for t in terms if t.layout_pos > 0), anchor * 0.0) / max(layout_pos, 1.0)
+    zero = anchor * 0.0
+    counts = torch.stack([torch.as_tensor(c, dtype=torch.float64, device=anchor.device)
+                          for c in (sums.det_pos, sums.layout_pos)])
+    det_pos, layout_pos = _global_counts(counts)
     out = {
-        "cls_bbox_loss": cls_bbox,
-        "bbox_loss": _normalised_sum([t.det_reg for t in terms], det_pos, anchor),
-        "cls_layout_loss": cls_layout,
-        "layout_loss": _normalised_sum([t.layout_reg for t in terms], layout_pos, anchor),
+        "cls_bbox_loss": zero + sums.det_cls / max(det_pos, 1.0),
+        "bbox_loss": zero + sums.det_reg / det_pos if det_pos > 0 else zero,
+        "cls_layout_loss": zero + sums.layout_cls / max(layout_pos, 1.0),
+        "layout_loss": zero + sums.layout_reg / layout_pos if layout_pos > 0 else zero,
     }
     out["loss"] = sum(out.values())
     return out

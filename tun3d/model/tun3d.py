@@ -15,7 +15,7 @@ from .batch import Batch, collate
 from .boxes import decode_boxes
 from .configs import ModelConfig, get_config
 from .heads import DetectionHead, LayoutHead
-from .losses import SceneLossTerms, diou_loss, reduce_losses, sigmoid_focal_loss, wall_l1_loss
+from .losses import LossSums, diou_loss, reduce_losses, sigmoid_focal_loss, wall_l1_loss
 from .neck import TR3DNeck
 from .postprocess import postprocess_detections, postprocess_walls
 from .walls import get_wall_param
@@ -123,38 +123,61 @@ class TUN3D(nn.Module):
         return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
 
     def forward(self, batch) -> dict:
-        """Training losses of a batch (see the class docstring and ``tun3d.model.losses``)."""
+        """Training losses of a batch (see the class docstring and ``tun3d.model.losses``).
+
+        The whole batch is assigned and reduced at once (no per-scene loop); the host waits on
+        the device only for the sizes of the positive sets and the normalisers."""
         batch = self._batch(batch)
         det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
-        terms = []
-        for b, scene in enumerate(batch.scenes):
-            spec = self.config.dataset_of(scene)
-            det_w = spec.det_weight * spec.dataset_weight
-            layout_w = spec.layout_weight * spec.dataset_weight
-            columns = self.config.class_columns(spec.name)
-            loc, lvl, reg, cls = self._scene_det(det, b, columns)
-            boxes, labels = batch.boxes[b], batch.labels[b]
-            if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= len(columns)):
-                raise ValueError(f"scene {scene.get('name', b)}: labels outside 0..{len(columns) - 1}")
-            assigned = assign_boxes(loc, lvl, boxes, labels, spec.label2level, self.config.center_k)
-            pos = assigned >= 0
-            # index -1 (background) picks the appended background label
-            cls_target = torch.cat([labels, labels.new_tensor([len(columns)])])[assigned]
-            det_cls = det_w * sigmoid_focal_loss(cls, cls_target).sum()
-            det_reg = det_w * diou_loss(decode_boxes(loc[pos], reg[pos].float()), boxes[assigned[pos]])
+        device = wall_cls.device
+        specs = [self.config.dataset_of(scene) for scene in batch.scenes]
+        columns = [torch.as_tensor(self.config.class_columns(s.name), device=device) for s in specs]
+        self._check_labels(batch, columns)
+        det_w = torch.tensor([s.det_weight * s.dataset_weight for s in specs], device=device)
+        layout_w = torch.tensor([s.layout_weight * s.dataset_weight for s in specs], device=device)
+        n_classes = det[0][3].shape[1]
+        in_dataset = torch.zeros(len(specs), n_classes, dtype=torch.bool, device=device)  # [B,C]
+        for b, cols in enumerate(columns):
+            in_dataset[b, cols] = True
 
-            mask = wall_batch == b
-            w_loc, w_cls, w_reg = wall_loc[mask], wall_cls[mask], wall_reg[mask]
-            walls = batch.walls[b]
-            w_assigned = assign_walls(w_loc, walls, self.config.layout_k)
-            w_pos = w_assigned >= 0
-            layout_cls = layout_w * sigmoid_focal_loss(w_cls, (~w_pos).long()).sum()
-            target = self.wall_param.encode(walls[w_assigned[w_pos]], w_loc[w_pos])
-            layout_reg = layout_w * wall_l1_loss(self.wall_param.activate(w_reg[w_pos].float()), target)
-            terms.append(SceneLossTerms(det_cls, int(pos.sum()), det_reg,
-                                        layout_cls, int(w_pos.sum()), layout_reg))
+        loc, scene, reg, cls = (torch.cat(parts) for parts in zip(*det))
+        level = torch.cat([torch.full_like(d[1], i) for i, d in enumerate(det)])
+        box_levels = [torch.as_tensor(s.label2level, device=device)[labels.long()]
+                      for s, labels in zip(specs, batch.labels)]
+        assigned = assign_boxes(loc, scene, level, batch.boxes, box_levels, self.config.center_k)
+        pos = assigned >= 0
+        # labels as columns of the union class list; index -1 (background) picks the appended n_classes
+        targets = torch.cat([c[labels.long()] for c, labels in zip(columns, batch.labels)]
+                            + [torch.tensor([n_classes], device=device)])
+        focal = sigmoid_focal_loss(cls, targets[assigned]) * in_dataset[scene]
+        boxes = torch.cat(batch.boxes).to(device)
+        diou = diou_loss(decode_boxes(loc[pos], reg[pos].float()), boxes[assigned[pos]])
+
+        walls = torch.cat(batch.walls).to(device)
+        w_assigned = assign_walls(wall_loc, wall_batch, batch.walls, self.config.layout_k)
+        w_pos = w_assigned >= 0
+        # the wall focal loss counts only scenes with wall positives (the reference's rule)
+        has_walls = torch.bincount(wall_batch[w_pos].long(), minlength=len(specs)) > 0
+        w_focal = sigmoid_focal_loss(wall_cls, (~w_pos).long()).sum(1)
+        target = self.wall_param.encode(walls[w_assigned[w_pos]], wall_loc[w_pos])
+        w_l1 = wall_l1_loss(self.wall_param.activate(wall_reg[w_pos].float()), target)
+        sums = LossSums(
+            det_cls=(focal.sum(1) * det_w[scene]).sum(), det_pos=pos.sum(),
+            det_reg=(diou * det_w[scene[pos]]).sum(),
+            layout_cls=(w_focal * (layout_w * has_walls)[wall_batch.long()]).sum(),
+            layout_pos=w_pos.sum(), layout_reg=(w_l1 * layout_w[wall_batch[w_pos].long()]).sum())
         anchor = sum(t.sum() for _, _, r, c in det for t in (r, c)) + wall_cls.sum() + wall_reg.sum()
-        return reduce_losses(terms, anchor)
+        return reduce_losses(sums, anchor)
+
+    @staticmethod
+    def _check_labels(batch: Batch, columns: list) -> None:
+        """Raise ValueError naming the first scene with a label outside its dataset's classes
+        (one host read-back for the whole batch)."""
+        bad = [(labels < 0) | (labels >= len(cols)) for labels, cols in zip(batch.labels, columns)]
+        if not bad or not bool(torch.cat(bad).any()):
+            return
+        b = next(b for b, m in enumerate(bad) if bool(m.any()))
+        raise ValueError(f"scene {batch.scenes[b].get('name', b)}: labels outside 0..{len(columns[b]) - 1}")
 
     # ---- inference -------------------------------------------------------------------------
     @torch.no_grad()
