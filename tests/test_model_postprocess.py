@@ -3,9 +3,10 @@ import math
 import numpy as np
 import torch
 
+import kernels
 from tun3d.model.batch import collate
 from tun3d.model.configs import InferenceConfig
-from tun3d.model.postprocess import postprocess_detections, postprocess_walls, walls_to_boxes
+from tun3d.model.postprocess import merge_suppressed, postprocess_detections, postprocess_walls, walls_to_boxes
 from tun3d.model.walls import get_wall_param
 
 
@@ -52,6 +53,36 @@ def test_walls_threshold_and_radius_nms(device):
     expected0 = np.array([[0, 0, 0], [3, 0, 0], [0, 0, 2.5], [3, 0, 2.5]])
     np.testing.assert_allclose(quads[0].cpu().numpy(), expected0, atol=1e-5)
     np.testing.assert_allclose(quads[1].cpu().numpy()[0], [0, 1, 0], atol=1e-5)
+
+
+def test_wall_merge_takes_the_score_weighted_cluster_mean(device):
+    """A (0.9, x=0), B (0.8, x=0.5), C (0.7, x=1): NMS at 0.75 keeps A and C; B is within 0.75 of
+    both but was suppressed by A, so it joins A's mean only."""
+    base = torch.tensor([[0.0, 0, 0], [3, 0, 0], [0, 0, 2.5], [3, 0, 2.5]], device=device)
+    quads = torch.stack([base + torch.tensor([dx, 0.0, 0.0], device=device) for dx in (0.0, 0.5, 1.0)])
+    scores = torch.tensor([0.9, 0.8, 0.7], device=device)
+    kept = kernels.nms_walls(quads, scores, 0.75)
+    assert kept.tolist() == [0, 2]
+    merged = merge_suppressed(quads, scores, kept, 0.75)
+    np.testing.assert_allclose(merged[0].cpu().numpy(), (base + torch.tensor([0.8 * 0.5 / 1.7, 0, 0],
+                               device=device)).cpu().numpy(), atol=1e-6)
+    np.testing.assert_allclose(merged[1].cpu().numpy(), quads[2].cpu().numpy(), atol=1e-6)
+
+
+def test_postprocess_walls_with_merge(device):
+    param = get_wall_param("bev")
+    loc = torch.zeros(3, 2, device=device)
+    raw = torch.zeros(3, 5, device=device)
+    raw[:, 2], raw[:, 4] = 3.0, math.log(2.5)
+    raw[1, 0] = 0.3                   # suppressed by the first at radius 0.75
+    raw[2, 1] = 1.0                   # kept
+    logits = torch.tensor([_logit(0.9), _logit(0.8), _logit(0.7)], device=device)
+    quads, scores = postprocess_walls(loc, raw, logits, param, InferenceConfig(wall_merge=True))
+    candidates = param.decode_raw(raw, loc)
+    np.testing.assert_allclose(scores.cpu().numpy(), [0.9, 0.7], rtol=1e-5)
+    want = (0.9 * candidates[0] + 0.8 * candidates[1]) / 1.7
+    np.testing.assert_allclose(quads[0].cpu().numpy(), want.cpu().numpy(), atol=1e-5)
+    np.testing.assert_allclose(quads[1].cpu().numpy(), candidates[2].cpu().numpy(), atol=1e-5)
 
 
 def test_walls_second_box_nms():

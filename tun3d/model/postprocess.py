@@ -9,7 +9,7 @@ from .boxes import decode_boxes
 from .configs import InferenceConfig
 from .walls import WallParameterization
 
-__all__ = ["postprocess_detections", "postprocess_walls", "walls_to_boxes"]
+__all__ = ["postprocess_detections", "postprocess_walls", "merge_suppressed", "walls_to_boxes"]
 
 
 def postprocess_detections(locations: torch.Tensor, reg: torch.Tensor, logits: torch.Tensor,
@@ -38,6 +38,26 @@ def postprocess_detections(locations: torch.Tensor, reg: torch.Tensor, logits: t
     return cand_boxes[kept], cand_scores[kept], labels[kept]
 
 
+def merge_suppressed(quads: torch.Tensor, scores: torch.Tensor, kept: torch.Tensor,
+                     radius: float) -> torch.Tensor:
+    """Score-weighted mean quad of every wall-NMS cluster.
+
+    A candidate belongs to the first kept quad (in ``kept``'s descending-score order) whose
+    index-aligned corners are all within ``radius`` of its own: the quad that suppressed it in the
+    greedy NMS (a kept quad is its own first). quads float [K,4,3], scores [K], kept int64 [k]
+    -> float32 [k,4,3].
+    """
+    if kept.numel() == 0:
+        return quads[kept]
+    near = (quads[kept][:, None] - quads[None]).norm(dim=-1).amax(dim=-1) <= radius   # [k,K]
+    cluster = near.int().argmax(dim=0)            # first kept within radius; every candidate has one
+    weight = scores.float()
+    total = torch.zeros(len(kept), 4, 3, device=quads.device).index_add_(
+        0, cluster, quads.float() * weight[:, None, None])
+    norm = torch.zeros(len(kept), device=quads.device).index_add_(0, cluster, weight)
+    return total / norm[:, None, None]
+
+
 def walls_to_boxes(quads: torch.Tensor, thickness: float) -> torch.Tensor:
     """Axis-aligned boxes [W,6] around wall quads [W,4,3]; x and y extents are at least
     ``thickness`` metres (Structured3D's second wall NMS)."""
@@ -52,8 +72,9 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
     """Walls of one scene from the layout head's outputs.
 
     sigmoid -> top ``cfg.nms_pre_layout`` -> ``> cfg.score_thr_layout`` -> greedy corner NMS
-    (``kernels.nms_walls``, radius ``cfg.nms_radius``) -> if ``cfg.iou_thr_layout`` is set, 3D-IoU
-    NMS of the walls' thickened boxes.
+    (``kernels.nms_walls``, radius ``cfg.nms_radius``) -> with ``cfg.wall_merge``, cluster means
+    (:func:`merge_suppressed`) -> if ``cfg.iou_thr_layout`` is set, 3D-IoU NMS of the walls'
+    thickened boxes.
 
     Args:
         locations: float [M,D] layout locations (metres); raw: float [M,n] raw wall regression;
@@ -69,7 +90,10 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
     keep = scores > cfg.score_thr_layout
     quads, scores = quads[keep].contiguous(), scores[keep].contiguous()
     kept = kernels.nms_walls(quads, scores, cfg.nms_radius)
-    quads, scores = quads[kept], scores[kept]
+    if cfg.wall_merge:
+        quads, scores = merge_suppressed(quads, scores, kept, cfg.nms_radius), scores[kept]
+    else:
+        quads, scores = quads[kept], scores[kept]
     if cfg.iou_thr_layout is not None and quads.shape[0]:
         kept = kernels.nms_boxes(walls_to_boxes(quads, cfg.wall_box_thickness), scores, None,
                                  cfg.iou_thr_layout, mode="3d")
