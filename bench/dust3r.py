@@ -11,8 +11,9 @@ Rows, per frame count N (pairs from ``make_pairs(N, scene_graph)``, symmetrised)
   images re-encoded for every pair), same autocast and batch size;
 - ``global_align``: MST init + ``--align-iters`` Adam steps on the inferred pointmaps.
 Reported: wall seconds, pairs/s, peak allocated CUDA memory (GiB) per stage, and the speed ratio
-ours / peer. ``--cpu-smoke``: the tiny model on 64x48 images, 4 frames, a few alignment steps
-(checks the script; CPU numbers mean little).
+ours / peer. ``--align-only``: no network, the alignment of synthetic pointmaps of the same shapes
+(its memory and time depend on the shapes alone). ``--cpu-smoke``: the tiny model on 64x48 images,
+4 frames, a few alignment steps (checks the script; CPU numbers mean little).
 """
 from __future__ import annotations
 
@@ -58,6 +59,26 @@ def per_pair_peer(model, images, pairs, batch_size, device):
     return outs
 
 
+def synthetic_pointmaps(pairs, h: int, w: int, device) -> dict:
+    """``infer_pairs``-shaped output for ``pairs`` without the network: every view sees the same
+    tilted plane 1.5-3 m away (focal 0.5 w pixels), view j's map shifted 0.1 m in x per index step
+    from view i's, confidences uniform in 1-6; on ``device``."""
+    gen = torch.Generator().manual_seed(0)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                          indexing="ij")
+    x, y = (u - w / 2) / (0.5 * w), (v - h / 2) / (0.5 * w)
+    z = 2.0 / (1.0 - 0.3 * x)
+    plane = torch.stack([x * z, y * z, z], -1)                                   # [H,W,3]
+    pairs_t = torch.as_tensor(pairs, dtype=torch.int64)
+    shift = (pairs_t[:, 1] - pairs_t[:, 0]).float()[:, None, None, None] * torch.tensor([0.1, 0, 0])
+    n = len(pairs_t)
+    return {"pairs": pairs_t,
+            "pts3d_1": plane.expand(n, h, w, 3).to(device).contiguous(),
+            "pts3d_2": (plane[None] + shift).to(device),
+            "conf_1": (1 + 5 * torch.rand(n, h, w, generator=gen)).to(device),
+            "conf_2": (1 + 5 * torch.rand(n, h, w, generator=gen)).to(device)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -67,36 +88,47 @@ def main():
     ap.add_argument("--align-iters", type=int, default=300)
     ap.add_argument("--no-peer", action="store_true", help="skip the per-pair peer")
     ap.add_argument("--cpu-smoke", action="store_true", help="tiny model on CPU")
+    ap.add_argument("--align-only", action="store_true",
+                    help="skip the network: global alignment of synthetic pointmaps of the same shapes "
+                         "(a tilted plane 1-3 m away seen from every view; memory and time depend only "
+                         "on the shapes)")
     args = ap.parse_args()
 
     torch.manual_seed(0)
     if args.cpu_smoke or not torch.cuda.is_available():
         device, h, w = torch.device("cpu"), 48, 64
-        model = DUSt3R.small()
+        model = None if args.align_only else DUSt3R.small()
         frames = [4] if args.frames == [10] else args.frames
         iters = min(args.align_iters, 20)
         label = f"CPU smoke, tiny model ({torch.get_num_threads()} threads)"
     else:
         device, h, w = torch.device("cuda"), 384, 512
-        model = DUSt3R()
+        model = None if args.align_only else DUSt3R()
         frames, iters = args.frames, args.align_iters
         label = f"{torch.cuda.get_device_name(device)}, ViT-L/512 DPT (random weights), bf16"
-    model = model.to(device).eval()
-    n_params = sum(p.numel() for p in model.parameters()) / 1e6
-    print(f"# {label}; {n_params:.1f} M parameters; input {w}x{h}; batch {args.batch_size}; "
-          f"graph {args.scene_graph}")
+    if args.align_only:
+        label = label.split(",")[0] + ", alignment only (synthetic pointmaps)"
+        print(f"# {label}; input {w}x{h}; graph {args.scene_graph}")
+    else:
+        model = model.to(device).eval()
+        n_params = sum(p.numel() for p in model.parameters()) / 1e6
+        print(f"# {label}; {n_params:.1f} M parameters; input {w}x{h}; batch {args.batch_size}; "
+              f"graph {args.scene_graph}")
     print(f"{'N':>4} {'pairs':>6} {'stage':<18} {'seconds':>9} {'pairs/s':>9} {'peak GiB':>9}")
     for n in frames:
         images = torch.rand(n, 3, h, w) * 2 - 1
         pairs = make_pairs(n, args.scene_graph)
         p = len(pairs)
-        # warm-up (kernels, autotuning) on a few pairs
-        infer_pairs(model, images, pairs[:2], args.batch_size, device)
-        pred, sec, peak = _stage(lambda: infer_pairs(model, images, pairs, args.batch_size,
-                                                     device), device)
-        print(f"{n:>4} {p:>6} {'infer_pairs':<18} {sec:>9.2f} {p / sec:>9.2f} {peak:>9.2f}")
-        ours = p / sec
-        if not args.no_peer:
+        if args.align_only:
+            pred = synthetic_pointmaps(pairs, h, w, device)
+        else:
+            # warm-up (kernels, autotuning) on a few pairs
+            infer_pairs(model, images, pairs[:2], args.batch_size, device)
+            pred, sec, peak = _stage(lambda: infer_pairs(model, images, pairs, args.batch_size,
+                                                         device), device)
+            print(f"{n:>4} {p:>6} {'infer_pairs':<18} {sec:>9.2f} {p / sec:>9.2f} {peak:>9.2f}")
+            ours = p / sec
+        if not args.no_peer and not args.align_only:
             _, sec, peak = _stage(lambda: per_pair_peer(model, images, pairs, args.batch_size,
                                                         device), device)
             print(f"{n:>4} {p:>6} {'per-pair (peer)':<18} {sec:>9.2f} {p / sec:>9.2f} "
