@@ -12,12 +12,14 @@ Rows, per frame count N (pairs from ``make_pairs(N, scene_graph)``, symmetrised)
 - ``global_align``: MST init + ``--align-iters`` Adam steps on the inferred pointmaps.
 Reported: wall seconds, pairs/s, peak allocated CUDA memory (GiB) per stage, and the speed ratio
 ours / peer. ``--align-only``: no network, the alignment of synthetic pointmaps of the same shapes
-(its memory and time depend on the shapes alone). ``--cpu-smoke``: the tiny model on 64x48 images,
+(its memory and time depend on the shapes alone); without CUDA it runs at 512x384 on the CPU and
+reports the process's peak RSS. ``--cpu-smoke``: the tiny model on 64x48 images,
 4 frames, a few alignment steps (checks the script; CPU numbers mean little).
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import torch
@@ -33,7 +35,8 @@ def _sync(device):
 
 
 def _stage(fn, device):
-    """(result, seconds, peak GiB) of one call."""
+    """(result, seconds, peak GiB) of one call: CUDA peak allocated during it, or on CPU the
+    process's peak RSS up to its end."""
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
@@ -42,7 +45,10 @@ def _stage(fn, device):
     out = fn()
     _sync(device)
     sec = time.perf_counter() - t
-    peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated(device) / 2**30
+    else:  # the process's peak resident memory so far (Linux reports KiB)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     return out, sec, peak
 
 
@@ -95,7 +101,11 @@ def main():
     args = ap.parse_args()
 
     torch.manual_seed(0)
-    if args.cpu_smoke or not torch.cuda.is_available():
+    if args.align_only and not args.cpu_smoke and not torch.cuda.is_available():
+        device, h, w = torch.device("cpu"), 384, 512
+        model, frames, iters = None, args.frames, args.align_iters
+        label = f"CPU ({torch.get_num_threads()} threads)"
+    elif args.cpu_smoke or not torch.cuda.is_available():
         device, h, w = torch.device("cpu"), 48, 64
         model = None if args.align_only else DUSt3R.small()
         frames = [4] if args.frames == [10] else args.frames
