@@ -50,8 +50,10 @@ def evaluate_scenes(model, scenes, class_names, rank=0, world=1, progress=True, 
         on_prediction: optional callback ``(scene, pred, seconds)`` (e.g. to write files).
 
     Returns: {"mAP@0.25", "mAP@0.5", "AP@0.25": {name: ap} (every class, NaN without ground
-    truth), "AP@0.5": {...}, "layout_precision",
-    "layout_recall", "layout_f1" (when any scene has walls), "n_scenes", "predict_ms"}.
+    truth), "AP@0.5": {...}, "layout_precision", "layout_recall", "layout_f1" and
+    "layout_f1_gt_walls" (the F1 of the ground-truth walls themselves: the metric's ceiling on these
+    scenes, below 1 where floor/ceiling polygons are not 4-cornered) when any scene has walls,
+    "n_scenes", "predict_ms"}.
     """
     preds, gts, times = [], [], []
     indices = range(rank, len(scenes), world)
@@ -83,8 +85,9 @@ def evaluate_scenes(model, scenes, class_names, rank=0, world=1, progress=True, 
     with_layout = [(p, g) for p, g in zip(preds, gts) if len(g["walls"])]
     if with_layout:
         lay = layout_f1([p for p, _ in with_layout], [g for _, g in with_layout])
+        ceiling = layout_f1([{"walls": g["walls"]} for _, g in with_layout], [g for _, g in with_layout])
         result.update(layout_precision=float(lay["precision"]), layout_recall=float(lay["recall"]),
-                      layout_f1=float(lay["f1"]))
+                      layout_f1=float(lay["f1"]), layout_f1_gt_walls=float(ceiling["f1"]))
     return result
 
 
@@ -117,6 +120,8 @@ def markdown_table(metrics: dict, title: str) -> str:
     for key in ("layout_precision", "layout_recall", "layout_f1"):
         if key in metrics:
             lines.append(f"| {key.replace('_', ' ')} | {_percent(metrics[key])} |")
+    if "layout_f1_gt_walls" in metrics:
+        lines.append(f"| layout f1 of the GT walls (the metric's ceiling) | {_percent(metrics['layout_f1_gt_walls'])} |")
     if "layout" in metrics:
         lines.append(f"| layout | {metrics['layout']} |")
     for key, value in metrics.get("timings_ms", {}).items():

@@ -41,6 +41,10 @@ def test_points_modality_writes_metrics_table_and_predictions(tiny_model_path, t
     assert metrics["layout_f1"] == pytest.approx(float(lay["f1"]), abs=1e-12)
     assert metrics["layout_precision"] == pytest.approx(float(lay["precision"]), abs=1e-12)
     assert "layout" not in metrics  # the synthetic scenes have walls
+    # the GT walls score every wall, plus floor and ceiling where the room has 4 corners
+    tp = sum(len(s["walls"]) + 2 * (len(s["walls"]) == 4) for s in scenes)
+    recall = tp / sum(s["n_quads_eval"] for s in scenes)
+    assert metrics["layout_f1_gt_walls"] == pytest.approx(2 * recall / (1 + recall), abs=1e-12)
 
     present = set(np.concatenate([s["labels"] for s in scenes]).tolist())
     for key in ("AP@0.25", "AP@0.5"):
@@ -73,6 +77,7 @@ def test_points_modality_writes_metrics_table_and_predictions(tiny_model_path, t
     assert "| scenes | 2 |" in lines
     assert f"| mAP@0.25 | {100 * metrics['mAP@0.25']:.1f} |" in lines
     assert f"| layout f1 | {100 * metrics['layout_f1']:.1f} |" in lines
+    assert f"| layout f1 of the GT walls (the metric's ceiling) | {100 * metrics['layout_f1_gt_walls']:.1f} |" in lines
     assert f"| predict (median ms/scene) | {metrics['timings_ms']['predict']:.1f} |" in lines
 
 
@@ -82,7 +87,7 @@ def test_layout_metrics_are_left_out_with_a_note_without_gt_walls(tiny_model_pat
     monkeypatch.setattr(synthetic, "generate_scene", lambda seed: dict(
         generate(seed, max_points=20000), walls=np.zeros((0, 4, 3), np.float32)))
     metrics, table = _run(tiny_model_path, tmp_path, "--scenes", "1")
-    assert not {"layout_precision", "layout_recall", "layout_f1"} & set(metrics)
+    assert not {"layout_precision", "layout_recall", "layout_f1", "layout_f1_gt_walls"} & set(metrics)
     assert metrics["layout"] == "not evaluated: no scene has ground-truth walls"
     assert "| layout | not evaluated: no scene has ground-truth walls |" in table.splitlines()
     assert "layout f1" not in table
