@@ -2,9 +2,13 @@
 
 Every GT object takes its ``k`` nearest allowed locations by squared centre distance: the ``k+1``
 smallest distances are found and a location is kept when its distance is strictly below the
-``(k+1)``-th (so ties at the boundary are dropped; with ``n <= k`` allowed locations all but the
-farthest are kept, as in the reference). A location claimed by several objects goes to the one
+``(k+1)``-th (so ties at the boundary are dropped; with ``n <= k`` locations in the scene all but
+the farthest are kept, as in the reference). A location claimed by several objects goes to the one
 with the nearest centre (the lower index on ties). Unclaimed locations are background.
+
+``assign_boxes`` / ``assign_walls`` take a whole batch: the rows of every scene are laid out as
+[B, Lmax] and the objects as [B, Gmax], so one set of tensor ops serves all scenes with exactly the
+per-scene result (objects never reach into another scene).
 """
 from __future__ import annotations
 
