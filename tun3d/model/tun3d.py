@@ -131,21 +131,23 @@ class TUN3D(nn.Module):
         det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
         device = wall_cls.device
         specs = [self.config.dataset_of(scene) for scene in batch.scenes]
-        per_dataset = {s.name: (torch.as_tensor(self.config.class_columns(s.name), device=device),
-                                torch.as_tensor(s.label2level, device=device)) for s in specs}
-        columns = [per_dataset[s.name][0] for s in specs]
+        datasets = {s.name: s for s in specs}                       # the batch's datasets, once each
+        host_columns = {name: self.config.class_columns(name) for name in datasets}
+        columns_of = {name: torch.as_tensor(cols, device=device) for name, cols in host_columns.items()}
+        levels_of = {name: torch.as_tensor(d.label2level, device=device) for name, d in datasets.items()}
+        columns = [columns_of[s.name] for s in specs]
         self._check_labels(batch, columns)
         det_w = torch.tensor([s.det_weight * s.dataset_weight for s in specs], device=device)
         layout_w = torch.tensor([s.layout_weight * s.dataset_weight for s in specs], device=device)
         n_classes = det[0][3].shape[1]
         in_dataset = torch.zeros(len(specs), n_classes, dtype=torch.bool)          # [B,C]
         for b, s in enumerate(specs):
-            in_dataset[b, self.config.class_columns(s.name)] = True
+            in_dataset[b, host_columns[s.name]] = True
         in_dataset = in_dataset.to(device)
 
         loc, scene, reg, cls = (torch.cat(parts) for parts in zip(*det))
         level = torch.cat([torch.full_like(d[1], i) for i, d in enumerate(det)])
-        box_levels = [per_dataset[s.name][1][labels.long()] for s, labels in zip(specs, batch.labels)]
+        box_levels = [levels_of[s.name][labels.long()] for s, labels in zip(specs, batch.labels)]
         assigned = assign_boxes(loc, scene, level, batch.boxes, box_levels, self.config.center_k)
         pos = assigned >= 0
         # labels as columns of the union class list; index -1 (background) picks the appended n_classes
