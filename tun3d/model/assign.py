@@ -28,6 +28,8 @@ def _nearest_padded(dist: torch.Tensor, n_loc: torch.Tensor, k: int) -> torch.Te
     real locations per scene (the ``k+1``-th smallest is taken over them, as if each scene were
     alone). Returns int64 [B,L]: the scene-local centre index, or -1.
     """
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
     n_scenes, n_rows, n_obj = dist.shape
     if n_rows == 0 or n_obj == 0:
         return torch.full((n_scenes, n_rows), -1, dtype=torch.int64, device=dist.device)
@@ -54,8 +56,6 @@ def assign_nearest(locations: torch.Tensor, centres: torch.Tensor, k: int,
     if locations.dim() != 2 or centres.dim() != 2 or locations.shape[1] != centres.shape[1]:
         raise ValueError(f"locations [L,D] and centres [G,D] must agree, got "
                          f"{tuple(locations.shape)} and {tuple(centres.shape)}")
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
     dist = ((locations[:, None, :] - centres[None, :, :].to(locations)) ** 2).sum(-1)
     if allowed is not None:
         if allowed.shape != dist.shape:
@@ -93,10 +93,6 @@ def _assign_batch(locations, scene, centres: list, k: int, loc_groups=None, cent
     """Batched :func:`assign_nearest` with one object list per scene; a pair is allowed when it is
     in one scene (and, with groups, when ``loc_groups[l] == centre_groups[b][g]``). Returns int64
     [L]: the object's index in ``torch.cat(centres)``, or -1."""
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
-    if len(centres) == 0 or sum(len(c) for c in centres) == 0:
-        return torch.full((locations.shape[0],), -1, dtype=torch.int64, device=locations.device)
     rows = _SceneRows(scene, len(centres))
     n_cen = torch.tensor([len(c) for c in centres], device=locations.device)
     loc = rows.pad(locations)                                            # [B,L,D]
