@@ -84,8 +84,9 @@ def evaluate_scenes(model, scenes, class_names, rank=0, world=1, progress=True, 
     }
     with_layout = [(p, g) for p, g in zip(preds, gts) if len(g["walls"])]
     if with_layout:
-        lay = layout_f1([p for p, _ in with_layout], [g for _, g in with_layout])
-        ceiling = layout_f1([{"walls": g["walls"]} for _, g in with_layout], [g for _, g in with_layout])
+        layout_gts = [g for _, g in with_layout]
+        lay = layout_f1([p for p, _ in with_layout], layout_gts)
+        ceiling = layout_f1([{"walls": g["walls"]} for g in layout_gts], layout_gts)
         result.update(layout_precision=float(lay["precision"]), layout_recall=float(lay["recall"]),
                       layout_f1=float(lay["f1"]), layout_f1_gt_walls=float(ceiling["f1"]))
     return result

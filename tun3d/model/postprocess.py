@@ -90,10 +90,8 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
     keep = scores > cfg.score_thr_layout
     quads, scores = quads[keep].contiguous(), scores[keep].contiguous()
     kept = kernels.nms_walls(quads, scores, cfg.nms_radius)
-    if cfg.wall_merge:
-        quads, scores = merge_suppressed(quads, scores, kept, cfg.nms_radius), scores[kept]
-    else:
-        quads, scores = quads[kept], scores[kept]
+    merged = merge_suppressed(quads, scores, kept, cfg.nms_radius) if cfg.wall_merge else quads[kept]
+    quads, scores = merged, scores[kept]
     if cfg.iou_thr_layout is not None and quads.shape[0]:
         kept = kernels.nms_boxes(walls_to_boxes(quads, cfg.wall_box_thickness), scores, None,
                                  cfg.iou_thr_layout, mode="3d")
