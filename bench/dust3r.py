@@ -101,37 +101,31 @@ def main():
     args = ap.parse_args()
 
     torch.manual_seed(0)
-    if args.align_only and not args.cpu_smoke and not torch.cuda.is_available():
-        device, h, w = torch.device("cpu"), 384, 512
-        model, frames, iters = None, args.frames, args.align_iters
-        label = f"CPU ({torch.get_num_threads()} threads)"
-    elif args.cpu_smoke or not torch.cuda.is_available():
-        device, h, w = torch.device("cpu"), 48, 64
-        model = None if args.align_only else DUSt3R.small()
-        frames = [4] if args.frames == [10] else args.frames
-        iters = min(args.align_iters, 20)
-        label = f"CPU smoke, tiny model ({torch.get_num_threads()} threads)"
-    else:
-        device, h, w = torch.device("cuda"), 384, 512
-        model = None if args.align_only else DUSt3R()
-        frames, iters = args.frames, args.align_iters
-        label = f"{torch.cuda.get_device_name(device)}, ViT-L/512 DPT (random weights), bf16"
+    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu_smoke else "cpu")
+    # the tiny model on small images when asked, or when a CPU would have to run the full network
+    smoke = args.cpu_smoke or (device.type == "cpu" and not args.align_only)
+    h, w = (48, 64) if smoke else (384, 512)
+    frames = [4] if smoke and args.frames == [10] else args.frames
+    iters = min(args.align_iters, 20) if smoke else args.align_iters
+    card = (torch.cuda.get_device_name(device) if device.type == "cuda"
+            else f"CPU ({torch.get_num_threads()} threads)")
     if args.align_only:
-        label = label.split(",")[0] + ", alignment only (synthetic pointmaps)"
-        print(f"# {label}; input {w}x{h}; graph {args.scene_graph}")
+        model = None
+        print(f"# {card}, alignment only (synthetic pointmaps); input {w}x{h}; graph {args.scene_graph}")
     else:
-        model = model.to(device).eval()
+        model = (DUSt3R.small() if smoke else DUSt3R()).to(device).eval()
+        what = "tiny model (smoke)" if smoke else "ViT-L/512 DPT (random weights), bf16"
         n_params = sum(p.numel() for p in model.parameters()) / 1e6
-        print(f"# {label}; {n_params:.1f} M parameters; input {w}x{h}; batch {args.batch_size}; "
+        print(f"# {card}, {what}; {n_params:.1f} M parameters; input {w}x{h}; batch {args.batch_size}; "
               f"graph {args.scene_graph}")
     print(f"{'N':>4} {'pairs':>6} {'stage':<18} {'seconds':>9} {'pairs/s':>9} {'peak GiB':>9}")
     for n in frames:
-        images = torch.rand(n, 3, h, w) * 2 - 1
         pairs = make_pairs(n, args.scene_graph)
         p = len(pairs)
         if args.align_only:
             pred = synthetic_pointmaps(pairs, h, w, device)
         else:
+            images = torch.rand(n, 3, h, w) * 2 - 1
             # warm-up (kernels, autotuning) on a few pairs
             infer_pairs(model, images, pairs[:2], args.batch_size, device)
             pred, sec, peak = _stage(lambda: infer_pairs(model, images, pairs, args.batch_size,
