@@ -158,8 +158,8 @@ def test_help_renders(capsys):
 
 def test_shipped_demo_model_quality(one_thread):
     """Regression guard for the shipped demo model on 6 held-out generated rooms (seeds from
-    1,000,000; training used seeds 0-149 and 500-699). Measured when it was shipped: mAP@0.25 0.856,
-    mAP@0.5 0.762, layout F1 0.589 on these rooms (0.877 / 0.785 / 0.743 on 50)."""
+    1,000,000; training used seeds 0-799). Measured when it was shipped: mAP@0.25 0.941,
+    mAP@0.5 0.873, layout F1 0.791 on these rooms (0.953 / 0.859 / 0.805 on 50)."""
     from eval.scenes import SyntheticScenes
     from tun3d.predict import DEMO_CHECKPOINT
     if not os.path.isfile(DEMO_CHECKPOINT):
@@ -167,5 +167,5 @@ def test_shipped_demo_model_quality(one_thread):
     model = TUN3D.from_checkpoint(DEMO_CHECKPOINT).eval()
     scenes = SyntheticScenes(6, 1_000_000)
     metrics = run.evaluate_scenes(model, scenes, scenes.classes, progress=False)
-    assert metrics["mAP@0.25"] > 0.8 and metrics["mAP@0.5"] > 0.7, metrics
-    assert metrics["layout_f1"] > 0.5, metrics
+    assert metrics["mAP@0.25"] > 0.9 and metrics["mAP@0.5"] > 0.8, metrics
+    assert metrics["layout_f1"] > 0.7, metrics
