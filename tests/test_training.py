@@ -29,6 +29,7 @@ def test_train_checkpoint_resume(tmp_path):
                             "--max-steps", "4"])
     steps = [r for r in _log(out) if "loss" in r]
     assert [r["step"] for r in steps] == [1, 2, 3, 4]
+    assert all(r["data_s"] >= 0 and r["step_s"] > 0 for r in steps)
     state = torch.load(os.path.join(out, "last.pt"), weights_only=True)
     assert state["step"] == 4 and state["epoch"] == 1  # epoch 0 finished (3 steps), epoch 1 was cut
     assert os.path.isfile(os.path.join(out, "model.safetensors"))

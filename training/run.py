@@ -6,8 +6,10 @@ data root: it generates its scenes (seeded) into ``<out>/synthetic-data`` on fir
 Defaults follow the authors' recipe: AdamW lr 1e-3, weight decay 1e-4, 12 epochs, lr x0.1 at epochs
 8 and 11, gradient clipping at L2 norm 10, batch 16, the dataset repeated (``--repeat``) per epoch.
 Every epoch writes ``<out>/last.pt`` atomically (``--resume`` continues its schedule), logs JSONL to
-``<out>/log.jsonl`` (and TensorBoard when installed) and, every ``--val-every`` epochs, evaluates
-mAP and layout F1 on the validation split. Started by ``torchrun``, it trains with DDP (NCCL on GPU,
+``<out>/log.jsonl`` (one record per step: lr, loss terms, grad norm, ``data_s`` spent waiting for the
+loader and ``step_s`` for forward, backward and optimizer; one per epoch with the means; TensorBoard
+too when installed) and, every ``--val-every`` epochs, evaluates mAP and layout F1 on the validation
+split. Started by ``torchrun``, it trains with DDP (NCCL on GPU,
 gloo on CPU), shards the data, synchronises BatchNorm and lets rank 0 alone write files.
 """
 from __future__ import annotations
@@ -277,8 +279,10 @@ def main(argv=None):
         sums, count = {}, 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{args.epochs}", disable=not ddp.main,
                    dynamic_ncols=True, file=sys.stdout)
+        step_end = time.time()
         for scenes in bar:
             tick = time.time()
+            data_s = tick - step_end  # waiting for the loader
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
                 losses = net(scenes)
             total = losses["loss"]
@@ -294,10 +298,14 @@ def main(argv=None):
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
+            loss, grad_norm = float(total.detach()), float(grad_norm)
+            step_end = time.time()
             bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in values.items()}
-                            | {"scenes/s": f"{len(scenes) * ddp.world / (time.time() - tick):.1f}"})
+                            | {"scenes/s": f"{len(scenes) * ddp.world / (step_end - tick):.1f}",
+                               "data ms": f"{1e3 * data_s:.0f}"})
             log.write({"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
-                       "loss": float(total.detach()), "grad_norm": float(grad_norm), **values})
+                       "loss": loss, "grad_norm": grad_norm, **values,
+                       "data_s": data_s, "step_s": step_end - tick})
             if args.max_steps and step >= args.max_steps:
                 stop = True
             if args.max_minutes and (time.time() - started) / 60 > args.max_minutes:

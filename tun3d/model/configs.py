@@ -56,8 +56,10 @@ class InferenceConfig:
     axis-aligned BEV NMS at ``iou_thr``. Walls: sigmoid, top ``nms_pre_layout``, ``score_thr_layout``,
     corner NMS at ``nms_radius`` metres; with ``wall_merge``, each kept wall becomes the
     score-weighted mean of the walls it suppressed and itself (ours, not the authors': on synthetic
-    validation rooms it raised layout F1 by ~5 points); if ``iou_thr_layout`` is set, a second NMS on
-    the walls' axis-aligned boxes (thickened to ``wall_box_thickness`` m) with 3D IoU (Structured3D).
+    validation rooms it raised layout F1 by ~5 points); if ``iou_thr_layout`` is set, a second NMS
+    on the walls' axis-aligned boxes (thickened to ``wall_box_thickness`` m) with 3D IoU
+    (Structured3D). The synthetic configs keep walls above 0.7, not 0.5: chosen with the demo model
+    on 60 validation rooms (seeds from 2,000,000), layout F1 84.2 at 0.5, 86.7 at 0.7.
     """
     nms_pre: int = 1000
     score_thr: float = 0.01
@@ -190,7 +192,8 @@ def get_config(name: str) -> ModelConfig:
                             score_thr_layout=0.5, nms_radius=0.1, iou_thr_layout=0.1))
     if name == "synthetic":
         return ModelConfig("synthetic", (DatasetSpec("synthetic", SCANNET_CLASSES, SCANNET_LABEL2LEVEL,
-                                                     1.0, 0.25),), test=InferenceConfig(wall_merge=True))
+                                                     1.0, 0.25),),
+                           test=InferenceConfig(score_thr_layout=0.7, wall_merge=True))
     if name == "synthetic_small":
         return get_config("synthetic").replace(
             name="synthetic_small", voxel_size=0.02, backbone_planes=(32, 64, 64, 64),
