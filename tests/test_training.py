@@ -152,3 +152,31 @@ def test_distributed_evaluation_matches_one_process(tmp_path, tiny_model_path):
     assert merged["n_scenes"] == single["n_scenes"] == 2
     for key in ("mAP@0.25", "mAP@0.5", "AP@0.25", "AP@0.5", "layout_f1"):
         np.testing.assert_equal(merged[key], single[key], err_msg=key)  # NaN AP (no GT) == NaN
+
+
+def test_fit_schedule_scales_the_recipe():
+    # 2 epochs took 1.5 min, 0.5 min each from now: (15 - 1.5) / 0.5 = 27 more epochs
+    assert run.fit_schedule(15.0, 1.5, 0.5, 2, 12, [8, 11]) == (29, [19, 27])
+    assert run.fit_schedule(15.0, 14.9, 0.5, 2, 12, [8, 11]) == (2, [1, 2])  # nothing more fits
+    assert run.fit_schedule(15.0, 16.0, 0.5, 3, 12, [8, 11]) == (3, [2, 3])  # over budget already
+
+
+def test_fit_minutes_plans_saves_and_stops(tmp_path):
+    out = str(tmp_path / "run")
+    base = TINY + ["--out", out, "--repeat", "1", "--fit-minutes", "30"]
+    run.main(base + ["--max-steps", "3"])          # 1 step per epoch: the plan comes after epoch 2
+    plan = [r for r in _log(out) if "plan" in r]
+    assert [r["epoch_end"] for r in plan] == [2]
+    plan = plan[0]["plan"]
+    assert plan["epochs"] > 2
+    assert plan["milestones"] == [max(1, round(m * plan["epochs"] / 12)) for m in (8, 11)]
+    state = torch.load(os.path.join(out, "last.pt"), weights_only=True)
+    assert state["plan"] == plan and state["minutes"] > 0
+
+    # resumed with a budget the earlier run already used up: one step, then it stops
+    spent = state["minutes"]
+    run.main(TINY + ["--out", out, "--repeat", "1", "--fit-minutes", str(spent), "--resume"])
+    steps = [r["step"] for r in _log(out) if "loss" in r]
+    assert steps == [1, 2, 3, 4]
+    state = torch.load(os.path.join(out, "last.pt"), weights_only=True)
+    assert state["plan"] == plan and state["minutes"] > spent

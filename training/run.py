@@ -54,7 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None, help="run folder (default runs/<dataset>)")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--milestones", type=int, nargs="*", default=[8, 11],
-                   help="epochs at which the learning rate is multiplied by 0.1 (may change on --resume)")
+                   help="epochs at which the learning rate is multiplied by 0.1 (may change on "
+                        "--resume; scaled by --fit-minutes)")
     p.add_argument("--batch-size", type=int, default=16, help="scenes per step (global, over all ranks)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=1e-4)
@@ -65,7 +66,12 @@ def parse_args(argv=None):
     p.add_argument("--val-scenes", type=int, default=None, help="validate on at most N scenes")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps (smoke runs)")
     p.add_argument("--max-minutes", type=float, default=None,
-                   help="stop (after checkpointing) when this much wall time has passed")
+                   help="stop (after checkpointing) when this process has run this many minutes")
+    p.add_argument("--fit-minutes", type=float, default=None,
+                   help="fit the whole run into this many minutes of training: after the second "
+                        "epoch, --epochs becomes what fits at that epoch's time and the milestones "
+                        "scale with it; the plan and the minutes spent live in last.pt, so --resume "
+                        "continues both")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--init", default=None, metavar="MODEL",
                    help="start from the weights of a TUN3D model file (fine-tuning: optimizer and schedule "
@@ -100,6 +106,14 @@ class Dist:
     @property
     def main(self):
         return self.rank == 0
+
+    def any(self, flag: bool) -> bool:
+        """True on every rank when ``flag`` is true on any (ranks must stop at the same step)."""
+        if self.world == 1:
+            return flag
+        t = torch.tensor([float(flag)], device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
 
     def mean(self, values: dict) -> dict:
         """Average a dict of floats over ranks."""
@@ -178,10 +192,19 @@ def init_weights(model, path, resume):
     model.load_state_dict(start.state_dict())
 
 
-def save_checkpoint(path, model, optimizer, scheduler, epoch, step):
+def fit_schedule(budget_min: float, spent_min: float, epoch_min: float, done: int, epochs: int,
+                 milestones: list) -> tuple[int, list]:
+    """The epoch count and milestones that end a run within ``budget_min`` minutes: ``done`` epochs
+    took ``spent_min`` minutes and each further one takes ``epoch_min``; the recipe's ``epochs``
+    and ``milestones`` scale to the new count (milestones at least 1)."""
+    total = done + max(0, int((budget_min - spent_min) / epoch_min))
+    return total, [max(1, round(m * total / epochs)) for m in milestones]
+
+
+def save_checkpoint(path, model, optimizer, scheduler, epoch, step, minutes, plan):
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
              "scheduler": scheduler.state_dict(), "epoch": epoch, "step": step,
-             "config": model.config.to_dict()}
+             "minutes": minutes, "plan": plan, "config": model.config.to_dict()}
     tmp = path + ".tmp"
     torch.save(state, tmp)
     os.replace(tmp, path)  # atomic: a crash leaves the previous checkpoint intact
@@ -241,7 +264,7 @@ def main(argv=None):
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, args.milestones, gamma=0.1)
-    start_epoch, step = 0, 0
+    start_epoch, step, spent, plan = 0, 0, 0.0, None   # spent: training minutes of earlier runs
     last = os.path.join(out, "last.pt")
     if args.resume:
         if not os.path.isfile(last):
@@ -251,7 +274,11 @@ def main(argv=None):
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, step = state["epoch"], state["step"]
-        # the command line defines the schedule: a resumed run may move its milestones
+        spent, plan = state.get("minutes", 0.0), state.get("plan")
+        if args.fit_minutes and plan:
+            args.epochs, args.milestones = plan["epochs"], plan["milestones"]
+        # the command line (or the --fit-minutes plan) defines the schedule: a resumed run may
+        # move its milestones
         scheduler.milestones = collections.Counter(args.milestones)
         decays = sum(m <= scheduler.last_epoch for m in args.milestones)
         for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs):
@@ -273,7 +300,9 @@ def main(argv=None):
 
     started = time.time()
     stop = False
-    for epoch in range(start_epoch, args.epochs):
+    epoch = start_epoch
+    while epoch < args.epochs:
+        epoch_started = time.time()
         set_epoch(loader, sampler, train_sets, epoch)
         net.train()
         sums, count = {}, 0
@@ -308,8 +337,9 @@ def main(argv=None):
                        "data_s": data_s, "step_s": step_end - tick})
             if args.max_steps and step >= args.max_steps:
                 stop = True
-            if args.max_minutes and (time.time() - started) / 60 > args.max_minutes:
-                stop = True
+            minutes = (time.time() - started) / 60
+            stop = ddp.any(stop or bool(args.max_minutes and minutes > args.max_minutes)
+                           or bool(args.fit_minutes and spent + minutes > args.fit_minutes))
             if stop:
                 break
         completed = count == len(loader)
@@ -319,17 +349,27 @@ def main(argv=None):
         finished_epoch = epoch + 1 if completed else epoch  # a cut epoch is redone on --resume
         record = {"epoch_end": epoch + 1, "step": step, "minutes": (time.time() - started) / 60,
                   **{f"mean_{k}": v for k, v in epoch_means.items()}}
+        if args.fit_minutes and plan is None and completed and finished_epoch >= 2:
+            epoch_min = ddp.mean({"t": (time.time() - epoch_started) / 60})["t"]  # same on every rank
+            args.epochs, args.milestones = fit_schedule(args.fit_minutes, spent + record["minutes"],
+                                                        epoch_min, finished_epoch, args.epochs,
+                                                        args.milestones)
+            plan = {"epochs": args.epochs, "milestones": args.milestones}
+            scheduler.milestones = collections.Counter(args.milestones)
+            record["plan"] = plan
         if args.val_every and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs or stop):
             metrics = evaluate_model(model, val_sets, max_scenes=args.val_scenes,
                                      rank=ddp.rank, world=ddp.world, progress=ddp.main)
             record.update(metrics)
         if ddp.main:
-            save_checkpoint(last, model, optimizer, scheduler, finished_epoch, step)
+            save_checkpoint(last, model, optimizer, scheduler, finished_epoch, step,
+                            spent + (time.time() - started) / 60, plan)
             model.save(os.path.join(out, "model.safetensors"))
             print(json.dumps(record), flush=True)
         log.write(record)
         if stop:
             break
+        epoch += 1
     ddp.close()
 
 
