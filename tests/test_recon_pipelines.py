@@ -242,3 +242,41 @@ def test_tiny_model_pipeline_plumbing():
                          device="cpu")
     with pytest.raises(FileNotFoundError, match="Hugging Face"):
         P.posed_points(images, poses, "/nonexistent/dust3r.pth")
+
+
+def test_a_network_loaded_from_a_path_is_freed_before_the_alignment(monkeypatch):
+    """Given a checkpoint path, the pipeline owns the network and drops it once the pairs are
+    inferred (the GPU then holds only the alignment's tensors); the result is the same as with
+    the model object passed in."""
+    import weakref
+    torch.manual_seed(0)
+    rng = np.random.default_rng(4)
+    images = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3)]
+    poses = _cameras(rng, k=3)
+    state = DUSt3R.small().state_dict()
+    loaded = []
+
+    def load(path, device):
+        model = DUSt3R.small().eval()
+        model.load_state_dict(state)
+        loaded.append(weakref.ref(model))
+        return model
+
+    alive_at_alignment = []
+
+    class Aligner(P.GlobalAligner):
+        def __init__(self, *args, **kwargs):
+            alive_at_alignment.append(loaded[0]() is not None)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(P, "load_dust3r", load)
+    monkeypatch.setattr(P, "GlobalAligner", Aligner)
+    kwargs = dict(cam2world=poses, size=64, niter=3, device="cpu")
+    from_path = P.scene_from_images(images, "dust3r.pth", **kwargs)
+    assert alive_at_alignment == [False]
+    monkeypatch.undo()
+    model = DUSt3R.small().eval()
+    model.load_state_dict(state)
+    from_object = P.scene_from_images(images, model, **kwargs)
+    for key in ("pts3d", "conf", "cam2world"):
+        np.testing.assert_allclose(from_path[key], from_object[key], rtol=1e-5, atol=1e-6)

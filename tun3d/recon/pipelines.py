@@ -75,6 +75,10 @@ def scene_from_images(images, model, cam2world=None, intrinsics=None, scene_grap
     data = load_images([images[i] for i in idx], size=size)
     pairs = make_pairs(len(idx), scene_graph, symmetrize=True)
     pred = infer_pairs(net, data["img"], pairs, batch_size=batch_size, device=device)
+    if net is not model:  # loaded here from a path: free its weights (2.3 GB) before the alignment
+        del net
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
     ga = GlobalAligner(pred, n_images=len(idx), min_conf_thr=min_conf_thr)
     if cam2world is not None:
         ga.preset_poses(_c2w_array(cam2world, len(images), "cam2world")[idx])
