@@ -180,3 +180,19 @@ def test_fit_minutes_plans_saves_and_stops(tmp_path):
     assert steps == [1, 2, 3, 4]
     state = torch.load(os.path.join(out, "last.pt"), weights_only=True)
     assert state["plan"] == plan and state["minutes"] > spent
+
+
+class _BlasThreads(torch.utils.data.Dataset):
+    def __len__(self):
+        return 1
+
+    def __getitem__(self, i):
+        from threadpoolctl import threadpool_info
+        return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+
+
+def test_loader_workers_run_one_blas_thread():
+    loader = torch.utils.data.DataLoader(_BlasThreads(), num_workers=1, collate_fn=list,
+                                         worker_init_fn=run.one_blas_thread)
+    (threads,), = list(loader)
+    assert threads and all(n == 1 for n in threads), threads

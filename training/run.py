@@ -26,6 +26,7 @@ import time
 import numpy as np
 import torch
 import torch.distributed as dist
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from eval.run import evaluate_model
@@ -166,8 +167,16 @@ def build_loaders(args, roots, ddp):
     loader = torch.utils.data.DataLoader(
         train, batch_size=args.batch_size // ddp.world, sampler=sampler, num_workers=args.workers,
         collate_fn=list, drop_last=len(train) >= args.batch_size,
-        pin_memory=ddp.device.type == "cuda")
+        pin_memory=ddp.device.type == "cuda", worker_init_fn=one_blas_thread)
     return loader, sampler, train_sets, val_sets
+
+
+def one_blas_thread(_worker_id=None):
+    """DataLoader worker start: one BLAS thread (torch already takes one). The transforms' thin
+    [N,3] x [3,3] products would otherwise start a full OpenBLAS pool in every worker, and its
+    spinning threads starve the other workers and the training process (2 workers on 2 cores:
+    the loader took 2.4x the wall time)."""
+    threadpool_limits(1)
 
 
 def set_epoch(loader, sampler, datasets, epoch):
