@@ -206,7 +206,7 @@ def fit_schedule(budget_min: float, spent_min: float, epoch_min: float, done: in
     """The epoch count and milestones that end a run within ``budget_min`` minutes: ``done`` epochs
     took ``spent_min`` minutes and each further one takes ``epoch_min``; the recipe's ``epochs``
     and ``milestones`` scale to the new count (milestones at least 1)."""
-    total = done + max(0, int((budget_min - spent_min) / epoch_min))
+    total = done + max(0, int((budget_min - spent_min) / max(epoch_min, 1e-6)))
     return total, [max(1, round(m * total / epochs)) for m in milestones]
 
 
