@@ -196,3 +196,18 @@ def test_loader_workers_run_one_blas_thread():
                                          worker_init_fn=run.one_blas_thread)
     (threads,), = list(loader)
     assert threads and all(n == 1 for n in threads), threads
+
+
+def test_set_milestones_counts_the_ones_already_passed():
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.SGD([param], lr=1.0)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, [10], gamma=0.1)
+    for _ in range(3):
+        optimizer.step()
+        scheduler.step()
+    run.set_milestones(optimizer, scheduler, [2, 5])     # at epoch 3: one milestone behind
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(0.1)
+    for lr in (0.1, 0.01):                               # epochs 4 and 5
+        optimizer.step()
+        scheduler.step()
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(lr)

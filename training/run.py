@@ -210,6 +210,15 @@ def fit_schedule(budget_min: float, spent_min: float, epoch_min: float, done: in
     return total, [max(1, round(m * total / epochs)) for m in milestones]
 
 
+def set_milestones(optimizer, scheduler, milestones: list) -> None:
+    """Move a MultiStepLR's milestones mid-run; the learning rate becomes what the new schedule
+    gives at the scheduler's epoch (milestones already passed count)."""
+    scheduler.milestones = collections.Counter(milestones)
+    decays = sum(m <= scheduler.last_epoch for m in milestones)
+    for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs):
+        group["lr"] = base_lr * scheduler.gamma ** decays
+
+
 def save_checkpoint(path, model, optimizer, scheduler, epoch, step, minutes, plan):
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
              "scheduler": scheduler.state_dict(), "epoch": epoch, "step": step,
@@ -288,10 +297,7 @@ def main(argv=None):
             args.epochs, args.milestones = plan["epochs"], plan["milestones"]
         # the command line (or the --fit-minutes plan) defines the schedule: a resumed run may
         # move its milestones
-        scheduler.milestones = collections.Counter(args.milestones)
-        decays = sum(m <= scheduler.last_epoch for m in args.milestones)
-        for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs):
-            group["lr"] = base_lr * 0.1 ** decays
+        set_milestones(optimizer, scheduler, args.milestones)
 
     net = model
     if ddp.world > 1:
@@ -364,7 +370,7 @@ def main(argv=None):
                                                         epoch_min, finished_epoch, args.epochs,
                                                         args.milestones)
             plan = {"epochs": args.epochs, "milestones": args.milestones}
-            scheduler.milestones = collections.Counter(args.milestones)
+            set_milestones(optimizer, scheduler, args.milestones)
             record["plan"] = plan
         if args.val_every and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs or stop):
             metrics = evaluate_model(model, val_sets, max_scenes=args.val_scenes,
