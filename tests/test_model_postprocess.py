@@ -6,7 +6,8 @@ import torch
 import kernels
 from tun3d.model.batch import collate
 from tun3d.model.configs import InferenceConfig
-from tun3d.model.postprocess import merge_suppressed, postprocess_detections, postprocess_walls, walls_to_boxes
+from tun3d.model.postprocess import (contained_walls, merge_suppressed, postprocess_detections,
+                                     postprocess_walls, walls_to_boxes)
 from tun3d.model.walls import get_wall_param
 
 
@@ -83,6 +84,45 @@ def test_postprocess_walls_with_merge(device):
     want = (0.9 * candidates[0] + 0.8 * candidates[1]) / 1.7
     np.testing.assert_allclose(quads[0].cpu().numpy(), want.cpu().numpy(), atol=1e-5)
     np.testing.assert_allclose(quads[1].cpu().numpy(), candidates[2].cpu().numpy(), atol=1e-5)
+
+
+def _bev_quads(segments, device, height=2.5):
+    """[W,4,3] vertical quads from BEV segments (ax, ay, bx, by)."""
+    seg = torch.tensor(segments, dtype=torch.float32, device=device)
+    a, b = seg[:, :2], seg[:, 2:]
+    z = torch.zeros(len(seg), 1, device=device)
+    return torch.stack([torch.cat([a, z], 1), torch.cat([b, z], 1),
+                        torch.cat([a, z + height], 1), torch.cat([b, z + height], 1)], dim=1)
+
+
+def test_contained_walls(device):
+    quads = _bev_quads([
+        (0, 0, 6, 0),          # 0 a long wall
+        (1, 0.1, 3, 0.1),      # 1 a piece of it, 0.1 m off its line: contained
+        (6, 0, 6, 4),          # 2 perpendicular, meeting it at the corner
+        (1, 1, 3, 1),          # 3 parallel but 1 m away
+        (5, 0, 8, 0),          # 4 overhangs: a third of it lies along wall 0
+        (4.5, -0.05, 2.5, 0.05),  # 5 a reversed piece, 2.9 degrees off: contained
+        (2, 0, 2.5, 0.29),     # 6 ends within 0.3 m but 30 degrees off
+        (0, -3, 1, -3),        # 7 a piece of the longer wall 8, which scores lower
+        (-1, -3, 3, -3),       # 8 only a quarter of it lies along wall 7
+    ], device)
+    assert contained_walls(quads).cpu().tolist() == [False, True, False, False, False, True, False,
+                                                     False, False]
+
+
+def test_postprocess_walls_drops_contained_pieces(device):
+    param = get_wall_param("bev")
+    loc = torch.zeros(2, 2, device=device)
+    raw = torch.zeros(2, 5, device=device)
+    raw[:, 4] = math.log(2.5)
+    raw[0, 2] = 6.0                   # (0,0) -> (6,0)
+    raw[1, 0], raw[1, 2] = 1.0, 3.0   # (1,0) -> (3,0): far from wall 0's corners, inside its extent
+    logits = torch.tensor([_logit(0.9), _logit(0.8)], device=device)
+    assert postprocess_walls(loc, raw, logits, param, InferenceConfig())[0].shape[0] == 2
+    quads, scores = postprocess_walls(loc, raw, logits, param, InferenceConfig(drop_contained=True))
+    np.testing.assert_allclose(scores.cpu().numpy(), [0.9], rtol=1e-5)
+    np.testing.assert_allclose(quads[0, :2, :2].cpu().numpy(), [[0, 0], [6, 0]], atol=1e-5)
 
 
 def test_walls_second_box_nms():

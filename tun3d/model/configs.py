@@ -58,8 +58,10 @@ class InferenceConfig:
     score-weighted mean of the walls it suppressed and itself (ours, not the authors': on synthetic
     validation rooms it raised layout F1 by ~5 points); if ``iou_thr_layout`` is set, a second NMS
     on the walls' axis-aligned boxes (thickened to ``wall_box_thickness`` m) with 3D IoU
-    (Structured3D). The synthetic configs keep walls above 0.7, not 0.5: chosen with the demo model
-    on 60 validation rooms (seeds from 2,000,000), layout F1 84.2 at 0.5, 86.7 at 0.7.
+    (Structured3D). With ``drop_contained``, walls that are pieces of a higher-scored wall go
+    (ours). The synthetic configs keep walls above 0.7, not 0.5, and drop the pieces: chosen with the
+    demo model on 60 validation rooms (seeds from 2,000,000), layout F1 84.2 at 0.5, 86.7 at 0.7,
+    87.3 without the pieces (6 fewer FPs, the same TPs).
     """
     nms_pre: int = 1000
     score_thr: float = 0.01
@@ -70,6 +72,7 @@ class InferenceConfig:
     iou_thr_layout: float | None = None
     wall_box_thickness: float = 0.1
     wall_merge: bool = False
+    drop_contained: bool = False
 
 
 @dataclass(frozen=True)
@@ -193,7 +196,8 @@ def get_config(name: str) -> ModelConfig:
     if name == "synthetic":
         return ModelConfig("synthetic", (DatasetSpec("synthetic", SCANNET_CLASSES, SCANNET_LABEL2LEVEL,
                                                      1.0, 0.25),),
-                           test=InferenceConfig(score_thr_layout=0.7, wall_merge=True))
+                           test=InferenceConfig(score_thr_layout=0.7, wall_merge=True,
+                                                drop_contained=True))
     if name == "synthetic_small":
         return get_config("synthetic").replace(
             name="synthetic_small", voxel_size=0.02, backbone_planes=(32, 64, 64, 64),

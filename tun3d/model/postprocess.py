@@ -1,6 +1,8 @@
 """Inference decoding of one scene: detections and walls (TUN3D ``predict_by_feat``)."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 import kernels
@@ -9,7 +11,8 @@ from .boxes import decode_boxes
 from .configs import InferenceConfig
 from .walls import WallParameterization
 
-__all__ = ["postprocess_detections", "postprocess_walls", "merge_suppressed", "walls_to_boxes"]
+__all__ = ["postprocess_detections", "postprocess_walls", "merge_suppressed", "contained_walls",
+           "walls_to_boxes"]
 
 
 def postprocess_detections(locations: torch.Tensor, reg: torch.Tensor, logits: torch.Tensor,
@@ -58,6 +61,30 @@ def merge_suppressed(quads: torch.Tensor, scores: torch.Tensor, kept: torch.Tens
     return total / norm[:, None, None]
 
 
+def contained_walls(quads: torch.Tensor, min_cover: float = 0.75, max_offset: float = 0.3,
+                    max_angle_deg: float = 15.0) -> torch.Tensor:
+    """Which walls are pieces of a higher-scored wall (in BEV, bottom edges).
+
+    Wall i is contained in wall j < i when their directions differ by at most ``max_angle_deg``,
+    both ends of i lie within ``max_offset`` metres of j's line, and at least ``min_cover`` of i's
+    length projects inside j's extent. quads float [W,4,3] by descending score -> bool [W], True
+    for a wall contained in any earlier one.
+    """
+    ends = quads[:, :2, :2].float()                                   # [W,2,2] a, b
+    start = ends[:, 0]
+    length = (ends[:, 1] - start).norm(dim=1).clamp(min=1e-6)        # [W]
+    along = (ends[:, 1] - start) / length[:, None]                    # [W,2] unit direction
+    normal = torch.stack([-along[:, 1], along[:, 0]], dim=1)
+    rel = ends[:, None] - start[None, :, None]                        # [i,j,2 ends,2]: i's ends from j's start
+    offset = torch.einsum("ijed,jd->ije", rel, normal).abs().amax(dim=2)         # [i,j]
+    t = torch.einsum("ijed,jd->ije", rel, along)                                  # [i,j,2]
+    lo, hi = t.amin(dim=2), t.amax(dim=2)
+    cover = (torch.minimum(hi, length[None]) - lo.clamp(min=0)).clamp(min=0) / (hi - lo).clamp(min=1e-6)
+    parallel = (along @ along.T).abs() >= math.cos(math.radians(max_angle_deg))
+    earlier = torch.ones_like(parallel).tril(diagonal=-1)             # j < i
+    return ((cover >= min_cover) & (offset <= max_offset) & parallel & earlier).any(dim=1)
+
+
 def walls_to_boxes(quads: torch.Tensor, thickness: float) -> torch.Tensor:
     """Axis-aligned boxes [W,6] around wall quads [W,4,3]; x and y extents are at least
     ``thickness`` metres (Structured3D's second wall NMS)."""
@@ -73,7 +100,8 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
 
     sigmoid -> top ``cfg.nms_pre_layout`` -> ``> cfg.score_thr_layout`` -> greedy corner NMS
     (``kernels.nms_walls``, radius ``cfg.nms_radius``) -> with ``cfg.wall_merge``, cluster means
-    (:func:`merge_suppressed`) -> if ``cfg.iou_thr_layout`` is set, 3D-IoU NMS of the walls'
+    (:func:`merge_suppressed`) -> with ``cfg.drop_contained``, walls that are pieces of a
+    higher-scored wall dropped (:func:`contained_walls`) -> if ``cfg.iou_thr_layout`` is set, 3D-IoU NMS of the walls'
     thickened boxes.
 
     Args:
@@ -92,6 +120,9 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
     kept = kernels.nms_walls(quads, scores, cfg.nms_radius)
     merged = merge_suppressed(quads, scores, kept, cfg.nms_radius) if cfg.wall_merge else quads[kept]
     quads, scores = merged, scores[kept]
+    if cfg.drop_contained and quads.shape[0]:
+        keep = ~contained_walls(quads)
+        quads, scores = quads[keep], scores[keep]
     if cfg.iou_thr_layout is not None and quads.shape[0]:
         kept = kernels.nms_boxes(walls_to_boxes(quads, cfg.wall_box_thickness), scores, None,
                                  cfg.iou_thr_layout, mode="3d")
