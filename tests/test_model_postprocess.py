@@ -125,6 +125,20 @@ def test_postprocess_walls_drops_contained_pieces(device):
     np.testing.assert_allclose(quads[0, :2, :2].cpu().numpy(), [[0, 0], [6, 0]], atol=1e-5)
 
 
+def test_long_walls_have_their_own_threshold(device):
+    param = get_wall_param("bev")
+    loc = torch.zeros(2, 2, device=device)
+    raw = torch.zeros(2, 5, device=device)
+    raw[:, 4] = math.log(2.5)
+    raw[0, 2] = 6.0                          # 6 m
+    raw[1, 1], raw[1, 3] = 2.0, 3.0          # (0,2) -> (1,2): 1 m
+    logits = torch.full((2,), _logit(0.6), device=device)
+    assert postprocess_walls(loc, raw, logits, param, InferenceConfig(score_thr_layout=0.7))[0].shape[0] == 0
+    cfg = InferenceConfig(score_thr_layout=0.7, long_wall=4.0, score_thr_long_wall=0.5)
+    quads, _ = postprocess_walls(loc, raw, logits, param, cfg)
+    np.testing.assert_allclose(quads[:, :2, :2].cpu().numpy(), [[[0, 0], [6, 0]]], atol=1e-5)
+
+
 def test_walls_second_box_nms():
     param = get_wall_param("bev")
     loc = torch.zeros(2, 2)

@@ -53,21 +53,25 @@ class InferenceConfig:
     """Inference settings (TUN3D ``test_cfg``).
 
     Detection: sigmoid, top ``nms_pre`` locations by max class score, per class ``score_thr`` and
-    axis-aligned BEV NMS at ``iou_thr``. Walls: sigmoid, top ``nms_pre_layout``, ``score_thr_layout``,
+    axis-aligned BEV NMS at ``iou_thr``. Walls: sigmoid, top ``nms_pre_layout``, ``score_thr_layout``
+    (``score_thr_long_wall`` for walls of ``long_wall`` metres or more, when that is > 0; ours),
     corner NMS at ``nms_radius`` metres; with ``wall_merge``, each kept wall becomes the
     score-weighted mean of the walls it suppressed and itself (ours, not the authors': on synthetic
     validation rooms it raised layout F1 by ~5 points); if ``iou_thr_layout`` is set, a second NMS
     on the walls' axis-aligned boxes (thickened to ``wall_box_thickness`` m) with 3D IoU
     (Structured3D). With ``drop_contained``, walls that are pieces of a higher-scored wall go
-    (ours). The synthetic configs keep walls above 0.7, not 0.5, and drop the pieces: chosen with the
-    demo model on 60 validation rooms (seeds from 2,000,000), layout F1 84.2 at 0.5, 86.7 at 0.7,
-    87.3 without the pieces (6 fewer FPs, the same TPs).
+    (ours). The synthetic configs keep walls above 0.7, not 0.5, walls of 4 m or more above 0.5, and
+    drop the pieces: chosen with the demo model on 60 validation rooms (seeds from 2,000,000),
+    layout F1 84.2 at 0.5, 86.7 at 0.7, 87.3 without the pieces (6 fewer FPs, the same TPs), 87.5
+    with the long walls' threshold (the model scores long walls lower: 2 more TPs, both over 7 m).
     """
     nms_pre: int = 1000
     score_thr: float = 0.01
     iou_thr: float = 0.5
     nms_pre_layout: int = 70
     score_thr_layout: float = 0.5
+    long_wall: float = 0.0
+    score_thr_long_wall: float = 0.5
     nms_radius: float = 0.75
     iou_thr_layout: float | None = None
     wall_box_thickness: float = 0.1
@@ -196,7 +200,8 @@ def get_config(name: str) -> ModelConfig:
     if name == "synthetic":
         return ModelConfig("synthetic", (DatasetSpec("synthetic", SCANNET_CLASSES, SCANNET_LABEL2LEVEL,
                                                      1.0, 0.25),),
-                           test=InferenceConfig(score_thr_layout=0.7, wall_merge=True,
+                           test=InferenceConfig(score_thr_layout=0.7, long_wall=4.0,
+                                                score_thr_long_wall=0.5, wall_merge=True,
                                                 drop_contained=True))
     if name == "synthetic_small":
         return get_config("synthetic").replace(

@@ -98,11 +98,12 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
                       param: WallParameterization, cfg: InferenceConfig):
     """Walls of one scene from the layout head's outputs.
 
-    sigmoid -> top ``cfg.nms_pre_layout`` -> ``> cfg.score_thr_layout`` -> greedy corner NMS
+    sigmoid -> top ``cfg.nms_pre_layout`` -> ``> cfg.score_thr_layout`` (``> cfg.score_thr_long_wall``
+    for walls of at least ``cfg.long_wall`` metres, when that is > 0) -> greedy corner NMS
     (``kernels.nms_walls``, radius ``cfg.nms_radius``) -> with ``cfg.wall_merge``, cluster means
     (:func:`merge_suppressed`) -> with ``cfg.drop_contained``, walls that are pieces of a
-    higher-scored wall dropped (:func:`contained_walls`) -> if ``cfg.iou_thr_layout`` is set, 3D-IoU NMS of the walls'
-    thickened boxes.
+    higher-scored wall dropped (:func:`contained_walls`) -> if ``cfg.iou_thr_layout`` is set,
+    3D-IoU NMS of the walls' thickened boxes.
 
     Args:
         locations: float [M,D] layout locations (metres); raw: float [M,n] raw wall regression;
@@ -115,7 +116,11 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
     if cfg.nms_pre_layout > 0 and scores.shape[0] > cfg.nms_pre_layout:
         keep = scores.topk(cfg.nms_pre_layout).indices
         quads, scores = quads[keep], scores[keep]
-    keep = scores > cfg.score_thr_layout
+    threshold = torch.full_like(scores, cfg.score_thr_layout)
+    if cfg.long_wall > 0:
+        length = (quads[:, 1, :2] - quads[:, 0, :2]).norm(dim=1)
+        threshold = torch.where(length >= cfg.long_wall, cfg.score_thr_long_wall, threshold)
+    keep = scores > threshold
     quads, scores = quads[keep].contiguous(), scores[keep].contiguous()
     kept = kernels.nms_walls(quads, scores, cfg.nms_radius)
     merged = merge_suppressed(quads, scores, kept, cfg.nms_radius) if cfg.wall_merge else quads[kept]
