@@ -5,9 +5,10 @@
 
 Input: a synthetic room (tun3d.data.synthetic, seed ``--seed``) and ``--frames`` frames of
 640x480 rendered along its walk (kernels.raycast), depth_trunc 3 m (TUN3D's settings).
-Rows, per device: ``sparse`` = TSDFVolume (block hash, 8^3 blocks) and ``dense`` = the peer, a
-plain torch TSDF on the dense grid of the room's bounding box, same rules (nearest pixel,
-projective sdf, running average, zero-crossing points). Columns: integrate all frames, extract
+Rows, per device: ``sparse`` = TSDFVolume (block hash, 8^3 blocks) fed frame by frame
+(``integrate``), ``batched`` = the same volume fed all frames in one ``integrate_frames`` call
+(32 frames a launch), and ``dense`` = the peer, a plain torch TSDF on the dense grid of the room's
+bounding box, same rules (nearest pixel, projective sdf, running average, zero-crossing points). Columns: integrate all frames, extract
 points, total (best of ``--repeats``, ms), points out, voxel memory (MB), and the mean distance
 from each method's points to the other's (a sanity check that both fused the same surface).
 """
@@ -85,15 +86,15 @@ class DenseTSDF:
         return sum(x.numel() * x.element_size() for x in (self.tsdf, self.weight, self.rgb))
 
 
-def run_method(make, frames, K, depth_trunc, device, repeats):
-    """Best (integrate ms, extract ms) over repeats, with the last run's points and memory."""
+def run_method(make, fuse, device, repeats):
+    """Best (integrate ms, extract ms) over repeats of ``fuse(make())``, with the last run's points
+    and volume."""
     best = (float("inf"), float("inf"))
     for _ in range(repeats):
         sync(device)
         t0 = time.perf_counter()
         vol = make()
-        for depth, color, pose in frames:
-            vol.integrate(depth, color, K, pose, depth_trunc)
+        fuse(vol)
         sync(device)
         t1 = time.perf_counter()
         xyz, rgb = vol.extract_points()
@@ -141,20 +142,35 @@ def main(argv=None):
         device = torch.device(name)
         frames = [(torch.from_numpy(d).to(device), torch.from_numpy(c).to(device), pose)
                   for d, c, pose in zip(rendered["depth"], rendered["color"], poses)]
+        depths = torch.stack([d for d, _, _ in frames])
+        colors = torch.stack([c for _, c, _ in frames])
+        stacked_poses = np.stack(poses)
+
+        def one_by_one(vol):
+            for depth, color, pose in frames:
+                vol.integrate(depth, color, K, pose, args.depth_trunc)
+
+        def at_once(vol):
+            vol.integrate_frames(depths, colors, K, stacked_poses, args.depth_trunc)
+
         make_sparse = lambda: TSDFVolume(args.voxel, args.trunc, device)  # noqa: E731
         make_dense = lambda: DenseTSDF(lo, hi, args.voxel, args.trunc, device)  # noqa: E731
-        run_method(make_sparse, frames[:2], K, args.depth_trunc, device, 1)  # warm-up: JIT
-        (si, se), s_xyz, s_vol = run_method(make_sparse, frames, K, args.depth_trunc, device, args.repeats)
-        (di, de), d_xyz, d_vol = run_method(make_dense, frames, K, args.depth_trunc, device, args.repeats)
-        s_np, d_np = s_xyz.cpu().double().numpy(), d_xyz.cpu().double().numpy()
+        for fuse in (one_by_one, at_once):                      # warm-up: JIT
+            run_method(make_sparse, fuse, device, 1)
+        rows = {"sparse": run_method(make_sparse, one_by_one, device, args.repeats),
+                "batched": run_method(make_sparse, at_once, device, args.repeats),
+                "dense": run_method(make_dense, one_by_one, device, args.repeats)}
+        points = {m: xyz.cpu().double().numpy() for m, (_, xyz, _) in rows.items()}
         n = len(frames)
-        for method, (ti, te), pts, mb, other in (
-                ("sparse", (si, se), s_np, s_vol.nbytes / 2**20, d_np),
-                ("dense", (di, de), d_np, d_vol.nbytes() / 2**20, s_np)):
+        for method, ((ti, te), _, vol) in rows.items():
+            mb = (vol.nbytes if method != "dense" else vol.nbytes()) / 2**20
+            other = points["sparse" if method == "dense" else "dense"]
             print(f"{name:<8}{method:<8}{ti:>14.1f}{ti / n:>10.2f}{te:>12.1f}{ti + te:>10.1f}"
-                  f"{len(pts):>10}{mb:>10.1f}{mean_nn(pts, other) * 1e3:>15.2f}")
-        print(f"{name:<8}ratio   dense/sparse total time {(di + de) / (si + se):.2f}x, "
-              f"sparse blocks {s_vol.num_blocks}")
+                  f"{len(points[method]):>10}{mb:>10.1f}{mean_nn(points[method], other) * 1e3:>15.2f}")
+        dense_total = sum(rows["dense"][0])
+        print(f"{name:<8}ratio   dense/sparse total time {dense_total / sum(rows['sparse'][0]):.2f}x, "
+              f"dense/batched {dense_total / sum(rows['batched'][0]):.2f}x, "
+              f"sparse blocks {rows['sparse'][2].num_blocks}")
 
 
 if __name__ == "__main__":

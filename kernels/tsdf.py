@@ -40,6 +40,7 @@ _KEY_OFFSET = 1 << (_KEY_BITS - 1)  # block coordinates must lie in [-2^20, 2^20
 _MAX_PROBE = 128                    # linear-probing steps before an insert reports "table full"
 _MAX_LOAD = 0.5                     # table is grown once more than this fraction of slots is used
 _INITIAL_BLOCKS = 1024
+_FRAMES_PER_BATCH = 32              # integrate_frames: one bit a frame in a block's int32 mask
 # pixels per allocation thread (tile x tile): on CPU (Warp runs one thread) a tile shares a small
 # cache of inserted blocks (48 -> 32 ms a 640x480 frame); on CUDA one pixel a thread keeps occupancy
 _ALLOC_TILE = {"cpu": 4, "cuda": 1}
@@ -101,29 +102,44 @@ def _find_block(keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32), 
 
 @wp.func
 def _touch_block(key: wp.int64, keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
-                 slot_frame: wp.array(dtype=wp.int32), frame: int, counter: wp.array(dtype=wp.int32),
-                 overflow: wp.array(dtype=wp.int32)):
+                 slot_frames: wp.array(dtype=wp.int32), frame_bit: wp.int32,
+                 counter: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
     slot, fresh = _claim_slot(keys, key)
     if slot < 0:
         overflow[0] = 1
     else:
         if fresh == 1:
             vals[slot] = wp.atomic_add(counter, 0, 1)
-        slot_frame[slot] = frame
+        wp.atomic_or(slot_frames, slot, frame_bit)
+
+
+@wp.func
+def _pose_point(poses: wp.array3d(dtype=wp.float32), f: int, p: wp.vec3) -> wp.vec3:
+    """poses[f] (a [4,4] rigid transform) applied to the point p."""
+    q = wp.vec3(0.0, 0.0, 0.0)
+    for r in range(3):
+        q[r] = poses[f, r, 0] * p[0] + poses[f, r, 1] * p[1] + poses[f, r, 2] * p[2] + poses[f, r, 3]
+    return q
 
 
 @wp.kernel
-def _allocate_blocks(depth: wp.array2d(dtype=wp.float32), cam2world: wp.mat44, fx: float, fy: float,
-                     cx: float, cy: float, depth_trunc: float, sdf_trunc: float, block_len: float,
-                     keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
-                     slot_frame: wp.array(dtype=wp.int32), frame: int,
-                     counter: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32), tile: int):
-    """Insert every block crossed by a pixel's ray segment [d - trunc, d + trunc] (3D DDA).
+def _allocate_blocks(depth: wp.array3d(dtype=wp.float32), cam2world: wp.array3d(dtype=wp.float32),
+                     intrinsics: wp.array2d(dtype=wp.float32), depth_trunc: float, sdf_trunc: float,
+                     block_len: float, keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
+                     slot_frames: wp.array(dtype=wp.int32), counter: wp.array(dtype=wp.int32),
+                     overflow: wp.array(dtype=wp.int32), tile: int):
+    """Insert every block crossed by a pixel's ray segment [d - trunc, d + trunc] (3D DDA) and set
+    bit f of the block's slot_frames for frame f of the batch.
 
-    One thread walks the pixels of a tile x tile tile; neighbouring pixels cross mostly the same
-    blocks, so the last 4 blocks it inserted are remembered and not looked up again.
+    One thread walks the pixels of a tile x tile tile of one frame; neighbouring pixels cross mostly
+    the same blocks, so the last 4 blocks it inserted are remembered and not looked up again.
     """
-    tile_row, tile_col = wp.tid()
+    f, tile_row, tile_col = wp.tid()
+    fx = intrinsics[f, 0]
+    fy = intrinsics[f, 1]
+    cx = intrinsics[f, 2]
+    cy = intrinsics[f, 3]
+    frame_bit = wp.int32(1) << wp.int32(f)
     c0 = wp.int64(_EMPTY)
     c1 = wp.int64(_EMPTY)
     c2 = wp.int64(_EMPTY)
@@ -131,15 +147,15 @@ def _allocate_blocks(depth: wp.array2d(dtype=wp.float32), cam2world: wp.mat44, f
     for i in range(tile * tile):
         row = tile_row * tile + i // tile
         col = tile_col * tile + i % tile
-        if row >= depth.shape[0] or col >= depth.shape[1]:
+        if row >= depth.shape[1] or col >= depth.shape[2]:
             continue
-        d = depth[row, col]
+        d = depth[f, row, col]
         if not (d > 0.0 and d <= depth_trunc):
             continue
         ray = wp.vec3((float(col) - cx) / fx, (float(row) - cy) / fy, 1.0)
         z0 = wp.max(d - sdf_trunc, 1.0e-3)
-        p0 = wp.transform_point(cam2world, ray * z0) / block_len
-        p1 = wp.transform_point(cam2world, ray * (d + sdf_trunc)) / block_len
+        p0 = _pose_point(cam2world, f, ray * z0) / block_len
+        p1 = _pose_point(cam2world, f, ray * (d + sdf_trunc)) / block_len
         b = wp.vec3i(int(wp.floor(p0[0])), int(wp.floor(p0[1])), int(wp.floor(p0[2])))
         e = wp.vec3i(int(wp.floor(p1[0])), int(wp.floor(p1[1])), int(wp.floor(p1[2])))
         n_steps = wp.abs(e[0] - b[0]) + wp.abs(e[1] - b[1]) + wp.abs(e[2] - b[2])
@@ -159,7 +175,7 @@ def _allocate_blocks(depth: wp.array2d(dtype=wp.float32), cam2world: wp.mat44, f
         for _k in range(n_steps + 1):
             key = _pack_block(b[0], b[1], b[2])
             if key != c0 and key != c1 and key != c2 and key != c3:
-                _touch_block(key, keys, vals, slot_frame, frame, counter, overflow)
+                _touch_block(key, keys, vals, slot_frames, frame_bit, counter, overflow)
                 c3 = c2
                 c2 = c1
                 c1 = c0
@@ -175,8 +191,8 @@ def _allocate_blocks(depth: wp.array2d(dtype=wp.float32), cam2world: wp.mat44, f
 
 @wp.kernel
 def _rehash(old_keys: wp.array(dtype=wp.int64), old_vals: wp.array(dtype=wp.int32),
-            old_frame: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
-            vals: wp.array(dtype=wp.int32), slot_frame: wp.array(dtype=wp.int32),
+            old_frames: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
+            vals: wp.array(dtype=wp.int32), slot_frames: wp.array(dtype=wp.int32),
             overflow: wp.array(dtype=wp.int32)):
     i = wp.tid()
     key = old_keys[i]
@@ -186,7 +202,7 @@ def _rehash(old_keys: wp.array(dtype=wp.int64), old_vals: wp.array(dtype=wp.int3
             overflow[0] = 1
         else:
             vals[slot] = old_vals[i]
-            slot_frame[slot] = old_frame[i]
+            slot_frames[slot] = old_frames[i]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -212,41 +228,48 @@ def _voxel_of(slots: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64), t
 
 @wp.kernel
 def _integrate_voxels(slots: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
-                      vals: wp.array(dtype=wp.int32), depth: wp.array2d(dtype=wp.float32),
-                      color: wp.array3d(dtype=wp.uint8), world2cam: wp.mat44, fx: float, fy: float,
-                      cx: float, cy: float, depth_trunc: float, sdf_trunc: float, voxel_size: float,
-                      block_size: int, tsdf: wp.array(dtype=wp.float32),
-                      weight: wp.array(dtype=wp.float32), rgb: wp.array2d(dtype=wp.float32)):
+                      vals: wp.array(dtype=wp.int32), slot_frames: wp.array(dtype=wp.int32),
+                      depth: wp.array3d(dtype=wp.float32), color: wp.array4d(dtype=wp.uint8),
+                      world2cam: wp.array3d(dtype=wp.float32), intrinsics: wp.array2d(dtype=wp.float32),
+                      depth_trunc: float, sdf_trunc: float, voxel_size: float, block_size: int,
+                      tsdf: wp.array(dtype=wp.float32), weight: wp.array(dtype=wp.float32),
+                      rgb: wp.array2d(dtype=wp.float32)):
+    """One thread a voxel: the frames of the batch whose rays touched its block, in order."""
     t = wp.tid()
     n3 = block_size * block_size * block_size
     blk = vals[slots[t // n3]]
     if blk < 0 or (blk + 1) * n3 > tsdf.shape[0]:
         return
+    frames = slot_frames[slots[t // n3]]
     v, local = _voxel_of(slots, keys, t, block_size)
-    pc = wp.transform_point(world2cam, wp.vec3(float(v[0]), float(v[1]), float(v[2])) * voxel_size)
-    z = pc[2]
-    if z <= 0.0:
-        return
-    u = fx * pc[0] / z + cx
-    r = fy * pc[1] / z + cy
-    if u < -0.5 or r < -0.5 or u >= float(depth.shape[1]) - 0.5 or r >= float(depth.shape[0]) - 0.5:
-        return
-    col = int(wp.floor(u + 0.5))
-    row = int(wp.floor(r + 0.5))
-    d = depth[row, col]
-    if not (d > 0.0 and d <= depth_trunc):
-        return
-    sdf = d - z
-    if sdf < -sdf_trunc:
-        return
-    f = wp.min(1.0, sdf / sdf_trunc)
     idx = blk * n3 + local
-    w = weight[idx]
-    nw = w + 1.0
-    tsdf[idx] = (tsdf[idx] * w + f) / nw
-    for c in range(3):
-        rgb[idx, c] = (rgb[idx, c] * w + float(color[row, col, c])) / nw
-    weight[idx] = nw
+    world = wp.vec3(float(v[0]), float(v[1]), float(v[2])) * voxel_size
+    for f in range(depth.shape[0]):
+        if (frames >> wp.int32(f)) & wp.int32(1) == wp.int32(0):
+            continue
+        pc = _pose_point(world2cam, f, world)
+        z = pc[2]
+        if z <= 0.0:
+            continue
+        u = intrinsics[f, 0] * pc[0] / z + intrinsics[f, 2]
+        r = intrinsics[f, 1] * pc[1] / z + intrinsics[f, 3]
+        if u < -0.5 or r < -0.5 or u >= float(depth.shape[2]) - 0.5 or r >= float(depth.shape[1]) - 0.5:
+            continue
+        col = int(wp.floor(u + 0.5))
+        row = int(wp.floor(r + 0.5))
+        d = depth[f, row, col]
+        if not (d > 0.0 and d <= depth_trunc):
+            continue
+        sdf = d - z
+        if sdf < -sdf_trunc:
+            continue
+        fval = wp.min(1.0, sdf / sdf_trunc)
+        w = weight[idx]
+        nw = w + 1.0
+        tsdf[idx] = (tsdf[idx] * w + fval) / nw
+        for c in range(3):
+            rgb[idx, c] = (rgb[idx, c] * w + float(color[f, row, col, c])) / nw
+        weight[idx] = nw
 
 
 @wp.func
@@ -368,7 +391,6 @@ class TSDFVolume:
         self.block_size = int(block_size)
         self.max_blocks = None if max_blocks is None else int(max_blocks)
         self._n3 = self.block_size ** 3
-        self._frame = 0
         self._dropped_warned = False
         self._counter = torch.zeros(1, dtype=torch.int32, device=self.device)
         self._overflow = torch.zeros(1, dtype=torch.int32, device=self.device)
@@ -381,7 +403,7 @@ class TSDFVolume:
     def _new_table(self, capacity: int) -> None:
         self._keys = torch.full((capacity,), _EMPTY, dtype=torch.int64, device=self.device)
         self._vals = torch.full((capacity,), _EMPTY, dtype=torch.int32, device=self.device)
-        self._slot_frame = torch.full((capacity,), -1, dtype=torch.int32, device=self.device)
+        self._slot_frames = torch.zeros(capacity, dtype=torch.int32, device=self.device)  # frame bits
 
     def _new_pool(self, n_blocks: int) -> None:
         n = n_blocks * self._n3
@@ -390,12 +412,12 @@ class TSDFVolume:
         self._rgb = torch.zeros(n, 3, dtype=torch.float32, device=self.device)
 
     def _grow_table(self) -> None:
-        old = (self._keys, self._vals, self._slot_frame)
+        old = (self._keys, self._vals, self._slot_frames)
         capacity = 2 * old[0].shape[0]
         while True:
             self._new_table(capacity)
             self._overflow.zero_()
-            launch(_rehash, old[0].shape[0], [*old, self._keys, self._vals, self._slot_frame,
+            launch(_rehash, old[0].shape[0], [*old, self._keys, self._vals, self._slot_frames,
                                              self._overflow], self.device)
             if not int(self._overflow.item()):
                 return
@@ -426,7 +448,7 @@ class TSDFVolume:
     def nbytes(self) -> int:
         """Bytes held on the device: voxel pool (tsdf, weight, rgb: 20 B a voxel) and hash table."""
         return sum(t.numel() * t.element_size() for t in
-                   (self._tsdf, self._weight, self._rgb, self._keys, self._vals, self._slot_frame))
+                   (self._tsdf, self._weight, self._rgb, self._keys, self._vals, self._slot_frames))
 
     def block_coords(self) -> torch.Tensor:
         """int32 [B,3] coordinates (in blocks) of the stored blocks, sorted lexicographically."""
@@ -480,11 +502,50 @@ class TSDFVolume:
         color = _as_tensor("color", color, self.device)
         check_tensor("depth", depth, ndim=2, floating=True)
         check_tensor("color", color, ndim=3, last_dim=3, dtypes=(torch.uint8,))
-        if tuple(color.shape[:2]) != tuple(depth.shape):
-            raise ValueError(f"color is {tuple(color.shape[:2])} pixels but depth is {tuple(depth.shape)}")
+        self.integrate_frames(depth[None], color[None], K, small_matrix("cam2world", cam2world, (4, 4))[None],
+                              depth_trunc)
+
+    def integrate_frames(self, depths, colors, K, cam2world, depth_trunc: float = 3.0) -> None:
+        """Fuse F frames of one size, in order: the same volume as F ``integrate`` calls, with one
+        allocation and one integration launch and two host round trips per 32 frames (instead of
+        per frame).
+
+        Args:
+            depths: float [F,H,W] metres (as ``integrate``); colors: uint8 [F,H,W,3].
+            K: [3,3] for every frame or [F,3,3]; cam2world: [F,4,4]; depth_trunc: metres.
+        """
+        depths = _as_tensor("depths", depths, self.device)
+        colors = _as_tensor("colors", colors, self.device)
+        check_tensor("depths", depths, ndim=3, floating=True)
+        check_tensor("colors", colors, ndim=4, last_dim=3, dtypes=(torch.uint8,))
+        if tuple(colors.shape[:3]) != tuple(depths.shape):
+            raise ValueError(f"colors are {tuple(colors.shape[:3])} (frames, rows, columns) but depths "
+                             f"are {tuple(depths.shape)}")
         depth_trunc = check_positive("depth_trunc", depth_trunc)
-        K = small_matrix("K", K, (3, 3))
-        pose = small_matrix("cam2world", cam2world, (4, 4))
+        n_frames, height, width = depths.shape
+        K = K.detach().cpu().numpy() if isinstance(K, torch.Tensor) else np.asarray(K)
+        Ks = [small_matrix("K", k, (3, 3)) for k in (K if K.ndim == 3 else [K] * n_frames)]
+        cam2world = (cam2world.detach().cpu().numpy() if isinstance(cam2world, torch.Tensor)
+                     else np.asarray(cam2world))
+        if cam2world.ndim != 3 or len(cam2world) != n_frames or len(Ks) != n_frames:
+            raise ValueError(f"{n_frames} frames need cam2world [{n_frames},4,4] and K [3,3] or "
+                             f"[{n_frames},3,3], got {cam2world.shape} and {K.shape}")
+        poses = [small_matrix("cam2world", c, (4, 4)) for c in cam2world]
+        for k, pose in zip(Ks, poses):
+            self._check_camera(k, pose, (height, width), depth_trunc)
+        if depths.numel() == 0:
+            return
+        depths = depths.to(torch.float32).contiguous()
+        colors = colors.contiguous()
+        intr = torch.tensor([[k[0, 0], k[1, 1], k[0, 2], k[1, 2]] for k in Ks], dtype=torch.float32,
+                            device=self.device)
+        c2w = torch.tensor(np.stack(poses), dtype=torch.float32, device=self.device)
+        w2c = torch.tensor(np.linalg.inv(np.stack(poses)), dtype=torch.float32, device=self.device)
+        for a in range(0, n_frames, _FRAMES_PER_BATCH):
+            b = a + _FRAMES_PER_BATCH
+            self._fuse(depths[a:b], colors[a:b], intr[a:b], c2w[a:b], w2c[a:b], depth_trunc)
+
+    def _check_camera(self, K: np.ndarray, pose: np.ndarray, image_shape, depth_trunc: float) -> None:
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 or K[1, 0] != 0 or not np.allclose(K[2], [0, 0, 1]):
             raise ValueError(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}")
         rot = pose[:3, :3]
@@ -494,26 +555,23 @@ class TSDFVolume:
                              "last row [0,0,0,1])")
         block_len = self.voxel_size * self.block_size
         reach = np.abs(pose[:3, 3]).max() + (depth_trunc + self.sdf_trunc) * max(
-            1.0, math.hypot(max(K[0, 2], depth.shape[1] - K[0, 2]) / K[0, 0],
-                            max(K[1, 2], depth.shape[0] - K[1, 2]) / K[1, 1], 1.0))
+            1.0, math.hypot(max(K[0, 2], image_shape[1] - K[0, 2]) / K[0, 0],
+                            max(K[1, 2], image_shape[0] - K[1, 2]) / K[1, 1], 1.0))
         if reach / block_len >= _KEY_OFFSET - 2:
             raise ValueError(f"the frame reaches {reach:.3g} m from the origin, beyond the volume's "
                              f"range of {(_KEY_OFFSET - 2) * block_len:.3g} m for this voxel size")
-        if depth.numel() == 0:
-            return
-        depth = depth.to(torch.float32).contiguous()
-        color = color.contiguous()
-        intr = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
-        c2w = wp.mat44(*pose.astype(np.float32).ravel().tolist())
-        w2c = wp.mat44(*np.linalg.inv(pose).astype(np.float32).ravel().tolist())
 
-        self._frame += 1
+    def _fuse(self, depths, colors, intr, c2w, w2c, depth_trunc: float) -> None:
+        """Allocate the blocks that up to 32 frames touch, then update their voxels frame by frame."""
+        block_len = self.voxel_size * self.block_size
         tile = _ALLOC_TILE[self.device.type]
+        grid = (depths.shape[0], -(-depths.shape[1] // tile), -(-depths.shape[2] // tile))
+        self._slot_frames.zero_()
         while True:
             self._overflow.zero_()
-            launch(_allocate_blocks, (-(-depth.shape[0] // tile), -(-depth.shape[1] // tile)),
-                   [depth, c2w, *intr, depth_trunc, self.sdf_trunc, block_len, self._keys, self._vals,
-                    self._slot_frame, self._frame, self._counter, self._overflow, tile], self.device)
+            launch(_allocate_blocks, grid,
+                   [depths, c2w, intr, depth_trunc, self.sdf_trunc, block_len, self._keys, self._vals,
+                    self._slot_frames, self._counter, self._overflow, tile], self.device)
             n_alloc, overflow = self._counter_and_overflow()
             if not overflow:
                 break
@@ -526,13 +584,12 @@ class TSDFVolume:
                 warnings.warn(f"TSDFVolume is full (max_blocks={self.max_blocks}): "
                               f"{n_alloc - self.pool_blocks} blocks are dropped", RuntimeWarning)
                 self._dropped_warned = True
-
-        slots = torch.nonzero(self._slot_frame == self._frame).squeeze(1).to(torch.int32)
+        slots = torch.nonzero(self._slot_frames).squeeze(1).to(torch.int32)
         if slots.numel():
             launch(_integrate_voxels, slots.numel() * self._n3,
-                   [slots, self._keys, self._vals, depth, color, w2c, *intr, depth_trunc,
-                    self.sdf_trunc, self.voxel_size, self.block_size, self._tsdf, self._weight,
-                    self._rgb], self.device)
+                   [slots, self._keys, self._vals, self._slot_frames, depths, colors, w2c, intr,
+                    depth_trunc, self.sdf_trunc, self.voxel_size, self.block_size, self._tsdf,
+                    self._weight, self._rgb], self.device)
 
     def _counter_and_overflow(self) -> tuple[int, bool]:
         both = torch.cat([self._counter, self._overflow]).tolist()

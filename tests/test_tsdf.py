@@ -511,3 +511,29 @@ def test_bad_inputs(device):
     with pytest.raises(ValueError, match="weight_threshold"):
         vol.extract_points(weight_threshold=float("nan"))
     assert vol.num_blocks == 0  # nothing was integrated by the failed calls
+
+
+@pytest.mark.parametrize("per_batch, initial_blocks", [(32, 1024), (4, 4)])
+def test_frames_at_once_equal_one_by_one(monkeypatch, device, per_batch, initial_blocks):
+    """integrate_frames gives the volume of integrate called frame by frame, also when the frames
+    span several batches and the table and pool grow inside a batch."""
+    import kernels.tsdf as tsdf_module
+    poses = orbit((0.0, 0.0, 0.45), 9, 1.8, 1.0)
+    frames = [render("box", pose, K240, H, W) for pose in poses]
+    depths = torch.from_numpy(np.stack([d for d, _ in frames])).to(device)
+    colors = torch.from_numpy(np.stack([c for _, c in frames])).to(device)
+    one = TSDFVolume(VOXEL, TRUNC, device)
+    for depth, color, pose in zip(depths, colors, poses):
+        one.integrate(depth, color, K240, pose)
+    monkeypatch.setattr(tsdf_module, "_FRAMES_PER_BATCH", per_batch)
+    monkeypatch.setattr(tsdf_module, "_INITIAL_BLOCKS", initial_blocks)
+    many = TSDFVolume(VOXEL, TRUNC, device)
+    many.integrate_frames(depths, colors, np.stack([K240] * len(poses)), np.stack(poses))
+    assert many.num_blocks == one.num_blocks > 64
+    assert torch.equal(many.block_coords(), one.block_coords())
+    for a, b in zip(many.voxels(), one.voxels()):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="cam2world"):
+        many.integrate_frames(depths, colors, K240, np.stack(poses[:3]))
+    with pytest.raises(ValueError, match="colors"):
+        many.integrate_frames(depths, colors[:3], K240, np.stack(poses))

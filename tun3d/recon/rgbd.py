@@ -167,13 +167,22 @@ def fuse_rgbd(frames: Iterable[RGBDFrame], voxel_size: float = 0.025, sdf_trunc:
     from kernels import TSDFVolume
 
     volume = TSDFVolume(voxel_size, sdf_trunc, device)
-    device = volume.device
-    n = 0
-    for frame in frames:
-        volume.integrate(torch.from_numpy(np.ascontiguousarray(frame.depth, np.float32)).to(device),
-                         torch.from_numpy(np.ascontiguousarray(frame.color)).to(device),
-                         frame.K, frame.cam2world, depth_trunc)
+    batch, n = [], 0
+
+    def flush():
+        if batch:
+            volume.integrate_frames(
+                torch.from_numpy(np.stack([f.depth for f in batch]).astype(np.float32)).to(volume.device),
+                torch.from_numpy(np.stack([f.color for f in batch])).to(volume.device),
+                np.stack([f.K for f in batch]), np.stack([f.cam2world for f in batch]), depth_trunc)
+            batch.clear()
+
+    for frame in frames:  # fused 32 at a time (frames of one size), as integrate would one by one
+        if batch and (len(batch) == 32 or frame.depth.shape != batch[0].depth.shape):
+            flush()
+        batch.append(frame)
         n += 1
+    flush()
     if n == 0:
         raise ValueError("fuse_rgbd needs at least one frame")
     xyz, rgb = volume.extract_points(weight_threshold)
