@@ -2,20 +2,23 @@
 
 The volume is a set of ``block_size^3`` voxel blocks stored in a pool and found through an
 open-addressing hash table keyed by integer block coordinates (``atomic_cas`` on int64 keys, linear
-probing). Each ``integrate`` call
+probing). Each batch of up to 32 frames (``integrate`` is a batch of one, ``integrate_frames``
+takes many)
 
 1. walks, for every valid pixel, the blocks that the ray segment ``depth +- sdf_trunc`` crosses
-   (a 3D DDA in block units) and inserts them into the table (new blocks get the next pool index);
+   (a 3D DDA in block units), inserts them into the table (new blocks get the next pool index) and
+   sets the frame's bit in the block's frame mask;
 2. grows the table (rehash) or the pool when they are full, so memory follows the observed surface,
    not the scene's bounding box;
-3. updates every voxel of the blocks touched by this frame: the voxel is projected into the image
-   (nearest pixel), ``sdf = depth - z`` (projective, along the optical axis, Open3D's rule), voxels
-   with ``sdf < -sdf_trunc`` are left alone, and ``tsdf = min(1, sdf / sdf_trunc)`` and the pixel's
-   colour enter a running average with weight 1 per observation.
+3. updates every voxel of the touched blocks with each frame that touched its block, in frame
+   order: the voxel is projected into the image (nearest pixel), ``sdf = depth - z`` (projective,
+   along the optical axis, Open3D's rule), voxels with ``sdf < -sdf_trunc`` are left alone, and
+   ``tsdf = min(1, sdf / sdf_trunc)`` and the pixel's colour enter a running average with weight 1
+   per observation. The result is the same as fusing the frames one by one.
 
 Voxel ``(i, j, k)`` (integer voxel coordinates, block ``b`` holds ``b * block_size + [0, block_size)``)
 sits at ``(i, j, k) * voxel_size`` in world coordinates (metres). Every voxel is written by exactly
-one thread per frame, so the result is deterministic and the same on CPU and CUDA up to float
+one thread per batch, so the result is deterministic and the same on CPU and CUDA up to float
 rounding.
 """
 from __future__ import annotations
