@@ -376,6 +376,9 @@ class TSDFVolume:
             vol.integrate(depth, color, K, pose, depth_trunc=3.0)
         xyz, rgb = vol.extract_points()          # float32 [N,3] metres, uint8 [N,3]
 
+    ``vol.integrate_frames(depths, colors, K, poses)`` ([F,H,W], [F,H,W,3], [3,3] or [F,3,3],
+    [F,4,4]) fuses the same frames with fewer launches and host round trips.
+
     A surface mesh is not extracted (no marching cubes here); use the points.
     """
 
