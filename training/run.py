@@ -70,9 +70,10 @@ def parse_args(argv=None):
                    help="stop (after checkpointing) when this process has run this many minutes")
     p.add_argument("--fit-minutes", type=float, default=None,
                    help="fit the whole run into this many minutes of training: after the second "
-                        "epoch, --epochs becomes what fits at that epoch's time and the milestones "
-                        "scale with it; the plan and the minutes spent live in last.pt, so --resume "
-                        "continues both")
+                        "epoch, --epochs becomes what fits at that epoch's time (its validation, if "
+                        "it had one, spread over --val-every epochs) and the milestones scale with "
+                        "it; the plan and the minutes spent live in last.pt, so --resume continues "
+                        "both")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--init", default=None, metavar="MODEL",
                    help="start from the weights of a TUN3D model file (fine-tuning: optimizer and schedule "
@@ -364,18 +365,22 @@ def main(argv=None):
         finished_epoch = epoch + 1 if completed else epoch  # a cut epoch is redone on --resume
         record = {"epoch_end": epoch + 1, "step": step, "minutes": (time.time() - started) / 60,
                   **{f"mean_{k}": v for k, v in epoch_means.items()}}
-        if args.fit_minutes and plan is None and completed and finished_epoch >= 2:
-            epoch_min = ddp.mean({"t": (time.time() - epoch_started) / 60})["t"]  # same on every rank
-            args.epochs, args.milestones = fit_schedule(args.fit_minutes, spent + record["minutes"],
-                                                        epoch_min, finished_epoch, args.epochs,
-                                                        args.milestones)
-            plan = {"epochs": args.epochs, "milestones": args.milestones}
-            set_milestones(optimizer, scheduler, args.milestones)
-            record["plan"] = plan
+        val_started = time.time()
         if args.val_every and ((epoch + 1) % args.val_every == 0 or epoch + 1 == args.epochs or stop):
             metrics = evaluate_model(model, val_sets, max_scenes=args.val_scenes,
                                      rank=ddp.rank, world=ddp.world, progress=ddp.main)
             record.update(metrics)
+        if args.fit_minutes and plan is None and completed and finished_epoch >= 2:
+            # this epoch's training plus its validation spread over --val-every epochs
+            val_min = (time.time() - val_started) / 60
+            epoch_min = (val_started - epoch_started) / 60 + val_min / max(args.val_every, 1)
+            epoch_min = ddp.mean({"t": epoch_min})["t"]  # the same plan on every rank
+            args.epochs, args.milestones = fit_schedule(
+                args.fit_minutes, spent + (time.time() - started) / 60, epoch_min, finished_epoch,
+                args.epochs, args.milestones)
+            plan = {"epochs": args.epochs, "milestones": args.milestones}
+            set_milestones(optimizer, scheduler, args.milestones)
+            record["plan"] = plan
         if ddp.main:
             save_checkpoint(last, model, optimizer, scheduler, finished_epoch, step,
                             spent + (time.time() - started) / 60, plan)
