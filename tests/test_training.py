@@ -211,3 +211,19 @@ def test_set_milestones_counts_the_ones_already_passed():
         optimizer.step()
         scheduler.step()
         assert optimizer.param_groups[0]["lr"] == pytest.approx(lr)
+
+
+def test_out_of_memory_names_the_batch(tmp_path, monkeypatch):
+    def forward(self, batch):
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    monkeypatch.setattr(TUN3D, "forward", forward)
+    with pytest.raises(SystemExit) as exc:
+        run.main(TINY + ["--out", str(tmp_path)])
+    message = str(exc.value)
+    assert "out of memory at step 1 on a batch of 2 scenes" in message
+    assert message.count(" points)") == 2 and "--batch-size (now 2)" in message
+    assert "--synthetic-points" in message and "Tried to allocate 2.00 GiB" in message
+    # other runtime errors are not taken for memory
+    assert run.is_out_of_memory(RuntimeError("DefaultCPUAllocator: can't allocate memory: 8 GB"))
+    assert not run.is_out_of_memory(RuntimeError("shapes do not match"))

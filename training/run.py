@@ -202,6 +202,26 @@ def init_weights(model, path, resume):
     model.load_state_dict(start.state_dict())
 
 
+def is_out_of_memory(err: BaseException) -> bool:
+    """torch's out-of-memory error (CUDA), Python's MemoryError, or an allocator's RuntimeError
+    (torch on the CPU, Warp)."""
+    text = str(err).lower()
+    return isinstance(err, (torch.cuda.OutOfMemoryError, MemoryError)) or (
+        isinstance(err, RuntimeError) and any(
+            phrase in text for phrase in ("out of memory", "can't allocate memory", "failed to allocate")))
+
+
+def out_of_memory_message(err: BaseException, scenes: list, step: int, args) -> str:
+    """What ran out of memory: the batch's scenes and their points, and what to lower."""
+    sizes = ", ".join(f"{s['name']} ({len(s['points']):,} points)" for s in scenes)
+    total = sum(len(s["points"]) for s in scenes)
+    cap = "--synthetic-points" if args.dataset == "synthetic" else "fewer points per scene"
+    reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return (f"error: out of memory at step {step + 1} on a batch of {len(scenes)} scenes, "
+            f"{total:,} points in all: {sizes}. Lower --batch-size (now {args.batch_size}) or use "
+            f"{cap}. ({reason})")
+
+
 def fit_schedule(budget_min: float, spent_min: float, epoch_min: float, done: int, epochs: int,
                  milestones: list) -> tuple[int, list]:
     """The epoch count and milestones that end a run within ``budget_min`` minutes: ``done`` epochs
@@ -328,16 +348,21 @@ def main(argv=None):
         for scenes in bar:
             tick = time.time()
             data_s = tick - step_end  # waiting for the loader
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-                losses = net(scenes)
-            total = losses["loss"]
-            if not torch.isfinite(total):
-                names = ", ".join(s["name"] for s in scenes)
-                raise FloatingPointError(f"non-finite loss {float(total)} at step {step} (scenes {names})")
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
-            optimizer.step()
+            try:
+                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                    losses = net(scenes)
+                total = losses["loss"]
+                if not torch.isfinite(total):
+                    names = ", ".join(s["name"] for s in scenes)
+                    raise FloatingPointError(f"non-finite loss {float(total)} at step {step} (scenes {names})")
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+                optimizer.step()
+            except (RuntimeError, MemoryError) as err:
+                if not is_out_of_memory(err):
+                    raise
+                sys.exit(out_of_memory_message(err, scenes, step, args))
             step += 1
             values = {k: float(v.detach()) for k, v in losses.items() if k != "loss"}
             for k, v in values.items():
