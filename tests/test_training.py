@@ -91,6 +91,10 @@ def test_each_epoch_draws_new_augmentations(tmp_path):
     assert seen[0].keys() == seen[1].keys()
     for name in seen[0]:
         assert not np.array_equal(seen[0][name], seen[1][name])
+    # the (persistent) worker drew exactly what the dataset gives here for epoch 1
+    direct = {s["name"]: s["points"] for s in (loader.dataset[i] for i in range(len(loader.dataset)))}
+    for name, points in direct.items():
+        np.testing.assert_array_equal(seen[1][name], points)
 
 
 def _scenes():

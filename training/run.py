@@ -163,11 +163,11 @@ def build_loaders(args, roots, ddp):
     if ddp.world > 1 and args.batch_size % ddp.world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by {ddp.world} processes")
     sampler = torch.utils.data.DistributedSampler(train, ddp.world, ddp.rank, shuffle=True, seed=args.seed)
-    # workers are not persistent: each epoch's workers copy the dataset after set_epoch, so every
-    # epoch draws new augmentations (persistent workers would replay epoch 0's forever)
+    # persistent workers (not restarted every epoch) still draw each epoch's augmentations: the
+    # datasets keep their epoch in shared memory
     loader = torch.utils.data.DataLoader(
         train, batch_size=args.batch_size // ddp.world, sampler=sampler, num_workers=args.workers,
-        collate_fn=list, drop_last=len(train) >= args.batch_size,
+        collate_fn=list, drop_last=len(train) >= args.batch_size, persistent_workers=args.workers > 0,
         pin_memory=ddp.device.type == "cuda", worker_init_fn=one_blas_thread)
     return loader, sampler, train_sets, val_sets
 

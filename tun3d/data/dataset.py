@@ -91,7 +91,8 @@ class SceneDataset(torch.utils.data.Dataset):
 
     ``__getitem__`` returns ``transform(load(index), rng)`` with rng =
     ``numpy.random.default_rng((seed, epoch, index))``: deterministic, and independent of the
-    DataLoader worker that reads the item. Call ``set_epoch`` to draw new augmentations.
+    DataLoader worker that reads the item. Call ``set_epoch`` to draw new augmentations: the epoch
+    lives in shared memory, so persistent DataLoader workers see it too.
     """
 
     dataset = ""
@@ -100,7 +101,7 @@ class SceneDataset(torch.utils.data.Dataset):
     def __init__(self, transform=None, seed=0):
         self.transform = transform
         self.seed = int(seed)
-        self.epoch = 0
+        self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
         self.names: list = []
 
     def __len__(self):
@@ -109,8 +110,12 @@ class SceneDataset(torch.utils.data.Dataset):
     def load(self, index):
         raise NotImplementedError
 
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch)
+
     def set_epoch(self, epoch):
-        self.epoch = int(epoch)
+        self._epoch.fill_(int(epoch))
 
     def __getitem__(self, index):
         if not -len(self) <= index < len(self):
