@@ -8,9 +8,10 @@ Input: a synthetic room (tun3d.data.synthetic, seed ``--seed``) and ``--frames``
 Rows, per device: ``sparse`` = TSDFVolume (block hash, 8^3 blocks) fed frame by frame
 (``integrate``), ``batched`` = the same volume fed all frames in one ``integrate_frames`` call
 (32 frames a launch), and ``dense`` = the peer, a plain torch TSDF on the dense grid of the room's
-bounding box, same rules (nearest pixel, projective sdf, running average, zero-crossing points). Columns: integrate all frames, extract
-points, total (best of ``--repeats``, ms), points out, voxel memory (MB), and the mean distance
-from each method's points to the other's (a sanity check that both fused the same surface).
+bounding box, same rules (nearest pixel, projective sdf, running average, zero-crossing points).
+Columns: integrate all frames, extract points, total (best of ``--repeats``, ms), points out, voxel
+memory (MB), and the mean distance from each method's points to the other's (a sanity check that
+both fused the same surface).
 """
 from __future__ import annotations
 
@@ -82,6 +83,7 @@ class DenseTSDF:
             rgb.append(torch.floor(c0 + mu * (c1 - c0) + 0.5).clamp(0, 255).to(torch.uint8))
         return torch.cat(xyz), torch.cat(rgb)
 
+    @property
     def nbytes(self):
         return sum(x.numel() * x.element_size() for x in (self.tsdf, self.weight, self.rgb))
 
@@ -163,7 +165,7 @@ def main(argv=None):
         points = {m: xyz.cpu().double().numpy() for m, (_, xyz, _) in rows.items()}
         n = len(frames)
         for method, ((ti, te), _, vol) in rows.items():
-            mb = (vol.nbytes if method != "dense" else vol.nbytes()) / 2**20
+            mb = vol.nbytes / 2**20
             other = points["sparse" if method == "dense" else "dense"]
             print(f"{name:<8}{method:<8}{ti:>14.1f}{ti / n:>10.2f}{te:>12.1f}{ti + te:>10.1f}"
                   f"{len(points[method]):>10}{mb:>10.1f}{mean_nn(points[method], other) * 1e3:>15.2f}")

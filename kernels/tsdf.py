@@ -43,7 +43,7 @@ _KEY_OFFSET = 1 << (_KEY_BITS - 1)  # block coordinates must lie in [-2^20, 2^20
 _MAX_PROBE = 128                    # linear-probing steps before an insert reports "table full"
 _MAX_LOAD = 0.5                     # table is grown once more than this fraction of slots is used
 _INITIAL_BLOCKS = 1024
-_FRAMES_PER_BATCH = 32              # integrate_frames: one bit a frame in a block's int32 mask
+FRAMES_PER_BATCH = 32               # integrate_frames: one bit a frame in a block's int32 mask
 # pixels per allocation thread (tile x tile): on CPU (Warp runs one thread) a tile shares a small
 # cache of inserted blocks (48 -> 32 ms a 640x480 frame); on CUDA one pixel a thread keeps occupancy
 _ALLOC_TILE = {"cpu": 4, "cuda": 1}
@@ -346,6 +346,11 @@ def _crossing_points(edges: wp.array2d(dtype=wp.int64), slots: wp.array(dtype=wp
 # Python side
 
 
+def _host_array(value) -> np.ndarray:
+    """A torch tensor (any device) or array-like as a numpy array on the host."""
+    return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+
+
 def _as_tensor(name: str, value, device: torch.device) -> torch.Tensor:
     """numpy -> torch on ``device``; a torch tensor must already be there (nothing is moved)."""
     if isinstance(value, np.ndarray):
@@ -529,10 +534,8 @@ class TSDFVolume:
                              f"are {tuple(depths.shape)}")
         depth_trunc = check_positive("depth_trunc", depth_trunc)
         n_frames, height, width = depths.shape
-        K = K.detach().cpu().numpy() if isinstance(K, torch.Tensor) else np.asarray(K)
+        K, cam2world = _host_array(K), _host_array(cam2world)
         Ks = [small_matrix("K", k, (3, 3)) for k in (K if K.ndim == 3 else [K] * n_frames)]
-        cam2world = (cam2world.detach().cpu().numpy() if isinstance(cam2world, torch.Tensor)
-                     else np.asarray(cam2world))
         if cam2world.ndim != 3 or len(cam2world) != n_frames or len(Ks) != n_frames:
             raise ValueError(f"{n_frames} frames need cam2world [{n_frames},4,4] and K [3,3] or "
                              f"[{n_frames},3,3], got {cam2world.shape} and {K.shape}")
@@ -547,8 +550,8 @@ class TSDFVolume:
                             device=self.device)
         c2w = torch.tensor(np.stack(poses), dtype=torch.float32, device=self.device)
         w2c = torch.tensor(np.linalg.inv(np.stack(poses)), dtype=torch.float32, device=self.device)
-        for a in range(0, n_frames, _FRAMES_PER_BATCH):
-            b = a + _FRAMES_PER_BATCH
+        for a in range(0, n_frames, FRAMES_PER_BATCH):
+            b = a + FRAMES_PER_BATCH
             self._fuse(depths[a:b], colors[a:b], intr[a:b], c2w[a:b], w2c[a:b], depth_trunc)
 
     def _check_camera(self, K: np.ndarray, pose: np.ndarray, image_shape, depth_trunc: float) -> None:

@@ -525,7 +525,7 @@ def test_frames_at_once_equal_one_by_one(monkeypatch, device, per_batch, initial
     one = TSDFVolume(VOXEL, TRUNC, device)
     for depth, color, pose in zip(depths, colors, poses):
         one.integrate(depth, color, K240, pose)
-    monkeypatch.setattr(tsdf_module, "_FRAMES_PER_BATCH", per_batch)
+    monkeypatch.setattr(tsdf_module, "FRAMES_PER_BATCH", per_batch)
     monkeypatch.setattr(tsdf_module, "_INITIAL_BLOCKS", initial_blocks)
     many = TSDFVolume(VOXEL, TRUNC, device)
     many.integrate_frames(depths, colors, np.stack([K240] * len(poses)), np.stack(poses))

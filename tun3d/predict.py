@@ -32,7 +32,7 @@ import torch
 POINT_EXTENSIONS = (".ply", ".bin", ".npy", ".txt", ".xyz")
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 DEMO_CHECKPOINT = os.path.join(os.path.dirname(__file__), "weights", "synthetic_demo.safetensors")
-DEMO_SEED = 1_000_007  # a held-out room: the demo model trained on seeds 0-149 and 500-699
+DEMO_SEED = 1_000_007  # a held-out room: the demo model trained on seeds 0-799
 CM_EXTENT, MM_EXTENT = 50.0, 2000.0  # largest extent (units) above which a cloud is read as cm / mm
 
 

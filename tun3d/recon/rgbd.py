@@ -165,6 +165,7 @@ def fuse_rgbd(frames: Iterable[RGBDFrame], voxel_size: float = 0.025, sdf_trunc:
     (1: any, as Open3D's legacy ``extract_point_cloud``).
     """
     from kernels import TSDFVolume
+    from kernels.tsdf import FRAMES_PER_BATCH
 
     volume = TSDFVolume(voxel_size, sdf_trunc, device)
     batch, n = [], 0
@@ -177,8 +178,8 @@ def fuse_rgbd(frames: Iterable[RGBDFrame], voxel_size: float = 0.025, sdf_trunc:
                 np.stack([f.K for f in batch]), np.stack([f.cam2world for f in batch]), depth_trunc)
             batch.clear()
 
-    for frame in frames:  # fused 32 at a time (frames of one size), as integrate would one by one
-        if batch and (len(batch) == 32 or frame.depth.shape != batch[0].depth.shape):
+    for frame in frames:  # fused a batch at a time (frames of one size), as one by one
+        if batch and (len(batch) == FRAMES_PER_BATCH or frame.depth.shape != batch[0].depth.shape):
             flush()
         batch.append(frame)
         n += 1
