@@ -64,6 +64,9 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="also profile N predicts with the torch profiler: the ops with the most "
+                             "device (else CPU) time, and the launch and copy calls per predict")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
 
@@ -92,6 +95,26 @@ def main(argv=None):
     for name in rows[0]:
         print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")
     print(f"{'predict':<12}{1e3 * statistics.median(totals):>12.1f}")
+    if args.profile:
+        _profile(model, scene, device, args.profile)
+
+
+def _profile(model, scene, device, n):
+    """Print the torch profiler's top ops over ``n`` predicts and the runtime calls per predict."""
+    from torch.profiler import ProfilerActivity, profile
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with torch.no_grad(), profile(activities=activities) as prof:
+        for _ in range(n):
+            model.predict_batch([scene])
+        _sync(device)
+    events = prof.key_averages()
+    sort = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    print(events.table(sort_by=sort, row_limit=25))
+    calls = {e.key: e.count for e in events}
+    for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
+                "cudaDeviceSynchronize"):
+        if key in calls:
+            print(f"{key}: {calls[key] / n:.0f} per predict")
 
 
 if __name__ == "__main__":

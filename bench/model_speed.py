@@ -15,6 +15,7 @@ import torch
 
 from bench.timing import median_p90, times_ms
 from kernels.sparse import SparseTensor
+from kernels.sparse import functional as sparse_functional
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
 from tun3d.model.batch import collate
@@ -44,8 +45,14 @@ def main():
     p.add_argument("--no-train", action="store_true", help="skip the training-step rows")
     p.add_argument("--amp", choices=("fp16", "bf16"), default=None,
                    help="autocast dtype for ours and the peer (spconv 2.3 has no bf16 kernels: use fp16 with it)")
+    p.add_argument("--padded-max-elements", type=int, default=None,
+                   help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device "
+                        "(largest K x centres x channels run on the padded layout; to tune it)")
     args = p.parse_args()
     device = torch.device(args.device)
+    if args.padded_max_elements is not None:
+        sparse_functional.PADDED_MAX_ELEMENTS[device.type] = args.padded_max_elements
+    print(f"PADDED_MAX_ELEMENTS[{device.type}] = {sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, 0)}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
