@@ -231,3 +231,19 @@ def test_out_of_memory_names_the_batch(tmp_path, monkeypatch):
     # other runtime errors are not taken for memory
     assert run.is_out_of_memory(RuntimeError("DefaultCPUAllocator: can't allocate memory: 8 GB"))
     assert not run.is_out_of_memory(RuntimeError("shapes do not match"))
+
+
+def test_non_finite_loss_names_the_step_and_scenes(tmp_path, monkeypatch):
+    forward = TUN3D.forward
+
+    def nan_forward(self, batch):
+        losses = forward(self, batch)
+        return {**losses, "loss": losses["loss"] * float("nan")}
+
+    monkeypatch.setattr(TUN3D, "forward", nan_forward)
+    with pytest.raises(SystemExit) as exc:
+        run.main(TINY + ["--out", str(tmp_path)])
+    message = str(exc.value)
+    assert message.startswith("error: non-finite loss nan at step 1 (scenes ")
+    assert sorted(message[message.index("(scenes ") + 8:-1].split(", ")) == ["synthetic000000",
+                                                                              "synthetic000001"]

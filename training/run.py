@@ -352,23 +352,26 @@ def main(argv=None):
                 with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
                     losses = net(scenes)
                 total = losses["loss"]
-                if not torch.isfinite(total):
-                    names = ", ".join(s["name"] for s in scenes)
-                    raise FloatingPointError(f"non-finite loss {float(total)} at step {step} (scenes {names})")
                 optimizer.zero_grad(set_to_none=True)
                 total.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
                 optimizer.step()
+                # one read-back per step (each one stalls the host until the device is idle)
+                loss, grad_norm, *terms = torch.stack(
+                    [total.detach(), grad_norm] + [losses[k].detach() for k in losses if k != "loss"]
+                ).float().tolist()
             except (RuntimeError, MemoryError) as err:
                 if not is_out_of_memory(err):
                     raise
                 sys.exit(out_of_memory_message(err, scenes, step, args))
+            if not math.isfinite(loss):
+                names = ", ".join(s["name"] for s in scenes)
+                sys.exit(f"error: non-finite loss {loss} at step {step + 1} (scenes {names})")
             step += 1
-            values = {k: float(v.detach()) for k, v in losses.items() if k != "loss"}
+            values = dict(zip([k for k in losses if k != "loss"], terms))
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
-            loss, grad_norm = float(total.detach()), float(grad_norm)
             step_end = time.time()
             bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in values.items()}
                             | {"scenes/s": f"{len(scenes) * ddp.world / (step_end - tick):.1f}",
