@@ -67,6 +67,9 @@ def main(argv=None):
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also profile N predicts with the torch profiler: the ops with the most "
                              "device (else CPU) time, and the launch and copy calls per predict")
+    parser.add_argument("--syncs", action="store_true",
+                        help="CUDA: list the lines of one predict that make the host wait for the "
+                             "device (torch's sync debug mode), with their counts")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
 
@@ -97,6 +100,26 @@ def main(argv=None):
     print(f"{'predict':<12}{1e3 * statistics.median(totals):>12.1f}")
     if args.profile:
         _profile(model, scene, device, args.profile)
+    if args.syncs and device.type == "cuda":
+        _syncs(model, scene, device)
+
+
+def _syncs(model, scene, device):
+    """Print each source line of one predict that synchronises with the device, with its count."""
+    import collections
+    import warnings
+    with torch.no_grad(), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            model.predict_batch([scene])
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    lines = collections.Counter(f"{w.filename}:{w.lineno}" for w in caught
+                                if "synchroniz" in str(w.message))
+    print(f"host synchronisations in one predict: {sum(lines.values())}")
+    for line, count in lines.most_common():
+        print(f"{count:5d}  {line}")
 
 
 def _profile(model, scene, device, n):
