@@ -135,7 +135,10 @@ def unpack(keys: torch.Tensor, ncols: int) -> torch.Tensor:
 
 
 class HashTable:
-    """Hash table of the rows of ``coords`` (int32 [N, 1+D], unique rows): key -> row index."""
+    """Hash table of the rows of ``coords`` (int32 [N, 1+D], unique rows): key -> row index.
+
+    Building it does not wait for the device; :meth:`check_unique` reads back whether the rows
+    were unique (a repeated row keeps its first index), for coordinates from outside."""
 
     def __init__(self, coords: torch.Tensor):
         n = coords.shape[0]
@@ -144,12 +147,16 @@ class HashTable:
         self.keys = torch.full((capacity,), _EMPTY, dtype=torch.int64, device=device)
         self.vals = torch.full((capacity,), -1, dtype=torch.int32, device=device)
         self.ncols = coords.shape[1]
-        duplicates = torch.zeros(1, dtype=torch.int32, device=device)
+        self._duplicates = torch.zeros(1, dtype=torch.int32, device=device)
         if n:
-            launch(_insert, n, [coords, self.keys, self.vals, duplicates], device)
-            if int(duplicates.item()):
-                raise ValueError(f"coords contain {int(duplicates.item())} duplicate rows; "
-                                 "voxelize (merge duplicates) first")
+            launch(_insert, n, [coords, self.keys, self.vals, self._duplicates], device)
+
+    def check_unique(self) -> None:
+        """Raise ``ValueError`` if the coords held repeated rows (one read-back)."""
+        duplicates = int(self._duplicates.item())
+        if duplicates:
+            raise ValueError(f"coords contain {duplicates} duplicate rows; voxelize (merge "
+                             "duplicates) first")
 
     def lookup(self, centres: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """Row index of ``centres[m] + offsets[k]`` for every pair, -1 where absent.

@@ -206,7 +206,7 @@ class SparseTensor:
                 raise ValueError(f"coords must be multiples of the tensor stride {stride}")
         key = manager.register(coords, stride)
         if not known:
-            manager.table(key)  # validates uniqueness now, reused by the first conv
+            manager.table(key).check_unique()  # the table is reused by the first conv
         self._set(feats, manager, key)
 
     def _set(self, feats, manager, key, inverse=None):
