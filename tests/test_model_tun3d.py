@@ -1,3 +1,4 @@
+import os
 import numpy as np
 import pytest
 import torch
@@ -263,3 +264,42 @@ def test_autocast(scene, device):
     assert all(torch.isfinite(v) and v.dtype == torch.float32 for v in out.values())
     out["loss"].backward()
     assert pred["boxes"].dtype == torch.float32 and pred["boxes"].device.type == device.type
+
+
+# fp16 / bf16 against fp32 with the shipped model: the tolerances of the low-precision promise
+# (measured on 2 held-out rooms, CPU: box IoU >= 0.982 / 0.997, score 0.005 / 0.0007, wall corners
+# 14 / 2.2 mm, wall score 0.0035 / 0.0003 for bf16 / fp16)
+LOW_PRECISION_TOLERANCE = {  # min box IoU, score, wall corner (m), wall score
+    torch.bfloat16: (0.95, 0.02, 0.04, 0.01),
+    torch.float16: (0.99, 0.005, 0.01, 0.002),
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["fp16", "bf16"])
+def test_low_precision_predictions_match_fp32(device, dtype):
+    from kernels.nms import box_iou
+    from tun3d.predict import DEMO_CHECKPOINT
+    if not os.path.isfile(DEMO_CHECKPOINT):
+        pytest.skip("tun3d/weights/synthetic_demo.safetensors is not present")
+    model = tun3d.TUN3D.from_checkpoint(DEMO_CHECKPOINT, map_location=device).eval()
+    min_iou, score_tol, corner_tol, wall_score_tol = LOW_PRECISION_TOLERANCE[dtype]
+    for seed in (1_000_000, 1_000_001):  # held-out rooms
+        points = torch.as_tensor(generate_scene(seed, max_points=40000)["points"], device=device)
+        with torch.no_grad():
+            ref = model.predict(points)
+            with torch.autocast(device.type, dtype=dtype):
+                low = model.predict(points)
+        # every confident fp32 box has a low-precision twin: same label, IoU, score
+        keep = ref["scores"] > 0.5
+        assert keep.sum() >= 10
+        iou = box_iou(ref["boxes"][keep], low["boxes"])
+        iou = iou * (ref["labels"][keep, None] == low["labels"][None])
+        best, twin = iou.max(1)
+        assert best.min() >= min_iou
+        assert (ref["scores"][keep] - low["scores"][twin]).abs().max() <= score_tol
+        # the same walls, each within the corner tolerance of its nearest low-precision wall
+        assert low["walls"].shape == ref["walls"].shape and len(ref["walls"]) >= 4
+        dist = (ref["walls"][:, None] - low["walls"][None]).abs().flatten(2).amax(-1)
+        gap, nearest = dist.min(1)
+        assert gap.max() <= corner_tol and nearest.unique().numel() == len(nearest)
+        assert (ref["wall_scores"] - low["wall_scores"][nearest]).abs().max() <= wall_score_tol
