@@ -1,13 +1,14 @@
 """Greedy non-maximum suppression for axis-aligned boxes and wall quads, plus box IoU.
 
 Both NMS flavours share one scheme (as mmcv's GPU NMS): a parallel Warp kernel writes, for every
-score-sorted candidate ``i``, a bit mask of the later candidates ``j > i`` it suppresses; one serial
-Warp kernel then walks the candidates in score order and keeps those no kept candidate suppresses.
-The serial walk touches only the mask rows of kept candidates. Per-label box NMS first groups the
+score-sorted candidate ``i``, a bit mask of the later candidates ``j > i`` it suppresses; a serial
+walk then goes through the candidates in score order and keeps those no kept candidate suppresses,
+touching only the mask rows of kept candidates. Per-label box NMS first groups the
 candidates by label (score order inside a group): boxes of different labels never suppress each
 other, so each group's greedy walk is independent and both kernels stop at the group's end, which
 cuts the work by about the number of labels (18 ScanNet classes: ~10k candidates of an untrained
-model took 0.3 s on one CPU core without it).
+model took 0.3 s on one CPU core without it); on CUDA the groups' walks run in parallel, one
+thread each.
 """
 from __future__ import annotations
 
@@ -98,17 +99,21 @@ def _wall_suppression_mask(quads: wp.array3d(dtype=wp.float32), radius: float,
 @wp.kernel
 def _greedy_walk(mask: wp.array2d(dtype=wp.int64), first_word: wp.array(dtype=wp.int32),
                  group_end: wp.array(dtype=wp.int32), removed: wp.array(dtype=wp.int64),
-                 keep: wp.array(dtype=wp.int32), n_keep: wp.array(dtype=wp.int32)):
-    n = mask.shape[0]
-    count = int(0)
-    for i in range(n):
+                 kept: wp.array(dtype=wp.int32)):
+    """One thread per group (the thread of a group's first candidate; the others return) walks
+    its candidates in order: ``kept[i]`` = 1 for those no kept candidate suppressed. Groups may
+    share a word of ``removed`` at their boundary, so it is only touched atomically."""
+    start = wp.tid()
+    if start > 0:
+        if group_end[start - 1] != start:
+            return
+    for i in range(start, group_end[start]):
         word = i // 64
-        if (removed[word] >> wp.int64(i - word * 64)) & wp.int64(1) == wp.int64(0):
-            keep[count] = i
-            count += 1
+        bits = wp.atomic_or(removed, word, wp.int64(0))  # an atomic read
+        if (bits >> wp.int64(i - word * 64)) & wp.int64(1) == wp.int64(0):
+            kept[i] = 1
             for w in range(word, (group_end[i] + 63) // 64):
-                removed[w] = removed[w] | mask[i, w - first_word[i]]
-    n_keep[0] = count
+                wp.atomic_or(removed, w, mask[i, w - first_word[i]])
 
 
 def _score_order(scores: torch.Tensor, groups: torch.Tensor | None):
@@ -142,10 +147,9 @@ def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, 
     mask = torch.empty(n, row_words, dtype=torch.int64, device=device)
     launch(mask_kernel, (n, row_words), inputs + [first_word, group_end, mask], device)
     removed = torch.zeros((n + 63) // 64, dtype=torch.int64, device=device)
-    keep = torch.empty(n, dtype=torch.int32, device=device)
-    n_keep = torch.zeros(1, dtype=torch.int32, device=device)
-    launch(_greedy_walk, 1, [mask, first_word, group_end, removed, keep, n_keep], device)
-    kept = torch.sort(order.index_select(0, keep[: int(n_keep.item())].long())).values
+    flags = torch.zeros(n, dtype=torch.int32, device=device)
+    launch(_greedy_walk, n, [mask, first_word, group_end, removed, flags], device)
+    kept = torch.sort(order.index_select(0, flags.nonzero().squeeze(1))).values
     return kept.index_select(0, torch.argsort(scores.index_select(0, kept), descending=True,
                                               stable=True))
 
