@@ -109,8 +109,7 @@ def check_coordinate_range(coords: torch.Tensor, margin: int = 0) -> None:
     voxels spare on each side for kernel offsets."""
     if coords.shape[0] == 0:
         return
-    lo = coords.amin(0).tolist()
-    hi = coords.amax(0).tolist()
+    lo, hi = torch.stack([coords.amin(0), coords.amax(0)]).tolist()  # one read-back
     if lo[0] < 0 or hi[0] > BATCH_MAX:
         raise ValueError(f"coords: batch index must lie in [0, {BATCH_MAX}], got [{lo[0]}, {hi[0]}]")
     if min(lo[1:]) < COORD_MIN + margin or max(hi[1:]) > COORD_MAX - margin:

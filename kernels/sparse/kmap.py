@@ -9,6 +9,8 @@ transposed conv ``coord_out = coord_in + offset_j``.
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from .hashing import HashTable, check_coordinate_range, pack, unpack
@@ -103,7 +105,15 @@ class KernelMap:
 
 
 def kernel_offsets(kernel_size: int, dim: int, scale: int, device) -> torch.Tensor:
-    """int32 [k^dim, dim] offsets (x fastest), in finest-voxel units (times ``scale``)."""
+    """int32 [k^dim, dim] offsets (x fastest), in finest-voxel units (times ``scale``).
+
+    One shared tensor per (kernel_size, dim, scale, device): read it, do not modify it. Made on
+    the host and copied once, since each copy to a GPU waits for the device."""
+    return _kernel_offsets(int(kernel_size), int(dim), int(scale), torch.device(device))
+
+
+@functools.lru_cache(maxsize=256)
+def _kernel_offsets(kernel_size: int, dim: int, scale: int, device: torch.device) -> torch.Tensor:
     if kernel_size % 2:
         r = torch.arange(-(kernel_size // 2), kernel_size // 2 + 1, dtype=torch.int32)
     else:

@@ -27,6 +27,11 @@ _LEVEL_STRIDES = (16, 32)  # the head levels in input-voxel units (0.16 m, 0.32 
 _LAYOUT_LEVEL = 1
 
 
+def _rows_of(batch_index: torch.Tensor, b: int) -> torch.Tensor:
+    """int64 [n_b]: the rows of scene ``b`` (one read-back, for the count)."""
+    return (batch_index == b).nonzero().squeeze(1)
+
+
 class TUN3D(nn.Module):
     """Joint 3D object detection and wall estimation from a point cloud.
 
@@ -115,11 +120,11 @@ class TUN3D(nn.Module):
         dataset's class columns only)."""
         locs, lvls, regs, clss = [], [], [], []
         for level_id, (loc, batch, reg, cls) in enumerate(det):
-            mask = batch == b
-            locs.append(loc[mask])
-            lvls.append(torch.full((int(mask.sum()),), level_id, dtype=torch.int64, device=loc.device))
-            regs.append(reg[mask])
-            clss.append(cls[mask][:, columns])
+            rows = _rows_of(batch, b)
+            locs.append(loc.index_select(0, rows))
+            lvls.append(torch.full_like(rows, level_id))
+            regs.append(reg.index_select(0, rows))
+            clss.append(cls.index_select(0, rows)[:, columns])
         return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
 
     def forward(self, batch) -> dict:
@@ -198,9 +203,10 @@ class TUN3D(nn.Module):
                 spec = self.config.dataset_of(scene)
                 loc, _, reg, cls = self._scene_det(det, b, self.config.class_columns(spec.name))
                 boxes, scores, labels = postprocess_detections(loc, reg, cls, self.config.test)
-                mask = wall_batch == b
-                walls, wall_scores = postprocess_walls(wall_loc[mask], wall_reg[mask], wall_cls[mask],
-                                                       self.wall_param, self.config.test)
+                rows = _rows_of(wall_batch, b)
+                walls, wall_scores = postprocess_walls(
+                    wall_loc.index_select(0, rows), wall_reg.index_select(0, rows),
+                    wall_cls.index_select(0, rows), self.wall_param, self.config.test)
                 out.append({"boxes": boxes, "scores": scores, "labels": labels, "walls": walls,
                             "wall_scores": wall_scores, "class_names": spec.classes})
             return out
