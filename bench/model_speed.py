@@ -46,13 +46,15 @@ def main():
     p.add_argument("--amp", choices=("fp16", "bf16"), default=None,
                    help="autocast dtype for ours and the peer (spconv 2.3 has no bf16 kernels: use fp16 with it)")
     p.add_argument("--padded-max-elements", type=int, default=None,
-                   help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device "
-                        "(largest K x centres x channels run on the padded layout; to tune it)")
+                   help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device, "
+                        "training and inference convs alike (largest K x centres x channels run "
+                        "on the padded layout; to tune it)")
     args = p.parse_args()
     device = torch.device(args.device)
     if args.padded_max_elements is not None:
-        sparse_functional.PADDED_MAX_ELEMENTS[device.type] = args.padded_max_elements
-    print(f"PADDED_MAX_ELEMENTS[{device.type}] = {sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, 0)}")
+        sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
+    limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
+    print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference)")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]

@@ -72,7 +72,7 @@ def torch_kernel_map(coords: torch.Tensor) -> torch.Tensor:
 def bench_one(coords, channels, device, dtype, path, repeats):
     limit = _PADDED_CAP if path == "padded" else 0
     fill = 0.0 if path == "gather" else None
-    spf.PADDED_MAX_ELEMENTS = {"cpu": limit, "cuda": limit}
+    spf.PADDED_MAX_ELEMENTS = {"cpu": (limit, limit), "cuda": (limit, limit)}
     spf.GATHER_MIN_FILL = {"cpu": fill, "cuda": fill}
     coords = coords.to(device)
     feats = torch.randn(coords.shape[0], channels, device=device, dtype=dtype)

@@ -22,7 +22,7 @@ def path(request, monkeypatch):
     convs under no_grad and gradchecks run the pair path's backward)."""
     limit = 1 << 62 if request.param == "padded" else 0
     fill = 0.0 if request.param == "gather" else None
-    monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": limit, "cuda": limit})
+    monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": (limit, limit), "cuda": (limit, limit)})
     monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": fill, "cuda": fill})
     monkeypatch.setattr(spf, "_GATHER_BLOCK_ELEMENTS", 100)  # several blocks even on tiny grids
     return request.param

@@ -30,8 +30,13 @@ _BLOCK_ELEMENTS = {"cuda": 1 << 24, "cpu": 1 << 20}
 # Largest K * centres * channels for which a conv runs on the padded neighbour table (one gather
 # and one GEMM over all K offsets, 3-4 launches, but K / neighbours times the FLOPs) instead of
 # the pair lists (one GEMM per offset, about K + 3 launches). Small levels on CUDA are bound by
-# launches; on CPU the extra FLOPs cost more than the calls. Tune with bench/sparse_conv.py.
-PADDED_MAX_ELEMENTS = {"cuda": 1 << 25, "cpu": 0}
+# launches; on CPU the extra FLOPs cost more than the calls. Tune with bench/sparse_conv.py and
+# ``bench.model_speed --padded-max-elements``. Per device type: (convs that need a gradient,
+# inference convs). H100, 2 configs: an inference limit of 2^28 instead of 2^25 made the forward
+# 2-14 % faster in both; as the training limit it sped one config's step up 11 % and slowed the
+# other's 5 % (bench/README.md), so training keeps 2^25. The padded gather of an inference conv
+# may then take up to 1 GiB (fp32).
+PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 
 
 # Gather layout (per device type; None: never), for inference only: used when the pairs fill at
@@ -58,7 +63,7 @@ def _layout(kernel_map: KernelMap, channels: int, needs_grad: bool) -> str:
     if fill is not None and not needs_grad and kernel_map.n_out and kernel_map.n_in:
         if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
             return "gather"
-    limit = PADDED_MAX_ELEMENTS.get(device_type, 0)
+    limit = PADDED_MAX_ELEMENTS.get(device_type, (0, 0))[0 if needs_grad else 1]
     if limit > 0 and kernel_map.volume * kernel_map.n_centres * channels <= limit:
         return "padded"
     return "pairs"
