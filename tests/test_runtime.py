@@ -41,3 +41,28 @@ def test_argument_checks_name_the_argument():
         runtime.check_positive("voxel_size", -1)
     with pytest.raises(TypeError, match="voxel_size"):
         runtime.check_positive("voxel_size", "big")
+
+
+
+def test_warp_kernels_compile_for_cuda(tmp_path):
+    """Every module of ``kernels`` with Warp kernels compiles to PTX for sm_90 (H100/H200) with
+    Warp's bundled NVRTC, also on a machine without a GPU: CUDA-only compile errors show up in
+    CPU-only CI."""
+    import importlib
+    import pkgutil
+
+    import kernels
+    from warp._src import context
+
+    wp = runtime.warp()
+    if context.runtime.toolkit_version is None:
+        pytest.skip("this Warp build has no NVRTC")
+    names = [m.name for m in pkgutil.walk_packages(kernels.__path__, "kernels.")]
+    modules = [importlib.import_module(name) for name in names]
+    with_kernels = [m for m in modules if any(isinstance(v, wp.Kernel) for v in vars(m).values())]
+    assert {m.__name__ for m in with_kernels} >= {"kernels.nms", "kernels.sparse.hashing",
+                                                  "kernels.tsdf", "kernels.voxelization"}
+    for module in with_kernels:
+        (ptx,) = wp.compile_aot_module(module, arch=90, module_dir=tmp_path / module.__name__,
+                                       use_ptx=True)
+        assert ptx.suffix == ".ptx" and ".entry" in ptx.read_text(), module.__name__
