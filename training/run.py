@@ -357,9 +357,8 @@ def main(argv=None):
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
                 optimizer.step()
                 # one read-back per step (each one stalls the host until the device is idle)
-                loss, grad_norm, *terms = torch.stack(
-                    [total.detach(), grad_norm] + [losses[k].detach() for k in losses if k != "loss"]
-                ).float().tolist()
+                loss, grad_norm, *terms = torch.stack([t.detach().float() for t in (
+                    total, grad_norm, *(losses[k] for k in losses if k != "loss"))]).tolist()
             except (RuntimeError, MemoryError) as err:
                 if not is_out_of_memory(err):
                     raise
