@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 __all__ = [
-    "warp", "taichi", "warp_device", "to_warp", "launch",
+    "warp", "taichi", "warp_device", "launch",
     "check_tensor", "check_same_device", "check_positive", "small_matrix",
 ]
 
@@ -87,10 +87,33 @@ def warp_device(device: torch.device | str) -> str:
     raise ValueError(f"unsupported device {device}: kernels run on 'cpu' or 'cuda'")
 
 
-def to_warp(tensor: torch.Tensor, dtype=None):
-    """Zero-copy Warp view of a torch tensor (detached, so torch's autograd state is untouched)."""
+_kernel_params: dict = {}  # kernel -> per argument: (name, Warp dtype, ndim) of an array, else None
+_warp_dtypes: dict = {}  # torch dtype -> Warp dtype
+
+
+def _array_params(kernel) -> list:
+    params = _kernel_params.get(kernel)
+    if params is None:
+        wp = warp()
+        params = [(arg.label, arg.type.dtype, arg.type.ndim) if wp.types.is_array(arg.type) else None
+                  for arg in kernel.adj.args]
+        _kernel_params[kernel] = params
+    return params
+
+
+def _descriptor(kernel, param, tensor: torch.Tensor):
+    """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
+    than a ``wp.array``), after the dtype and ndim check Warp does not do for descriptors."""
     wp = warp()
-    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False)
+    dtype = _warp_dtypes.get(tensor.dtype)
+    if dtype is None:
+        dtype = _warp_dtypes[tensor.dtype] = wp.dtype_from_torch(tensor.dtype)
+    if param is None or param[1] is not dtype or param[2] != tensor.dim():
+        expected = "not an array" if param is None else f"{param[2]}D {param[1].__name__}"
+        name = "" if param is None else f" '{param[0]}'"
+        raise TypeError(f"kernel {kernel.key}: argument{name} is {expected}, got a {tensor.dim()}D "
+                        f"{tensor.dtype} tensor")
+    return wp.from_torch(tensor.detach(), requires_grad=False, return_ctype=True)
 
 
 def _stream_for(device: torch.device):
@@ -109,12 +132,21 @@ def _stream_for(device: torch.device):
 def launch(kernel, dim, inputs: Sequence, device: torch.device | str) -> None:
     """Launch a Warp kernel on torch's current stream of ``device``.
 
-    ``inputs`` may mix torch tensors (viewed zero-copy with their natural Warp dtype), Warp arrays
-    and scalars.
+    ``inputs`` may mix torch tensors (viewed zero-copy with their natural Warp dtype, which must be
+    the parameter's dtype and ndim: checked), Warp arrays and scalars. Tensors go to non-generic
+    kernels as Warp's low-level array descriptors, to generic ones as ``wp.array`` views.
     """
     wp = warp()
     device = torch.device(device)
-    args = [to_warp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+    params = _array_params(kernel)
+    if len(inputs) != len(params):
+        raise TypeError(f"kernel {kernel.key} takes {len(params)} arguments, got {len(inputs)}")
+    if kernel.is_generic:  # Warp picks the overload from wp.array arguments (and checks them)
+        args = [wp.from_torch(a.detach(), requires_grad=False) if isinstance(a, torch.Tensor) else a
+                for a in inputs]
+    else:
+        args = [_descriptor(kernel, param, a) if isinstance(a, torch.Tensor) else a
+                for param, a in zip(params, inputs)]
     wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=_stream_for(device))
 
 

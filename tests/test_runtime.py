@@ -66,3 +66,21 @@ def test_warp_kernels_compile_for_cuda(tmp_path):
         (ptx,) = wp.compile_aot_module(module, arch=90, module_dir=tmp_path / module.__name__,
                                        use_ptx=True)
         assert ptx.suffix == ".ptx" and ".entry" in ptx.read_text(), module.__name__
+
+
+def test_launch_checks_tensor_dtype_and_ndim_against_the_kernel():
+    """Tensors travel as Warp's unchecked array descriptors, so launch checks them itself: a
+    mismatch would otherwise reinterpret the bytes silently."""
+    from kernels.nms import _greedy_walk
+    n = 4
+    mask = torch.zeros(n, 1, dtype=torch.int64)
+    first_word, group_end = torch.zeros(n, dtype=torch.int32), torch.full((n,), n, dtype=torch.int32)
+    removed, kept = torch.zeros(1, dtype=torch.int64), torch.zeros(n, dtype=torch.int32)
+    runtime.launch(_greedy_walk, n, [mask, first_word, group_end, removed, kept], "cpu")
+    assert kept.tolist() == [1, 1, 1, 1]  # nothing suppresses anything
+    with pytest.raises(TypeError, match="argument 'kept' is 1D int32, got a 1D torch.float32 tensor"):
+        runtime.launch(_greedy_walk, n, [mask, first_word, group_end, removed, kept.float()], "cpu")
+    with pytest.raises(TypeError, match="argument 'mask' is 2D int64, got a 1D torch.int64 tensor"):
+        runtime.launch(_greedy_walk, n, [removed, first_word, group_end, removed, kept], "cpu")
+    with pytest.raises(TypeError, match="takes 5 arguments, got 4"):
+        runtime.launch(_greedy_walk, n, [mask, first_word, group_end, removed], "cpu")
