@@ -89,7 +89,7 @@ def _per_scene_losses(model, batch):
     for b, sc in enumerate(batch.scenes):
         spec = model.config.dataset_of(sc)
         det_w, layout_w = spec.det_weight * spec.dataset_weight, spec.layout_weight * spec.dataset_weight
-        loc, lvl, reg, cls = model._scene_det(det, b, model.config.class_columns(spec.name))
+        loc, lvl, reg, cls = model._scene_det(det, b, spec.name)
         boxes, labels = batch.boxes[b], batch.labels[b]
         box_level = torch.tensor(spec.label2level)[labels]
         out = assign_nearest(loc, boxes[:, :3], model.config.center_k, lvl[:, None] == box_level[None, :])

@@ -51,6 +51,7 @@ class TUN3D(nn.Module):
         if not isinstance(config, ModelConfig):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = config
+        self._class_columns = {}  # (dataset, device) -> int64 tensor of its class columns
         self.wall_param = get_wall_param(config.wall_param)
         self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
         self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
@@ -115,16 +116,24 @@ class TUN3D(nn.Module):
         layout = self.layout_head(levels[_LAYOUT_LEVEL], quantiles)
         return det, layout
 
-    def _scene_det(self, det, b, columns):
-        """Scene b's detection outputs over both levels: locations, level ids, reg, cls (its
-        dataset's class columns only)."""
+    def _columns(self, dataset: str, device) -> torch.Tensor:
+        """int64 [C_dataset]: ``config.class_columns(dataset)`` on ``device``, made once (each
+        copy of a host list to a GPU waits for it)."""
+        key = (dataset, torch.device(device))
+        if key not in self._class_columns:
+            self._class_columns[key] = torch.tensor(self.config.class_columns(dataset), device=device)
+        return self._class_columns[key]
+
+    def _scene_det(self, det, b, dataset: str):
+        """Scene b's detection outputs over both levels: locations, level ids, reg, cls (the class
+        columns of its ``dataset`` only)."""
         locs, lvls, regs, clss = [], [], [], []
         for level_id, (loc, batch, reg, cls) in enumerate(det):
             rows = _rows_of(batch, b)
             locs.append(loc.index_select(0, rows))
             lvls.append(torch.full_like(rows, level_id))
             regs.append(reg.index_select(0, rows))
-            clss.append(cls.index_select(0, rows)[:, columns])
+            clss.append(cls.index_select(0, rows).index_select(1, self._columns(dataset, cls.device)))
         return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
 
     def forward(self, batch) -> dict:
@@ -201,7 +210,7 @@ class TUN3D(nn.Module):
             out = []
             for b, scene in enumerate(batch.scenes):
                 spec = self.config.dataset_of(scene)
-                loc, _, reg, cls = self._scene_det(det, b, self.config.class_columns(spec.name))
+                loc, _, reg, cls = self._scene_det(det, b, spec.name)
                 boxes, scores, labels = postprocess_detections(loc, reg, cls, self.config.test)
                 rows = _rows_of(wall_batch, b)
                 walls, wall_scores = postprocess_walls(
