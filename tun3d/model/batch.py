@@ -38,10 +38,16 @@ class Batch:
         return self.coords.device
 
 
-def _tensor(value, dtype, device, shape_tail):
+def _host_tensor(value, dtype, shape_tail):
     if value is None:
-        return torch.zeros((0,) + shape_tail, dtype=dtype, device=device)
-    return torch.as_tensor(value).to(device=device, dtype=dtype).reshape((-1,) + shape_tail)
+        return torch.zeros((0,) + shape_tail, dtype=dtype)
+    return torch.as_tensor(value).to(device="cpu", dtype=dtype).reshape((-1,) + shape_tail)
+
+
+def _to_device_split(parts: list, device) -> list:
+    """Host tensors -> the same tensors on ``device`` through one copy (each copy of pageable host
+    memory to a GPU waits for the device)."""
+    return list(torch.cat(parts).to(device).split([len(p) for p in parts]))
 
 
 def _as_scene_list(scenes) -> list:
@@ -68,28 +74,32 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
     if not scenes:
         raise ValueError("collate needs at least one scene")
     device = torch.device(device)
-    xyz, rgb, batch, points = [], [], [], []
-    boxes, labels, walls = [], [], []
+    clouds, sizes, boxes, labels, walls = [], [], [], [], []
     for b, scene in enumerate(scenes):
-        pts = torch.as_tensor(scene["points"], device=device).float()
+        pts = torch.as_tensor(scene["points"])
         if pts.dim() != 2 or pts.shape[1] < 6:
             raise ValueError(f"scene {b} ({scene.get('name', '?')}): points must be [N,6] xyzrgb, "
                              f"got {tuple(pts.shape)}")
         if pts.shape[0] == 0:
             raise ValueError(f"scene {b} ({scene.get('name', '?')}) has no points")
-        xyz.append(pts[:, :3])
-        rgb.append((pts[:, 3:6] - color_mean) / 255.0)
-        batch.append(torch.full((pts.shape[0],), b, dtype=torch.int64, device=device))
-        points.append(pts[:, :3].contiguous())
-        boxes.append(_tensor(scene.get("boxes"), torch.float32, device, (6,)))
-        labels.append(_tensor(scene.get("labels"), torch.int64, device, ()))
-        scene_walls = _tensor(scene.get("walls"), torch.float32, "cpu", (4, 3))
+        clouds.append(pts[:, :6].float())
+        sizes.append(pts.shape[0])
+        boxes.append(_host_tensor(scene.get("boxes"), torch.float32, (6,)))
+        labels.append(_host_tensor(scene.get("labels"), torch.int64, ()))
+        scene_walls = _host_tensor(scene.get("walls"), torch.float32, (4, 3))
         if scene_walls.shape[0]:
-            scene_walls = orient_walls(scene_walls.numpy(), pts[:, :2].mean(0).cpu().numpy())
-        walls.append(_tensor(scene_walls, torch.float32, device, (4, 3)))
+            centre = pts[:, :2].float().mean(0).cpu().numpy()  # a read-back only for device points
+            scene_walls = _host_tensor(orient_walls(scene_walls.numpy(), centre), torch.float32, (4, 3))
+        walls.append(scene_walls)
         if boxes[-1].shape[0] != labels[-1].shape[0]:
             raise ValueError(f"scene {b}: {boxes[-1].shape[0]} boxes but {labels[-1].shape[0]} labels")
-    coords, feats, _ = kernels.voxelize(torch.cat(xyz).contiguous(), voxel_size,
-                                        features=torch.cat(rgb).contiguous(),
-                                        batch=torch.cat(batch), reduce=reduce, generator=generator)
+    # one copy to the device per kind of data, not one per scene
+    clouds = torch.cat([c.to(clouds[0].device) for c in clouds]).to(device)
+    boxes, labels, walls = (_to_device_split(parts, device) for parts in (boxes, labels, walls))
+    xyz = clouds[:, :3].contiguous()
+    rgb = (clouds[:, 3:6] - color_mean) / 255.0
+    points = list(xyz.split(sizes))
+    batch = torch.cat([torch.full((n,), b, dtype=torch.int64, device=device) for b, n in enumerate(sizes)])
+    coords, feats, _ = kernels.voxelize(xyz, voxel_size, features=rgb.contiguous(), batch=batch,
+                                        reduce=reduce, generator=generator)
     return Batch(coords, feats, points, boxes, labels, walls, list(scenes), float(voxel_size))
