@@ -101,10 +101,15 @@ def _array_params(kernel) -> list:
     return params
 
 
-def _descriptor(kernel, param, tensor: torch.Tensor):
+def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
     """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
-    than a ``wp.array``), after the dtype and ndim check Warp does not do for descriptors."""
+    than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors."""
     wp = warp()
+    if tensor.device.type != device.type or (device.index is not None
+                                             and tensor.device.index != device.index):
+        name = "" if param is None else f" '{param[0]}'"
+        raise ValueError(f"kernel {kernel.key}: argument{name} is on {tensor.device}, the launch on "
+                         f"{device}")
     dtype = _warp_dtypes.get(tensor.dtype)
     if dtype is None:
         dtype = _warp_dtypes[tensor.dtype] = wp.dtype_from_torch(tensor.dtype)
@@ -145,7 +150,7 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str) -> None:
         args = [wp.from_torch(a.detach(), requires_grad=False) if isinstance(a, torch.Tensor) else a
                 for a in inputs]
     else:
-        args = [_descriptor(kernel, param, a) if isinstance(a, torch.Tensor) else a
+        args = [_descriptor(kernel, param, a, device) if isinstance(a, torch.Tensor) else a
                 for param, a in zip(params, inputs)]
     wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=_stream_for(device))
 
