@@ -105,9 +105,9 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
     """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
     than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors."""
     wp = warp()
+    name = "" if param is None else f" '{param[0]}'"
     if tensor.device.type != device.type or (device.index is not None
                                              and tensor.device.index != device.index):
-        name = "" if param is None else f" '{param[0]}'"
         raise ValueError(f"kernel {kernel.key}: argument{name} is on {tensor.device}, the launch on "
                          f"{device}")
     dtype = _warp_dtypes.get(tensor.dtype)
@@ -115,7 +115,6 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
         dtype = _warp_dtypes[tensor.dtype] = wp.dtype_from_torch(tensor.dtype)
     if param is None or param[1] is not dtype or param[2] != tensor.dim():
         expected = "not an array" if param is None else f"{param[2]}D {param[1].__name__}"
-        name = "" if param is None else f" '{param[0]}'"
         raise TypeError(f"kernel {kernel.key}: argument{name} is {expected}, got a {tensor.dim()}D "
                         f"{tensor.dtype} tensor")
     return wp.from_torch(tensor.detach(), requires_grad=False, return_ctype=True)

@@ -100,6 +100,6 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
     rgb = (clouds[:, 3:6] - color_mean) / 255.0
     points = list(xyz.split(sizes))
     batch = torch.cat([torch.full((n,), b, dtype=torch.int64, device=device) for b, n in enumerate(sizes)])
-    coords, feats, _ = kernels.voxelize(xyz, voxel_size, features=rgb.contiguous(), batch=batch,
+    coords, feats, _ = kernels.voxelize(xyz, voxel_size, features=rgb, batch=batch,
                                         reduce=reduce, generator=generator)
     return Batch(coords, feats, points, boxes, labels, walls, list(scenes), float(voxel_size))

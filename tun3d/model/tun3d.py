@@ -147,7 +147,7 @@ class TUN3D(nn.Module):
         specs = [self.config.dataset_of(scene) for scene in batch.scenes]
         datasets = {s.name: s for s in specs}                       # the batch's datasets, once each
         host_columns = {name: self.config.class_columns(name) for name in datasets}
-        columns_of = {name: torch.as_tensor(cols, device=device) for name, cols in host_columns.items()}
+        columns_of = {name: self._columns(name, device) for name in datasets}
         levels_of = {name: torch.as_tensor(d.label2level, device=device) for name, d in datasets.items()}
         columns = [columns_of[s.name] for s in specs]
         self._check_labels(batch, columns)
