@@ -167,9 +167,17 @@ def build_loaders(args, roots, ddp):
     # datasets keep their epoch in shared memory
     loader = torch.utils.data.DataLoader(
         train, batch_size=args.batch_size // ddp.world, sampler=sampler, num_workers=args.workers,
-        collate_fn=list, drop_last=len(train) >= args.batch_size, persistent_workers=args.workers > 0,
-        pin_memory=ddp.device.type == "cuda", worker_init_fn=one_blas_thread)
+        collate_fn=shared_points, drop_last=len(train) >= args.batch_size,
+        persistent_workers=args.workers > 0, worker_init_fn=one_blas_thread)
     return loader, sampler, train_sets, val_sets
+
+
+def shared_points(scenes: list) -> list:
+    """The loader's collate (it runs in the worker): the batch's scenes with their points as torch
+    tensors, which reach the training process through shared memory; numpy arrays would be pickled
+    through a pipe (16 scenes of 100k points: 38 MB per batch). No pinned memory: the batch
+    collate concatenates the points into a new host tensor before its one copy to the device."""
+    return [dict(s, points=torch.from_numpy(np.ascontiguousarray(s["points"]))) for s in scenes]
 
 
 def one_blas_thread(_worker_id=None):
