@@ -280,6 +280,24 @@ class JsonlLog:
 
 # ------------------------------------------------------------------------------------------ train
 
+def train_step(net, optimizer, scenes: list, use_amp: bool, clip: float) -> tuple[float, float, dict]:
+    """One optimizer step on a batch of scene dicts (bf16 autocast when ``use_amp``, gradients
+    clipped to L2 norm ``clip``); returns the loss, the gradient norm before clipping and the loss
+    terms, read back together once (each read-back stalls the host until the device is idle)."""
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+        losses = net(scenes)
+    total = losses["loss"]
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    optimizer.step()
+    names = [k for k in losses if k != "loss"]
+    loss, grad_norm, *terms = torch.stack([t.detach().float() for t in (
+        total, grad_norm, *(losses[k] for k in names))]).tolist()
+    return loss, grad_norm, dict(zip(names, terms))
+
+
 def main(argv=None):
     args = parse_args(argv)
     ddp = Dist(args.device)
@@ -357,16 +375,7 @@ def main(argv=None):
             tick = time.time()
             data_s = tick - step_end  # waiting for the loader
             try:
-                with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-                    losses = net(scenes)
-                total = losses["loss"]
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
-                optimizer.step()
-                # one read-back per step (each one stalls the host until the device is idle)
-                loss, grad_norm, *terms = torch.stack([t.detach().float() for t in (
-                    total, grad_norm, *(losses[k] for k in losses if k != "loss"))]).tolist()
+                loss, grad_norm, values = train_step(net, optimizer, scenes, use_amp, args.clip)
             except (RuntimeError, MemoryError) as err:
                 if not is_out_of_memory(err):
                     raise
@@ -375,7 +384,6 @@ def main(argv=None):
                 names = ", ".join(s["name"] for s in scenes)
                 sys.exit(f"error: non-finite loss {loss} at step {step + 1} (scenes {names})")
             step += 1
-            values = dict(zip([k for k in losses if k != "loss"], terms))
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1

@@ -1,0 +1,87 @@
+"""The training loop's step time with its DataLoader workers running, against the same steps on
+batches loaded beforehand (workers idle): what the loader's work costs the training process.
+
+    python -m bench.train_loop [--device cuda] [--workers 12] [--scenes 160] [--main-threads N]
+
+The run uses ``training.run``'s own loader and step (``build_loaders``, ``train_step``) on a
+generated synthetic tree (``--root``, made once). First one epoch straight from the loader, timed
+per step; the steps of the last ``workers x prefetch`` batches run after the workers have produced
+everything and are reported apart. Then the same number of steps on an epoch of batches fetched
+beforehand. Reports median and p90 ms per step and the ratio loader / preloaded.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from bench.timing import median_p90
+from training.run import Dist, build_loaders, data_roots, parse_args, set_epoch, train_step
+from tun3d.model import TUN3D
+
+
+def timed_steps(net, optimizer, batches, use_amp, device) -> list:
+    """Wall ms of each step (from the batch's arrival to the step's read-back) over ``batches``."""
+    times = []
+    for scenes in batches:
+        start = time.perf_counter()
+        train_step(net, optimizer, scenes, use_amp, clip=10.0)  # ends with a read-back
+        times.append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--config", default="synthetic_small")
+    p.add_argument("--scenes", type=int, default=160, help="training scenes (one epoch, no repeat)")
+    p.add_argument("--points", type=int, default=100_000, help="points per scene")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--workers", type=int, default=12)
+    p.add_argument("--main-threads", type=int, default=None,
+                   help="torch intra-op threads of the training process (default: torch's)")
+    p.add_argument("--no-amp", action="store_true")
+    p.add_argument("--warmup", type=int, default=3, help="untimed first steps (kernel compilation)")
+    p.add_argument("--root", default="/tmp/bench-train-loop", help="where the synthetic tree is made")
+    args = p.parse_args()
+    if args.main_threads:
+        torch.set_num_threads(args.main_threads)
+    run_args = parse_args(["synthetic", "--config", args.config, "--device", args.device,
+                           "--synthetic-train", str(args.scenes), "--synthetic-val", "1",
+                           "--synthetic-points", str(args.points), "--batch-size", str(args.batch),
+                           "--workers", str(args.workers), "--repeat", "1", "--out", args.root])
+    dist = Dist(run_args.device)
+    loader, sampler, train_sets, _ = build_loaders(run_args, data_roots(run_args, args.root), dist)
+    if len(loader) <= args.warmup + 1:
+        raise SystemExit(f"error: {len(loader)} batches per epoch; use more --scenes")
+    model = TUN3D.from_config(args.config).to(dist.device).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    use_amp = dist.device.type == "cuda" and not args.no_amp
+
+    set_epoch(loader, sampler, train_sets, 0)
+    batches = iter(loader)
+    timed_steps(model, optimizer, [next(batches) for _ in range(args.warmup)], use_amp, dist.device)
+    set_epoch(loader, sampler, train_sets, 1)  # a fresh epoch: the workers produce during it
+    streamed = timed_steps(model, optimizer, loader, use_amp, dist.device)
+    window = args.workers * loader.prefetch_factor if args.workers else 0
+    producing, drained = streamed[:len(streamed) - window], streamed[len(streamed) - window:]
+    set_epoch(loader, sampler, train_sets, 2)
+    preloaded = list(loader)  # every batch of the epoch fetched first: the workers are idle after
+    idle = timed_steps(model, optimizer, preloaded, use_amp, dist.device)
+
+    card = torch.cuda.get_device_name(dist.device) if dist.device.type == "cuda" else "CPU"
+    print(f"{card}; {args.workers} workers, training process {torch.get_num_threads()} threads, "
+          f"batch {args.batch} x {args.points} points, amp={use_amp}, {len(loader)} steps per epoch")
+    rows = [("loader, workers producing", producing), ("loader, workers done (last batches)", drained),
+            ("preloaded batches", idle)]
+    base = median_p90(idle)[0]
+    print("\n| steps | n | median (ms) | p90 (ms) | / preloaded |\n|---|---|---|---|---|")
+    for name, times in rows:
+        if times:
+            med, p90 = median_p90(times)
+            print(f"| {name} | {len(times)} | {med:.1f} | {p90:.1f} | {med / base:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
