@@ -2,6 +2,7 @@
 batches loaded beforehand (workers idle): what the loader's work costs the training process.
 
     python -m bench.train_loop [--device cuda] [--workers 12] [--scenes 160] [--main-threads N]
+                               [--worker-nice N]
 
 The run uses ``training.run``'s own loader and step (``build_loaders``, ``train_step``) on a
 generated synthetic tree (``--root``, made once). First one epoch straight from the loader, timed
@@ -17,6 +18,7 @@ import time
 import torch
 
 from bench.timing import median_p90
+import training.run as training_run
 from training.run import Dist, build_loaders, data_roots, parse_args, set_epoch, train_step
 from tun3d.model import TUN3D
 
@@ -41,12 +43,16 @@ def main():
     p.add_argument("--workers", type=int, default=12)
     p.add_argument("--main-threads", type=int, default=None,
                    help="torch intra-op threads of the training process (default: torch's)")
+    p.add_argument("--worker-nice", type=int, default=None,
+                   help="niceness added to the workers (default: training.run's LOADER_WORKER_NICENESS)")
     p.add_argument("--no-amp", action="store_true")
     p.add_argument("--warmup", type=int, default=3, help="untimed first steps (kernel compilation)")
     p.add_argument("--root", default="/tmp/bench-train-loop", help="where the synthetic tree is made")
     args = p.parse_args()
     if args.main_threads:
         torch.set_num_threads(args.main_threads)
+    if args.worker_nice is not None:
+        training_run.LOADER_WORKER_NICENESS = args.worker_nice
     run_args = parse_args(["synthetic", "--config", args.config, "--device", args.device,
                            "--synthetic-train", str(args.scenes), "--synthetic-val", "1",
                            "--synthetic-points", str(args.points), "--batch-size", str(args.batch),
@@ -71,7 +77,7 @@ def main():
     idle = timed_steps(model, optimizer, preloaded, use_amp, dist.device)
 
     card = torch.cuda.get_device_name(dist.device) if dist.device.type == "cuda" else "CPU"
-    print(f"{card}; {args.workers} workers, training process {torch.get_num_threads()} threads, "
+    print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training process {torch.get_num_threads()} threads, "
           f"batch {args.batch} x {args.points} points, amp={use_amp}, {len(loader)} steps per epoch")
     rows = [("loader, workers producing", producing), ("loader, workers done (last batches)", drained),
             ("preloaded batches", idle)]

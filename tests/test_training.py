@@ -192,14 +192,15 @@ class _BlasThreads(torch.utils.data.Dataset):
 
     def __getitem__(self, i):
         from threadpoolctl import threadpool_info
-        return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+        return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"], os.nice(0)
 
 
-def test_loader_workers_run_one_blas_thread():
+def test_loader_workers_run_one_blas_thread_at_lower_priority():
     loader = torch.utils.data.DataLoader(_BlasThreads(), num_workers=1, collate_fn=list,
-                                         worker_init_fn=run.one_blas_thread)
-    (threads,), = list(loader)
+                                         worker_init_fn=run.loader_worker_init)
+    [[(threads, niceness)]] = list(loader)
     assert threads and all(n == 1 for n in threads), threads
+    assert niceness == min(19, os.nice(0) + run.LOADER_WORKER_NICENESS)
 
 
 def test_set_milestones_counts_the_ones_already_passed():

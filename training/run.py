@@ -168,7 +168,7 @@ def build_loaders(args, roots, ddp):
     loader = torch.utils.data.DataLoader(
         train, batch_size=args.batch_size // ddp.world, sampler=sampler, num_workers=args.workers,
         collate_fn=shared_points, drop_last=len(train) >= args.batch_size,
-        persistent_workers=args.workers > 0, worker_init_fn=one_blas_thread)
+        persistent_workers=args.workers > 0, worker_init_fn=loader_worker_init)
     return loader, sampler, train_sets, val_sets
 
 
@@ -180,12 +180,20 @@ def shared_points(scenes: list) -> list:
     return [dict(s, points=torch.from_numpy(np.ascontiguousarray(s["points"]))) for s in scenes]
 
 
-def one_blas_thread(_worker_id=None):
-    """DataLoader worker start: one BLAS thread (torch already takes one). The transforms' thin
-    [N,3] x [3,3] products would otherwise start a full OpenBLAS pool in every worker, and its
-    spinning threads starve the other workers and the training process (2 workers on 2 cores:
-    the loader took 2.4x the wall time)."""
+LOADER_WORKER_NICENESS = 10  # added to the loader workers' niceness (0: same priority)
+
+
+def loader_worker_init(_worker_id=None):
+    """DataLoader worker start: one BLAS thread (torch already takes one) and a lower CPU priority.
+
+    The transforms' thin [N,3] x [3,3] products would otherwise start a full OpenBLAS pool in every
+    worker, and its spinning threads starve the other workers and the training process (2 workers
+    on 2 cores: the loader took 2.4x the wall time). The lower priority is for the training
+    process, whose launch-bound step needs its core: on the GPU hosts a step took 2.2x as long
+    while the workers were producing as after they were done (bench/README.md)."""
     threadpool_limits(1)
+    if LOADER_WORKER_NICENESS:
+        os.nice(LOADER_WORKER_NICENESS)
 
 
 def set_epoch(loader, sampler, datasets, epoch):
