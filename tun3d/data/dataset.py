@@ -40,7 +40,7 @@ def read_bin(path, dtype, columns, scene):
     if size % row:
         raise CorruptSceneError(f"scene {scene!r}: {path} has {size} bytes, not a multiple of "
                                 f"{row} ({columns or 1} x {dtype.name})")
-    data = np.fromfile(path, dtype=dtype).astype(dtype.newbyteorder("="))
+    data = np.fromfile(path, dtype=dtype).astype(dtype.newbyteorder("="), copy=False)
     return data.reshape(-1, columns) if columns else data
 
 

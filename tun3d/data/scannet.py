@@ -120,8 +120,9 @@ class ScanNetDataset(SceneDataset):
         item, name = self.items[index], self.names[index]
         raw = read_bin(self._path("points", item["lidar_points"]["lidar_path"]), np.float32, 6, name)
         matrix = np.asarray(item.get("axis_align_matrix", np.eye(4)), dtype=np.float64)
-        points = raw.copy()
-        points[:, :3] = align_points(raw[:, :3], matrix)
+        points = raw  # a fresh array
+        if not np.array_equal(matrix, np.eye(4)):
+            points[:, :3] = align_points(raw[:, :3], matrix)
         instances = item.get("instances", [])
         extra = {"axis_align_matrix": matrix}
         for key, folder, field in (("instance_mask", "instance_mask", "pts_instance_mask_path"),

@@ -1,7 +1,7 @@
 """Scene transforms of the reference training pipeline, applied to points, boxes and quads alike.
 
-Every transform is ``f(scene, rng) -> new scene`` (the input dict is not modified) with ``rng`` a
-``numpy.random.Generator``; ``train_transform(dataset)`` / ``test_transform(dataset)`` chain them
+Every transform is ``f(scene, rng) -> new scene`` with ``rng`` a ``numpy.random.Generator``: it
+writes into no array it is given, and the new scene shares the arrays it leaves unchanged; ``train_transform(dataset)`` / ``test_transform(dataset)`` chain them
 with the reference settings (TUN3D configs, see notes/reference.md section 1 "Data pipeline").
 
 Geometry keys: ``points`` [N,6] (xyz + rgb), ``boxes`` [G,6] axis-aligned (cx,cy,cz,dx,dy,dz),
@@ -56,14 +56,9 @@ def orient_walls(walls, centroid):
     return np.concatenate([bottom, top], axis=1).astype(np.float32)
 
 
-def _copy(scene):
-    """Shallow copy of a scene dict whose numpy arrays are copied too."""
-    return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in scene.items()}
-
-
 def orient_scene_walls(scene, rng=None):
     """Scene with ``walls`` re-ordered by `orient_walls` around the mean of its points' xy."""
-    out = _copy(scene)
+    out = dict(scene)
     if "walls" in out:
         out["walls"] = orient_walls(out["walls"], out["points"][:, :2].mean(axis=0)
                                     if len(out["points"]) else np.zeros(2))
@@ -71,7 +66,7 @@ def orient_scene_walls(scene, rng=None):
 
 
 def _take_points(scene, index):
-    out = _copy(scene)
+    out = dict(scene)
     for key in POINT_KEYS:
         if key in out:
             out[key] = out[key][index]
@@ -99,7 +94,8 @@ def sample_count(scene, rng, count=100000):
 
 
 def _apply_affine(scene, fn_xyz, fn_boxes):
-    out = _copy(scene)
+    out = dict(scene)
+    out["points"] = scene["points"].copy()
     out["points"][:, :3] = fn_xyz(out["points"][:, :3].astype(np.float64))
     for key in QUAD_KEYS:
         if key in out and len(out[key]):
@@ -115,7 +111,7 @@ def random_flip(scene, rng, p_x=0.5, p_y=0.5):
     flip_x, flip_y = rng.random() < p_x, rng.random() < p_y
     sign = np.array([-1.0 if flip_x else 1.0, -1.0 if flip_y else 1.0, 1.0])
     if not (flip_x or flip_y):
-        return _copy(scene)
+        return dict(scene)
 
     def boxes(b):
         b[:, :3] *= sign
