@@ -8,11 +8,14 @@ The run uses ``training.run``'s own loader and step (``build_loaders``, ``train_
 generated synthetic tree (``--root``, made once). First one epoch straight from the loader, timed
 per step; the steps of the last ``workers x prefetch`` batches run after the workers have produced
 everything and are reported apart. Then the same number of steps on an epoch of batches fetched
-beforehand. Reports median and p90 ms per step and the ratio loader / preloaded.
+beforehand. Reports median and p90 ms per step, the ratio loader / preloaded and the training
+process's minor page faults per step.
 """
 from __future__ import annotations
 
 import argparse
+import resource
+import statistics
 import time
 
 import torch
@@ -23,14 +26,16 @@ from training.run import Dist, build_loaders, data_roots, parse_args, set_epoch,
 from tun3d.model import TUN3D
 
 
-def timed_steps(net, optimizer, batches, use_amp, device) -> list:
-    """Wall ms of each step (from the batch's arrival to the step's read-back) over ``batches``."""
-    times = []
+def timed_steps(net, optimizer, batches, use_amp) -> list:
+    """(wall ms, minor page faults of this process) of each step over ``batches``, from the batch's
+    arrival to the step's read-back."""
+    steps = []
     for scenes in batches:
-        start = time.perf_counter()
+        faults, start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
         train_step(net, optimizer, scenes, use_amp, clip=10.0)  # ends with a read-back
-        times.append((time.perf_counter() - start) * 1e3)
-    return times
+        steps.append(((time.perf_counter() - start) * 1e3,
+                      resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults))
+    return steps
 
 
 def main():
@@ -67,27 +72,28 @@ def main():
 
     set_epoch(loader, sampler, train_sets, 0)
     batches = iter(loader)
-    timed_steps(model, optimizer, [next(batches) for _ in range(args.warmup)], use_amp, dist.device)
+    timed_steps(model, optimizer, [next(batches) for _ in range(args.warmup)], use_amp)
     set_epoch(loader, sampler, train_sets, 1)  # a fresh epoch: the workers produce during it
-    streamed = timed_steps(model, optimizer, loader, use_amp, dist.device)
+    streamed = timed_steps(model, optimizer, loader, use_amp)
     window = args.workers * loader.prefetch_factor if args.workers else 0
     producing, drained = streamed[:len(streamed) - window], streamed[len(streamed) - window:]
     set_epoch(loader, sampler, train_sets, 2)
     preloaded = list(loader)  # every batch of the epoch fetched first: the workers are idle after
-    idle = timed_steps(model, optimizer, preloaded, use_amp, dist.device)
+    idle = timed_steps(model, optimizer, preloaded, use_amp)
 
     card = torch.cuda.get_device_name(dist.device) if dist.device.type == "cuda" else "CPU"
     print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training process {torch.get_num_threads()} threads, "
           f"batch {args.batch} x {args.points} points, amp={use_amp}, {len(loader)} steps per epoch")
     rows = [("loader, workers producing", producing), ("loader, workers done (last batches)", drained),
             ("preloaded batches", idle)]
-    base = median_p90(idle)[0]
-    print("\n| steps | n | median (ms) | p90 (ms) | / preloaded |\n|---|---|---|---|---|")
-    for name, times in rows:
-        if times:
-            med, p90 = median_p90(times)
-            print(f"| {name} | {len(times)} | {med:.1f} | {p90:.1f} | {med / base:.2f}x |")
-
+    base = median_p90([ms for ms, _ in idle])[0]
+    print("\n| steps | n | median (ms) | p90 (ms) | / preloaded | page faults per step (median) |\n"
+          "|---|---|---|---|---|---|")
+    for name, steps in rows:
+        if steps:
+            med, p90 = median_p90([ms for ms, _ in steps])
+            faults = statistics.median(f for _, f in steps)
+            print(f"| {name} | {len(steps)} | {med:.1f} | {p90:.1f} | {med / base:.2f}x | {faults:.0f} |")
 
 if __name__ == "__main__":
     main()
