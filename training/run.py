@@ -175,8 +175,9 @@ def build_loaders(args, roots, ddp):
 def shared_points(scenes: list) -> list:
     """The loader's collate (it runs in the worker): the batch's scenes with their points as torch
     tensors, which reach the training process through shared memory; numpy arrays would be pickled
-    through a pipe (16 scenes of 100k points: 38 MB per batch). No pinned memory: the batch
-    collate concatenates the points into a new host tensor before its one copy to the device."""
+    through a pipe (16 scenes of 100k points: 38 MB per batch). Nothing is pinned: pinning would be
+    one more host copy of the batch, and the batch collate copies each scene's points from these
+    tensors straight into one device tensor."""
     return [dict(s, points=torch.from_numpy(np.ascontiguousarray(s["points"]))) for s in scenes]
 
 
