@@ -248,3 +248,21 @@ def test_non_finite_loss_names_the_step_and_scenes(tmp_path, monkeypatch):
     assert message.startswith("error: non-finite loss nan at step 1 (scenes ")
     assert sorted(message[message.index("(scenes ") + 8:-1].split(", ")) == ["synthetic000000",
                                                                               "synthetic000001"]
+
+
+@pytest.mark.parametrize("args, phrase", [
+    (["--batch-size", "0"], "--batch-size must be >= 1, got 0"),
+    (["--workers", "-1"], "--workers must be >= 0"),
+    (["--epochs", "0"], "--epochs must be >= 1"),
+    (["--synthetic-train", "0"], "--synthetic-train must be >= 1"),
+    (["--lr", "-1"], "--lr must be a positive number"),
+    (["--lr", "nan"], "--lr must be a positive number"),
+    (["--fit-minutes", "-3"], "--fit-minutes must be a positive number"),
+    (["--weight-decay", "nan"], "--weight-decay must be >= 0"),
+    (["--milestones", "0", "5"], "--milestones must be epochs >= 1"),
+])
+def test_out_of_range_numbers_exit_with_a_message(args, phrase):
+    with pytest.raises(SystemExit) as exc:
+        run.parse_args(["synthetic", *args])
+    assert str(exc.value.code).startswith("error:") and phrase in str(exc.value.code)
+    run.parse_args(["synthetic"])  # the defaults pass

@@ -86,7 +86,32 @@ def parse_args(argv=None):
     p.add_argument("--synthetic-points", type=int, default=100_000, help="synthetic: points per scene")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="model config overrides, e.g. --set n_z_quantiles=5 wall_param=pq")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    check_args(args)
+    return args
+
+
+_AT_LEAST = {"epochs": 1, "batch_size": 1, "weight_decay": 0, "repeat": 1, "workers": 0, "val_every": 0,
+             "val_scenes": 1, "max_steps": 1, "synthetic_train": 1, "synthetic_val": 1,
+             "synthetic_points": 1}
+_POSITIVE = ("lr", "clip", "max_minutes", "fit_minutes")
+
+
+def check_args(args):
+    """Exit with a message naming the option for a number out of its range (argparse checks only
+    that it is a number); options left at None are not checked."""
+    def option(name):
+        return "--" + name.replace("_", "-")
+    for name, low in _AT_LEAST.items():
+        value = getattr(args, name)
+        if value is not None and not value >= low:
+            sys.exit(f"error: {option(name)} must be >= {low}, got {value}")
+    for name in _POSITIVE:
+        value = getattr(args, name)
+        if value is not None and not (value > 0 and math.isfinite(value)):
+            sys.exit(f"error: {option(name)} must be a positive number, got {value}")
+    if any(m < 1 for m in args.milestones):
+        sys.exit(f"error: --milestones must be epochs >= 1, got {args.milestones}")
 
 
 # ---------------------------------------------------------------------------------------- setup
