@@ -194,6 +194,8 @@ def test_bad_inputs_exit_with_a_message(tiny_model_path, tmp_path):
     assert "give an INPUT" in _exit_message(out)
     assert "--frames must be >= 1" in _exit_message(["--demo", "--frames", "0", *out])
     assert "--scale must be a positive" in _exit_message(["--demo", "--scale", "-1", *out])
+    assert "--min-score must be a score between 0 and 1" in _exit_message(["--demo", "--min-score", "2", *out])
+    assert "--min-score must be" in _exit_message(["--demo", "--min-score", "nan", *out])
     assert not (tmp_path / "out").exists()
 
 

@@ -470,8 +470,11 @@ def test_cli(tmp_path, capsys):
     ref = generate_scene(7, max_points=3000)
     np.testing.assert_array_equal(scene["points"], ref["points"])
     assert sorted(os.listdir(out / "posed_images" / ref["name"])) == ["0.jpg", "0.png", "0.txt", "intrinsic.txt"]
-    with pytest.raises(SystemExit):
-        cli_main(["--out", str(out), "--scenes", "0"])
+    for bad, phrase in ((["--scenes", "0"], "--scenes must be >= 1"), (["--max-points", "0"], "--max-points"),
+                        (["--points-spacing", "0"], "--points-spacing must be a positive")):
+        with pytest.raises(SystemExit):
+            cli_main(["--out", str(out), *bad])
+        assert phrase in capsys.readouterr().err
 
 
 def test_cli_module_runs():

@@ -282,6 +282,8 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    if not 0.0 <= args.min_score <= 1.0:
+        sys.exit(f"error: --min-score must be a score between 0 and 1, got {args.min_score}")
     device = resolve_device(args.device)
     if args.input is not None and os.path.isfile(args.input):
         clash = [p for p in output_paths(args.out, os.path.splitext(os.path.basename(args.input))[0])

@@ -37,6 +37,10 @@ def main(argv=None):
         parser.error("--scenes must be >= 1")
     if args.frames < 0:
         parser.error("--frames must be >= 0")
+    if args.max_points < 1:
+        parser.error("--max-points must be >= 1")
+    if not args.points_spacing > 0:
+        parser.error("--points-spacing must be a positive number of metres")
 
     start = time.time()
     scenes = (generate_scene(args.seed + i, shape=args.shape, room_type=args.room_type,
