@@ -1,28 +1,32 @@
-"""The training loop's step time with its DataLoader workers running, against the same steps on
-batches loaded beforehand (workers idle): what the loader's work costs the training process.
+"""The training loop's step time with its DataLoader workers running, against the same kind of
+steps on batches loaded beforehand with no workers: what the loader's work costs the training
+process.
 
-    python -m bench.train_loop [--device cuda] [--workers 12] [--scenes 160] [--main-threads N]
-                               [--worker-nice N]
+    python -m bench.train_loop [--device cuda] [--workers 12] [--steps 80] [--batch 16]
+                               [--main-threads N] [--worker-nice N]
 
 The run uses ``training.run``'s own loader and step (``build_loaders``, ``train_step``) on a
-generated synthetic tree (``--root``, made once). First one epoch straight from the loader, timed
-per step; the steps of the last ``workers x prefetch`` batches run after the workers have produced
-everything and are reported apart. Then the same number of steps on an epoch of batches fetched
-beforehand. Reports median and p90 ms per step, the ratio loader / preloaded and the training
-process's minor page faults per step.
+generated synthetic tree of ``--scenes`` rooms (made once under ``--root``), repeated so that an
+epoch has about ``--steps`` steps. First one epoch straight from the loader, timed per step: the
+steps of its last ``workers x prefetch`` batches run after the workers have made everything and are
+reported apart. Then ``--preloaded`` steps on batches of the same epoch order loaded in this process
+before timing (no worker runs). Reports median and p90 ms per step, the ratio to the preloaded steps
+and the training process's minor page faults per step.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import resource
 import statistics
 import time
 
 import torch
 
-from bench.timing import median_p90
 import training.run as training_run
-from training.run import Dist, build_loaders, data_roots, parse_args, set_epoch, train_step
+from bench.timing import median_p90
+from training.run import (Dist, build_loaders, data_roots, parse_args, set_epoch, shared_points,
+                          train_step)
 from tun3d.model import TUN3D
 
 
@@ -42,9 +46,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--config", default="synthetic_small")
-    p.add_argument("--scenes", type=int, default=160, help="training scenes (one epoch, no repeat)")
-    p.add_argument("--points", type=int, default=100_000, help="points per scene")
+    p.add_argument("--scenes", type=int, default=160, help="generated rooms (repeated to fill --steps)")
+    p.add_argument("--points", type=int, default=100_000, help="points per room")
     p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--steps", type=int, default=80, help="steps per epoch, about")
+    p.add_argument("--preloaded", type=int, default=24, help="steps on batches loaded beforehand")
     p.add_argument("--workers", type=int, default=12)
     p.add_argument("--main-threads", type=int, default=None,
                    help="torch intra-op threads of the training process (default: torch's)")
@@ -54,18 +60,20 @@ def main():
     p.add_argument("--warmup", type=int, default=3, help="untimed first steps (kernel compilation)")
     p.add_argument("--root", default="/tmp/bench-train-loop", help="where the synthetic tree is made")
     args = p.parse_args()
+    if min(args.scenes, args.batch, args.steps, args.preloaded, args.warmup + 1) < 1 or args.workers < 0:
+        raise SystemExit("error: --scenes, --batch, --steps, --preloaded must be >= 1, "
+                         "--workers and --warmup >= 0")
     if args.main_threads:
         torch.set_num_threads(args.main_threads)
     if args.worker_nice is not None:
         training_run.LOADER_WORKER_NICENESS = args.worker_nice
+    repeat = max(1, math.ceil(args.steps * args.batch / args.scenes))
     run_args = parse_args(["synthetic", "--config", args.config, "--device", args.device,
                            "--synthetic-train", str(args.scenes), "--synthetic-val", "1",
                            "--synthetic-points", str(args.points), "--batch-size", str(args.batch),
-                           "--workers", str(args.workers), "--repeat", "1", "--out", args.root])
+                           "--workers", str(args.workers), "--repeat", str(repeat), "--out", args.root])
     dist = Dist(run_args.device)
     loader, sampler, train_sets, _ = build_loaders(run_args, data_roots(run_args, args.root), dist)
-    if len(loader) <= args.warmup + 1:
-        raise SystemExit(f"error: {len(loader)} batches per epoch; use more --scenes")
     model = TUN3D.from_config(args.config).to(dist.device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     use_amp = dist.device.type == "cuda" and not args.no_amp
@@ -75,17 +83,19 @@ def main():
     timed_steps(model, optimizer, [next(batches) for _ in range(args.warmup)], use_amp)
     set_epoch(loader, sampler, train_sets, 1)  # a fresh epoch: the workers produce during it
     streamed = timed_steps(model, optimizer, loader, use_amp)
-    window = args.workers * loader.prefetch_factor if args.workers else 0
+    window = min(len(streamed), args.workers * (loader.prefetch_factor or 0))
     producing, drained = streamed[:len(streamed) - window], streamed[len(streamed) - window:]
-    set_epoch(loader, sampler, train_sets, 2)
-    preloaded = list(loader)  # every batch of the epoch fetched first: the workers are idle after
+    order = list(sampler)[:args.preloaded * args.batch]
+    preloaded = [shared_points([loader.dataset[i] for i in order[k:k + args.batch]])
+                 for k in range(0, len(order), args.batch)]
     idle = timed_steps(model, optimizer, preloaded, use_amp)
 
     card = torch.cuda.get_device_name(dist.device) if dist.device.type == "cuda" else "CPU"
-    print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training process {torch.get_num_threads()} threads, "
-          f"batch {args.batch} x {args.points} points, amp={use_amp}, {len(loader)} steps per epoch")
+    print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training "
+          f"process {torch.get_num_threads()} threads, batch {args.batch} x {args.points} points, "
+          f"amp={use_amp}, {len(loader)} steps per epoch")
     rows = [("loader, workers producing", producing), ("loader, workers done (last batches)", drained),
-            ("preloaded batches", idle)]
+            ("preloaded batches, no workers", idle)]
     base = median_p90([ms for ms, _ in idle])[0]
     print("\n| steps | n | median (ms) | p90 (ms) | / preloaded | page faults per step (median) |\n"
           "|---|---|---|---|---|---|")
@@ -94,6 +104,7 @@ def main():
             med, p90 = median_p90([ms for ms, _ in steps])
             faults = statistics.median(f for _, f in steps)
             print(f"| {name} | {len(steps)} | {med:.1f} | {p90:.1f} | {med / base:.2f}x | {faults:.0f} |")
+
 
 if __name__ == "__main__":
     main()
