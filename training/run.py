@@ -91,10 +91,10 @@ def parse_args(argv=None):
     return args
 
 
-_AT_LEAST = {"epochs": 1, "batch_size": 1, "weight_decay": 0, "repeat": 1, "workers": 0, "val_every": 0,
-             "val_scenes": 1, "max_steps": 1, "synthetic_train": 1, "synthetic_val": 1,
-             "synthetic_points": 1}
-_POSITIVE = ("lr", "clip", "max_minutes", "fit_minutes")
+_AT_LEAST = {"epochs": 1, "batch_size": 1, "lr": 0, "weight_decay": 0, "repeat": 1, "workers": 0,
+             "val_every": 0, "val_scenes": 1, "max_steps": 1, "synthetic_train": 1, "synthetic_val": 1,
+             "synthetic_points": 1}  # lr 0 is allowed: fine-tuning BN statistics only
+_POSITIVE = ("clip", "max_minutes", "fit_minutes")
 
 
 def check_args(args):
@@ -104,7 +104,7 @@ def check_args(args):
         return "--" + name.replace("_", "-")
     for name, low in _AT_LEAST.items():
         value = getattr(args, name)
-        if value is not None and not value >= low:
+        if value is not None and not (value >= low and math.isfinite(value)):
             sys.exit(f"error: {option(name)} must be >= {low}, got {value}")
     for name in _POSITIVE:
         value = getattr(args, name)
