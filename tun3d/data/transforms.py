@@ -1,8 +1,9 @@
 """Scene transforms of the reference training pipeline, applied to points, boxes and quads alike.
 
 Every transform is ``f(scene, rng) -> new scene`` with ``rng`` a ``numpy.random.Generator``: it
-writes into no array it is given, and the new scene shares the arrays it leaves unchanged; ``train_transform(dataset)`` / ``test_transform(dataset)`` chain them
-with the reference settings (TUN3D configs, see notes/reference.md section 1 "Data pipeline").
+writes into no array it is given, and the new scene shares the arrays it leaves unchanged.
+``train_transform(dataset)`` / ``test_transform(dataset)`` chain them with the reference settings
+(TUN3D configs, see notes/reference.md section 1 "Data pipeline").
 
 Geometry keys: ``points`` [N,6] (xyz + rgb), ``boxes`` [G,6] axis-aligned (cx,cy,cz,dx,dy,dz),
 quads [K,4,3] under ``walls``, ``horizontal``, ``doors``, ``windows``. Per-point keys (indexed
