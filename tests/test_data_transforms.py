@@ -165,17 +165,18 @@ def test_train_pipeline_keeps_geometry(dataset):
 @pytest.mark.parametrize("dataset", ["scannet", "s3dis"])
 def test_transforms_write_into_no_array_they_are_given(dataset):
     """Outputs may share unchanged arrays with the input, so no transform may write into one:
-    read-only inputs would raise at any such write."""
-    scene = _room()
-    for value in scene.values():
-        if isinstance(value, np.ndarray):
-            value.flags.writeable = False
-    before = {k: v.copy() for k, v in scene.items() if isinstance(v, np.ndarray)}
-    pipe = T.train_transform(dataset)
-    for seed in range(8):  # flips on and off
-        pipe(scene, np.random.default_rng(seed))
-    for key, value in before.items():
-        np.testing.assert_array_equal(scene[key], value, err_msg=key)
+    each step of the pipeline gets read-only arrays, which raise at any such write."""
+    steps = T.train_transform(dataset).steps + [(T.random_flip, {"p_x": 1.0, "p_y": 1.0})]
+    for fn, kwargs in steps:
+        scene = _room()
+        for value in scene.values():
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+        before = {k: v.copy() for k, v in scene.items() if isinstance(v, np.ndarray)}
+        for seed in range(4):
+            fn(scene, np.random.default_rng(seed), **kwargs)
+        for key, value in before.items():
+            np.testing.assert_array_equal(scene[key], value, err_msg=f"{fn.__name__}: {key}")
 
 
 class _Rooms(SceneDataset):
