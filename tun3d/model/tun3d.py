@@ -51,7 +51,7 @@ class TUN3D(nn.Module):
         if not isinstance(config, ModelConfig):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = config
-        self._class_columns = {}  # (dataset, device) -> int64 tensor of its class columns
+        self._dataset_indices = {}  # (kind, dataset, device) -> int64 tensor, see _dataset_index
         self.wall_param = get_wall_param(config.wall_param)
         self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
         self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
@@ -116,13 +116,16 @@ class TUN3D(nn.Module):
         layout = self.layout_head(levels[_LAYOUT_LEVEL], quantiles)
         return det, layout
 
-    def _columns(self, dataset: str, device) -> torch.Tensor:
-        """int64 [C_dataset]: ``config.class_columns(dataset)`` on ``device``, made once (each
-        copy of a host list to a GPU waits for it)."""
-        key = (dataset, torch.device(device))
-        if key not in self._class_columns:
-            self._class_columns[key] = torch.tensor(self.config.class_columns(dataset), device=device)
-        return self._class_columns[key]
+    def _dataset_index(self, kind: str, dataset: str, device) -> torch.Tensor:
+        """int64 [C_dataset] on ``device``: ``kind`` "columns" is ``config.class_columns(dataset)``,
+        "levels" the dataset's ``label2level``. Made once per (kind, dataset, device): each copy of
+        a host list to a GPU waits for the device."""
+        key = (kind, dataset, torch.device(device))
+        if key not in self._dataset_indices:
+            values = (self.config.class_columns(dataset) if kind == "columns"
+                      else self.config.dataset(dataset).label2level)
+            self._dataset_indices[key] = torch.tensor(values, dtype=torch.int64, device=device)
+        return self._dataset_indices[key]
 
     def _scene_det(self, det, b, dataset: str):
         """Scene b's detection outputs over both levels: locations, level ids, reg, cls (the class
@@ -133,7 +136,8 @@ class TUN3D(nn.Module):
             locs.append(loc.index_select(0, rows))
             lvls.append(torch.full_like(rows, level_id))
             regs.append(reg.index_select(0, rows))
-            clss.append(cls.index_select(0, rows).index_select(1, self._columns(dataset, cls.device)))
+            columns = self._dataset_index("columns", dataset, cls.device)
+            clss.append(cls.index_select(0, rows).index_select(1, columns))
         return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
 
     def forward(self, batch) -> dict:
@@ -147,9 +151,7 @@ class TUN3D(nn.Module):
         specs = [self.config.dataset_of(scene) for scene in batch.scenes]
         datasets = {s.name: s for s in specs}                       # the batch's datasets, once each
         host_columns = {name: self.config.class_columns(name) for name in datasets}
-        columns_of = {name: self._columns(name, device) for name in datasets}
-        levels_of = {name: torch.as_tensor(d.label2level, device=device) for name, d in datasets.items()}
-        columns = [columns_of[s.name] for s in specs]
+        columns = [self._dataset_index("columns", s.name, device) for s in specs]
         self._check_labels(batch, columns)
         det_w = torch.tensor([s.det_weight * s.dataset_weight for s in specs], device=device)
         layout_w = torch.tensor([s.layout_weight * s.dataset_weight for s in specs], device=device)
@@ -161,7 +163,8 @@ class TUN3D(nn.Module):
 
         loc, scene, reg, cls = (torch.cat(parts) for parts in zip(*det))
         level = torch.cat([torch.full_like(d[1], i) for i, d in enumerate(det)])
-        box_levels = [levels_of[s.name][labels.long()] for s, labels in zip(specs, batch.labels)]
+        box_levels = [self._dataset_index("levels", s.name, device)[labels.long()]
+                      for s, labels in zip(specs, batch.labels)]
         assigned = assign_boxes(loc, scene, level, batch.boxes, box_levels, self.config.center_k)
         pos = assigned >= 0
         # labels as columns of the union class list; index -1 (background) picks the appended n_classes
