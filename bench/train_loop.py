@@ -11,12 +11,14 @@ epoch has about ``--steps`` steps. First one epoch straight from the loader, tim
 steps of its last ``workers x prefetch`` batches run after the workers have made everything and are
 reported apart. Then ``--preloaded`` steps on batches of the same epoch order loaded in this process
 before timing (no worker runs). Reports median and p90 ms per step, the ratio to the preloaded steps
-and the training process's minor page faults per step.
+and, per step, the training process's minor page faults, involuntary context switches (it was
+preempted) and CPU time (all its threads), and the cgroup's CPU throttling over each phase.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import resource
 import statistics
 import time
@@ -30,16 +32,40 @@ from training.run import (Dist, build_loaders, data_roots, parse_args, set_epoch
 from tun3d.model import TUN3D
 
 
+def process_counters() -> tuple:
+    """(minor page faults, involuntary context switches, CPU ms of all threads) of this process."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_minflt, usage.ru_nivcsw, (usage.ru_utime + usage.ru_stime) * 1e3
+
+
+def cgroup_throttled_ms() -> float | None:
+    """CPU time this process's cgroup (v2) has been throttled so far (ms); None without one."""
+    try:
+        with open("/sys/fs/cgroup/cpu.stat") as f:
+            stats = dict(line.split() for line in f)
+        return int(stats["throttled_usec"]) / 1e3
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def timed_steps(net, optimizer, batches, use_amp) -> list:
-    """(wall ms, minor page faults of this process) of each step over ``batches``, from the batch's
-    arrival to the step's read-back."""
+    """Per step over ``batches``, from the batch's arrival to the step's read-back: (wall ms, page
+    faults, involuntary context switches, CPU ms) of this process."""
     steps = []
     for scenes in batches:
-        faults, start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+        before, start = process_counters(), time.perf_counter()
         train_step(net, optimizer, scenes, use_amp, clip=10.0)  # ends with a read-back
-        steps.append(((time.perf_counter() - start) * 1e3,
-                      resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults))
+        wall = (time.perf_counter() - start) * 1e3
+        steps.append((wall, *(b - a for a, b in zip(before, process_counters()))))
     return steps
+
+
+def throttled_during(fn):
+    """``fn()`` and the cgroup's CPU throttling (ms) while it ran (None without a cgroup)."""
+    start = cgroup_throttled_ms()
+    result = fn()
+    end = cgroup_throttled_ms()
+    return result, (end - start if start is not None and end is not None else None)
 
 
 def main():
@@ -82,28 +108,38 @@ def main():
     batches = iter(loader)
     timed_steps(model, optimizer, [next(batches) for _ in range(args.warmup)], use_amp)
     set_epoch(loader, sampler, train_sets, 1)  # a fresh epoch: the workers produce during it
-    streamed = timed_steps(model, optimizer, loader, use_amp)
+    streamed, streamed_throttle = throttled_during(lambda: timed_steps(model, optimizer, loader, use_amp))
     window = min(len(streamed), args.workers * (loader.prefetch_factor or 0))
     producing, drained = streamed[:len(streamed) - window], streamed[len(streamed) - window:]
     order = list(sampler)[:args.preloaded * args.batch]
     preloaded = [shared_points([loader.dataset[i] for i in order[k:k + args.batch]])
                  for k in range(0, len(order), args.batch)]
-    idle = timed_steps(model, optimizer, preloaded, use_amp)
+    idle, idle_throttle = throttled_during(lambda: timed_steps(model, optimizer, preloaded, use_amp))
 
     card = torch.cuda.get_device_name(dist.device) if dist.device.type == "cuda" else "CPU"
     print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training "
           f"process {torch.get_num_threads()} threads, batch {args.batch} x {args.points} points, "
           f"amp={use_amp}, {len(loader)} steps per epoch")
+    try:
+        quota = open("/sys/fs/cgroup/cpu.max").read().strip()
+    except OSError:
+        quota = "no cgroup v2"
+    print(f"{os.cpu_count()} CPUs, {len(os.sched_getaffinity(0))} in this process's affinity, "
+          f"cgroup cpu.max: {quota}; cgroup throttling: {streamed_throttle} ms over the loader "
+          f"epoch, {idle_throttle} ms over the preloaded steps")
     rows = [("loader, workers producing", producing), ("loader, workers done (last batches)", drained),
             ("preloaded batches, no workers", idle)]
-    base = median_p90([ms for ms, _ in idle])[0]
-    print("\n| steps | n | median (ms) | p90 (ms) | / preloaded | page faults per step (median) |\n"
-          "|---|---|---|---|---|---|")
+    base = median_p90([step[0] for step in idle])[0]
+    print("\n| steps | n | median (ms) | p90 (ms) | / preloaded | page faults | preempted | CPU ms |\n"
+          "|---|---|---|---|---|---|---|---|")
     for name, steps in rows:
         if steps:
-            med, p90 = median_p90([ms for ms, _ in steps])
-            faults = statistics.median(f for _, f in steps)
-            print(f"| {name} | {len(steps)} | {med:.1f} | {p90:.1f} | {med / base:.2f}x | {faults:.0f} |")
+            med, p90 = median_p90([step[0] for step in steps])
+            faults, preempted, cpu = (statistics.median(step[k] for step in steps) for k in (1, 2, 3))
+            print(f"| {name} | {len(steps)} | {med:.1f} | {p90:.1f} | {med / base:.2f}x | {faults:.0f} "
+                  f"| {preempted:.0f} | {cpu:.0f} |")
+    print("(page faults, preempted = involuntary context switches, CPU ms of all the training "
+          "process's threads: medians per step)")
 
 
 if __name__ == "__main__":
