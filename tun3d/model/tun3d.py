@@ -117,14 +117,25 @@ class TUN3D(nn.Module):
         return det, layout
 
     def _dataset_index(self, kind: str, dataset: str, device) -> torch.Tensor:
-        """int64 [C_dataset] on ``device``: ``kind`` "columns" is ``config.class_columns(dataset)``,
-        "levels" the dataset's ``label2level``. Made once per (kind, dataset, device): each copy of
-        a host list to a GPU waits for the device."""
+        """A per-dataset table on ``device``, by ``kind``: "columns" int64 [C_dataset] is
+        ``config.class_columns(dataset)``, "levels" int64 [C_dataset] its ``label2level``,
+        "weights" float32 [2] its (detection, layout) loss weights times its dataset weight,
+        "in_dataset" bool [C] which columns of the union class list are its classes. Made once
+        per (kind, dataset, device): each copy of a host list to a GPU waits for the device."""
         key = (kind, dataset, torch.device(device))
         if key not in self._dataset_indices:
-            values = (self.config.class_columns(dataset) if kind == "columns"
-                      else self.config.dataset(dataset).label2level)
-            self._dataset_indices[key] = torch.tensor(values, dtype=torch.int64, device=device)
+            spec = self.config.dataset(dataset)
+            if kind == "columns":
+                table = torch.tensor(self.config.class_columns(dataset), dtype=torch.int64)
+            elif kind == "levels":
+                table = torch.tensor(spec.label2level, dtype=torch.int64)
+            elif kind == "weights":
+                table = torch.tensor([spec.det_weight * spec.dataset_weight,
+                                      spec.layout_weight * spec.dataset_weight], dtype=torch.float32)
+            else:  # "in_dataset"
+                table = torch.zeros(len(self.config.classes), dtype=torch.bool)
+                table[self.config.class_columns(dataset)] = True
+            self._dataset_indices[key] = table.to(device)
         return self._dataset_indices[key]
 
     def _scene_det(self, det, b, dataset: str):
@@ -149,17 +160,12 @@ class TUN3D(nn.Module):
         det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
         device = wall_cls.device
         specs = [self.config.dataset_of(scene) for scene in batch.scenes]
-        datasets = {s.name: s for s in specs}                       # the batch's datasets, once each
-        host_columns = {name: self.config.class_columns(name) for name in datasets}
         columns = [self._dataset_index("columns", s.name, device) for s in specs]
         self._check_labels(batch, columns)
-        det_w = torch.tensor([s.det_weight * s.dataset_weight for s in specs], device=device)
-        layout_w = torch.tensor([s.layout_weight * s.dataset_weight for s in specs], device=device)
+        det_w, layout_w = torch.stack([self._dataset_index("weights", s.name, device)
+                                       for s in specs]).unbind(1)                  # [B] each
+        in_dataset = torch.stack([self._dataset_index("in_dataset", s.name, device) for s in specs])  # [B,C]
         n_classes = det[0][3].shape[1]
-        in_dataset = torch.zeros(len(specs), n_classes, dtype=torch.bool)          # [B,C]
-        for b, s in enumerate(specs):
-            in_dataset[b, host_columns[s.name]] = True
-        in_dataset = in_dataset.to(device)
 
         loc, scene, reg, cls = (torch.cat(parts) for parts in zip(*det))
         level = torch.cat([torch.full_like(d[1], i) for i, d in enumerate(det)])
@@ -169,7 +175,7 @@ class TUN3D(nn.Module):
         pos = assigned >= 0
         # labels as columns of the union class list; index -1 (background) picks the appended n_classes
         targets = torch.cat([c[labels.long()] for c, labels in zip(columns, batch.labels)]
-                            + [torch.tensor([n_classes], device=device)])
+                            + [columns[0].new_full((1,), n_classes)])
         focal = sigmoid_focal_loss(cls, targets[assigned]) * in_dataset[scene]
         boxes = torch.cat(batch.boxes).to(device)
         diou = diou_loss(decode_boxes(loc[pos], reg[pos].float()), boxes[assigned[pos]])
