@@ -27,8 +27,8 @@ import torch
 
 import training.run as training_run
 from bench.timing import median_p90
-from training.run import (Dist, build_loaders, data_roots, parse_args, set_epoch, shared_points,
-                          train_step)
+from training.run import (Dist, build_loaders, data_roots, limit_host_threads, parse_args, set_epoch,
+                          shared_points, train_step)
 from tun3d.model import TUN3D
 
 
@@ -79,7 +79,8 @@ def main():
     p.add_argument("--preloaded", type=int, default=24, help="steps on batches loaded beforehand")
     p.add_argument("--workers", type=int, default=12)
     p.add_argument("--main-threads", type=int, default=None,
-                   help="torch intra-op threads of the training process (default: torch's)")
+                   help="torch intra-op threads of the training process (default: training.run's, "
+                        "GPU_TRAINING_THREADS on a GPU, torch's on the CPU)")
     p.add_argument("--worker-nice", type=int, default=None,
                    help="niceness added to the workers (default: training.run's LOADER_WORKER_NICENESS)")
     p.add_argument("--no-amp", action="store_true")
@@ -91,6 +92,8 @@ def main():
                          "--workers and --warmup >= 0")
     if args.main_threads:
         torch.set_num_threads(args.main_threads)
+    else:
+        limit_host_threads(torch.device(args.device))  # what training.run does
     if args.worker_nice is not None:
         training_run.LOADER_WORKER_NICENESS = args.worker_nice
     repeat = max(1, math.ceil(args.steps * args.batch / args.scenes))

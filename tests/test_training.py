@@ -203,6 +203,23 @@ def test_loader_workers_run_one_blas_thread_at_lower_priority():
     assert niceness == min(19, os.nice(0) + run.LOADER_WORKER_NICENESS)
 
 
+def test_training_on_a_gpu_keeps_one_host_thread_unless_asked(monkeypatch):
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        torch.set_num_threads(2)
+        run.limit_host_threads(torch.device("cpu"))  # the CPU is where the model works: untouched
+        assert torch.get_num_threads() == 2
+        run.limit_host_threads(torch.device("cuda", 0))  # only the device type is read
+        assert torch.get_num_threads() == run.GPU_TRAINING_THREADS == 1
+        torch.set_num_threads(2)
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")  # the user's choice wins
+        run.limit_host_threads(torch.device("cuda", 0))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_set_milestones_counts_the_ones_already_passed():
     param = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.SGD([param], lr=1.0)

@@ -222,6 +222,19 @@ def loader_worker_init(_worker_id=None):
         os.nice(LOADER_WORKER_NICENESS)
 
 
+GPU_TRAINING_THREADS = 1  # torch CPU threads of a training process whose model is on a GPU
+
+
+def limit_host_threads(device: torch.device) -> None:
+    """On a GPU, run the training process's few CPU torch ops (the batch collate's per-scene means
+    on the host points) on one thread, unless ``OMP_NUM_THREADS`` asks otherwise. A parallel region
+    waits for its slowest thread, and with the loader's workers busy on the same cores one of its
+    threads is often queued behind a worker: on the 2-core CPU box, with two busy processes, the
+    mean of a [100k,2] tensor took 145 us median but 8.0 ms p90 on 2 threads (0.21 ms p90 on one)."""
+    if device.type == "cuda" and "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(GPU_TRAINING_THREADS)
+
+
 def set_epoch(loader, sampler, datasets, epoch):
     sampler.set_epoch(epoch)
     for d in datasets:
@@ -335,6 +348,7 @@ def train_step(net, optimizer, scenes: list, use_amp: bool, clip: float) -> tupl
 def main(argv=None):
     args = parse_args(argv)
     ddp = Dist(args.device)
+    limit_host_threads(ddp.device)
     torch.manual_seed(args.seed + ddp.rank)
     out = args.out or os.path.join("runs", args.dataset)
     os.makedirs(out, exist_ok=True)
