@@ -457,6 +457,19 @@ def test_ensure_synthetic_tree_workers_that_cannot_start_are_an_error(tmp_path):
     assert "died while starting" in done.stderr and "workers=1" in done.stderr
 
 
+def test_generating_processes_run_one_blas_thread():
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from threadpoolctl import threadpool_info
+    from tun3d.data.synthetic import writer
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=writer._generation_process_init) as pool:
+        pool.submit(np.zeros, 1).result(timeout=120)  # numpy, hence its BLAS, loaded in the process
+        pools = pool.submit(threadpool_info).result(timeout=120)
+    threads = [p["num_threads"] for p in pools if p["user_api"] == "blas"]
+    assert threads and all(n == 1 for n in threads), pools
+
+
 def test_cli(tmp_path, capsys):
     with pytest.raises(SystemExit) as done:
         cli_main(["--help"])

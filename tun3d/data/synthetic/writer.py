@@ -120,6 +120,17 @@ def _generate_and_write(job) -> dict:
     return _write_scene(generate_scene(seed, max_points=max_points), out_dir, frames, frame_seed, "cpu")
 
 
+def _generation_process_init():
+    """Start of a generating process: one BLAS and one torch thread. Each of ``workers``
+    processes would otherwise start a thread pool of the CPU count for the meshes' thin matrix
+    products, and the spinning pools compete for the same cores (16 scenes, 2 processes on the
+    2-core CPU box: 10.4-10.9 s with one thread each, 11.4-11.5 s without)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(1)
+    torch.set_num_threads(1)
+
+
 def _generate_in_processes(jobs, workers, bar):
     """``_generate_and_write`` over ``jobs`` in ``workers`` spawned processes, results in job order.
 
@@ -130,7 +141,8 @@ def _generate_in_processes(jobs, workers, bar):
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
     try:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_generation_process_init) as pool:
             return list(tqdm(pool.map(_generate_and_write, jobs), **bar))
     except BrokenProcessPool as err:
         raise RuntimeError(
