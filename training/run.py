@@ -229,8 +229,8 @@ def limit_host_threads(device: torch.device) -> None:
     """On a GPU, run the training process's few CPU torch ops (the batch collate's per-scene means
     on the host points) on one thread, unless ``OMP_NUM_THREADS`` asks otherwise. A parallel region
     waits for its slowest thread, and with the loader's workers busy on the same cores one of its
-    threads is often queued behind a worker: on the 2-core CPU box, with two busy processes, the
-    mean of a [100k,2] tensor took 145 us median but 8.0 ms p90 on 2 threads (0.21 ms p90 on one)."""
+    threads is often queued behind a worker. On an H100 host (16 threads before) a step of 16 scenes
+    took 266 ms while 12 workers produced, 160 ms on one thread (bench/README.md)."""
     if device.type == "cuda" and "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(GPU_TRAINING_THREADS)
 
