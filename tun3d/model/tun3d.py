@@ -51,7 +51,7 @@ class TUN3D(nn.Module):
         if not isinstance(config, ModelConfig):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = config
-        self._dataset_indices = {}  # (kind, dataset, device) -> int64 tensor, see _dataset_index
+        self._dataset_tables = {}  # (kind, dataset, device) -> tensor, see _dataset_table
         self.wall_param = get_wall_param(config.wall_param)
         self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
         self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
@@ -116,14 +116,14 @@ class TUN3D(nn.Module):
         layout = self.layout_head(levels[_LAYOUT_LEVEL], quantiles)
         return det, layout
 
-    def _dataset_index(self, kind: str, dataset: str, device) -> torch.Tensor:
+    def _dataset_table(self, kind: str, dataset: str, device) -> torch.Tensor:
         """A per-dataset table on ``device``, by ``kind``: "columns" int64 [C_dataset] is
         ``config.class_columns(dataset)``, "levels" int64 [C_dataset] its ``label2level``,
         "weights" float32 [2] its (detection, layout) loss weights times its dataset weight,
         "in_dataset" bool [C] which columns of the union class list are its classes. Made once
         per (kind, dataset, device): each copy of a host list to a GPU waits for the device."""
         key = (kind, dataset, torch.device(device))
-        if key not in self._dataset_indices:
+        if key not in self._dataset_tables:
             spec = self.config.dataset(dataset)
             if kind == "columns":
                 table = torch.tensor(self.config.class_columns(dataset), dtype=torch.int64)
@@ -132,11 +132,13 @@ class TUN3D(nn.Module):
             elif kind == "weights":
                 table = torch.tensor([spec.det_weight * spec.dataset_weight,
                                       spec.layout_weight * spec.dataset_weight], dtype=torch.float32)
-            else:  # "in_dataset"
+            elif kind == "in_dataset":
                 table = torch.zeros(len(self.config.classes), dtype=torch.bool)
                 table[self.config.class_columns(dataset)] = True
-            self._dataset_indices[key] = table.to(device)
-        return self._dataset_indices[key]
+            else:
+                raise ValueError(f"unknown dataset table {kind!r}")
+            self._dataset_tables[key] = table.to(device)
+        return self._dataset_tables[key]
 
     def _scene_det(self, det, b, dataset: str):
         """Scene b's detection outputs over both levels: locations, level ids, reg, cls (the class
@@ -147,7 +149,7 @@ class TUN3D(nn.Module):
             locs.append(loc.index_select(0, rows))
             lvls.append(torch.full_like(rows, level_id))
             regs.append(reg.index_select(0, rows))
-            columns = self._dataset_index("columns", dataset, cls.device)
+            columns = self._dataset_table("columns", dataset, cls.device)
             clss.append(cls.index_select(0, rows).index_select(1, columns))
         return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
 
@@ -160,16 +162,16 @@ class TUN3D(nn.Module):
         det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
         device = wall_cls.device
         specs = [self.config.dataset_of(scene) for scene in batch.scenes]
-        columns = [self._dataset_index("columns", s.name, device) for s in specs]
+        columns = [self._dataset_table("columns", s.name, device) for s in specs]
         self._check_labels(batch, columns)
-        det_w, layout_w = torch.stack([self._dataset_index("weights", s.name, device)
+        det_w, layout_w = torch.stack([self._dataset_table("weights", s.name, device)
                                        for s in specs]).unbind(1)                  # [B] each
-        in_dataset = torch.stack([self._dataset_index("in_dataset", s.name, device) for s in specs])  # [B,C]
+        in_dataset = torch.stack([self._dataset_table("in_dataset", s.name, device) for s in specs])  # [B,C]
         n_classes = det[0][3].shape[1]
 
         loc, scene, reg, cls = (torch.cat(parts) for parts in zip(*det))
         level = torch.cat([torch.full_like(d[1], i) for i, d in enumerate(det)])
-        box_levels = [self._dataset_index("levels", s.name, device)[labels.long()]
+        box_levels = [self._dataset_table("levels", s.name, device)[labels.long()]
                       for s, labels in zip(specs, batch.labels)]
         assigned = assign_boxes(loc, scene, level, batch.boxes, box_levels, self.config.center_k)
         pos = assigned >= 0
