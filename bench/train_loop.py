@@ -38,13 +38,21 @@ def process_counters() -> tuple:
     return usage.ru_minflt, usage.ru_nivcsw, (usage.ru_utime + usage.ru_stime) * 1e3
 
 
-def cgroup_throttled_ms() -> float | None:
-    """CPU time this process's cgroup (v2) has been throttled so far (ms); None without one."""
+def cgroup_file(name: str) -> str | None:
+    """Text of this process's cgroup (v2) file ``name`` (e.g. ``cpu.max``); None without one."""
     try:
-        with open("/sys/fs/cgroup/cpu.stat") as f:
-            stats = dict(line.split() for line in f)
-        return int(stats["throttled_usec"]) / 1e3
-    except (OSError, KeyError, ValueError):
+        with open(os.path.join("/sys/fs/cgroup", name)) as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def cgroup_throttled_ms() -> float | None:
+    """CPU time this process's cgroup has been throttled so far (ms); None without one."""
+    text = cgroup_file("cpu.stat")
+    try:
+        return int(dict(line.split() for line in text.splitlines())["throttled_usec"]) / 1e3
+    except (AttributeError, KeyError, ValueError):
         return None
 
 
@@ -123,10 +131,7 @@ def main():
     print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training "
           f"process {torch.get_num_threads()} threads, batch {args.batch} x {args.points} points, "
           f"amp={use_amp}, {len(loader)} steps per epoch")
-    try:
-        quota = open("/sys/fs/cgroup/cpu.max").read().strip()
-    except OSError:
-        quota = "no cgroup v2"
+    quota = (cgroup_file("cpu.max") or "no cgroup v2").strip()
     print(f"{os.cpu_count()} CPUs, {len(os.sched_getaffinity(0))} in this process's affinity, "
           f"cgroup cpu.max: {quota}; cgroup throttling: {streamed_throttle} ms over the loader "
           f"epoch, {idle_throttle} ms over the preloaded steps")

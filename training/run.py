@@ -214,9 +214,10 @@ def loader_worker_init(_worker_id=None):
 
     The transforms' thin [N,3] x [3,3] products would otherwise start a full OpenBLAS pool in every
     worker, and its spinning threads starve the other workers and the training process (2 workers
-    on 2 cores: the loader took 2.4x the wall time). The lower priority is for the training
-    process, whose launch-bound step needs its core: on the GPU hosts a step took 2.2x as long
-    while the workers were producing as after they were done (bench/README.md)."""
+    on 2 cores: the loader took 2.4x the wall time). The lower priority lets the training process
+    take a core back from a worker at once. (The 2.2x slower GPU steps while workers produced
+    came from the training process's own thread pool: ``limit_host_threads``; the niceness on
+    its own is not measured there.)"""
     threadpool_limits(1)
     if LOADER_WORKER_NICENESS:
         os.nice(LOADER_WORKER_NICENESS)
