@@ -10,6 +10,7 @@ p90 milliseconds, the ratio peer / ours, and peak memory of the training steps.
 from __future__ import annotations
 
 import argparse
+import copy
 
 import torch
 
@@ -89,9 +90,15 @@ def main():
         print(f"note: spconv peer skipped ({err})")
     peer_fwd = None
     if peer is not None:
+        # spconv's implicit GEMM finds no kernel for fp16 inputs with the fp32 weights autocast leaves
+        # it in inference (spconv issue #563), so the fp16 peer forward runs a half copy of the peer
+        half = args.amp == "fp16" and device.type == "cuda"
+        peer_eval = copy.deepcopy(peer).half() if half else peer
+        feats = one.feats.half() if half else one.feats
+
         def peer_forward():
             with torch.no_grad(), amp:
-                peer(to_spconv(one.coords, one.feats, 1))
+                peer_eval(to_spconv(one.coords, feats, 1))
         peer_fwd = timed(peer_forward, device, args.repeats)
     rows.append(("backbone+neck+heads forward, 1 scene", *ours_fwd, peer_fwd))
 
