@@ -267,8 +267,8 @@ def test_autocast(scene, device):
 
 
 # fp16 / bf16 against fp32 with the shipped model: the tolerances of the low-precision promise
-# (measured on 2 held-out rooms, CPU: box IoU >= 0.982 / 0.997, score 0.005 / 0.0007, wall corners
-# 14 / 2.2 mm, wall score 0.0035 / 0.0003 for bf16 / fp16)
+# (measured on 2 held-out rooms with the demo model shipped 2026-12-14, CPU: box IoU >= 0.964 / 0.995,
+# score 0.007 / 0.0008, wall corners 13.5 / 3.7 mm, wall score 0.0026 / 0.0003 for bf16 / fp16)
 LOW_PRECISION_TOLERANCE = {  # min box IoU, score, wall corner (m), wall score
     torch.bfloat16: (0.95, 0.02, 0.04, 0.01),
     torch.float16: (0.99, 0.005, 0.01, 0.002),
