@@ -67,13 +67,15 @@ def parse_args(argv=None):
     p.add_argument("--val-scenes", type=int, default=None, help="validate on at most N scenes")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimizer steps (smoke runs)")
     p.add_argument("--max-minutes", type=float, default=None,
-                   help="stop (after checkpointing) when this process has run this many minutes")
+                   help="stop (after checkpointing) when this process has run this many minutes "
+                        "(counted from its start: data generation and loader start-up included)")
     p.add_argument("--fit-minutes", type=float, default=None,
-                   help="fit the whole run into this many minutes of training: after the second "
-                        "epoch, --epochs becomes what fits at that epoch's time (its validation, if "
-                        "it had one, spread over --val-every epochs) and the milestones scale with "
-                        "it; the plan and the minutes spent live in last.pt, so --resume continues "
-                        "both")
+                   help="fit the whole run into this many minutes of wall time, every process of it "
+                        "counted from its start (synthetic data generation, start-up and "
+                        "checkpoints included): after the second epoch, --epochs becomes what fits "
+                        "at that epoch's time (its validation, if it had one, spread over "
+                        "--val-every epochs) and the milestones scale with it; the plan and the "
+                        "minutes spent live in last.pt, so --resume continues both")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--init", default=None, metavar="MODEL",
                    help="start from the weights of a TUN3D model file (fine-tuning: optimizer and schedule "
@@ -347,6 +349,7 @@ def train_step(net, optimizer, scenes: list, use_amp: bool, clip: float) -> tupl
 
 
 def main(argv=None):
+    started = time.time()  # --max-minutes and --fit-minutes count this process from here
     args = parse_args(argv)
     ddp = Dist(args.device)
     limit_host_threads(ddp.device)
@@ -378,7 +381,7 @@ def main(argv=None):
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, args.milestones, gamma=0.1)
-    start_epoch, step, spent, plan = 0, 0, 0.0, None   # spent: training minutes of earlier runs
+    start_epoch, step, spent, plan = 0, 0, 0.0, None   # spent: minutes of earlier processes
     last = os.path.join(out, "last.pt")
     if args.resume:
         if not os.path.isfile(last):
@@ -409,7 +412,6 @@ def main(argv=None):
         print(f"training {args.dataset}: {len(loader.dataset)} samples/epoch, {n_params / 1e6:.2f} M "
               f"parameters, {ddp.world} process(es) on {ddp.device}, amp={use_amp}", flush=True)
 
-    started = time.time()
     stop = False
     epoch = start_epoch
     while epoch < args.epochs:
@@ -466,10 +468,10 @@ def main(argv=None):
             # this epoch's training plus its validation spread over --val-every epochs
             val_min = (time.time() - val_started) / 60
             epoch_min = (val_started - epoch_started) / 60 + val_min / max(args.val_every, 1)
-            epoch_min = ddp.mean({"t": epoch_min})["t"]  # the same plan on every rank
-            args.epochs, args.milestones = fit_schedule(
-                args.fit_minutes, spent + (time.time() - started) / 60, epoch_min, finished_epoch,
-                args.epochs, args.milestones)
+            timing = ddp.mean({"epoch": epoch_min, "spent": spent + (time.time() - started) / 60})
+            args.epochs, args.milestones = fit_schedule(  # the same plan on every rank
+                args.fit_minutes, timing["spent"], timing["epoch"], finished_epoch, args.epochs,
+                args.milestones)
             plan = {"epochs": args.epochs, "milestones": args.milestones}
             set_milestones(optimizer, scheduler, args.milestones)
             record["plan"] = plan
