@@ -187,21 +187,21 @@ def test_fit_minutes_plans_saves_and_stops(tmp_path):
     assert state["plan"] == plan and state["minutes"] > spent
 
 
-
 def test_minutes_count_the_data_setup(tmp_path, monkeypatch):
     # the minutes a run spends before its first step (here a data setup made 1.5 s slower) count
     # toward --max-minutes / --fit-minutes and the minutes kept in last.pt
-    slow_roots = run.data_roots
+    real_data_roots = run.data_roots
 
-    def data_roots(args, out):
+    def slow_data_roots(args, out):
         time.sleep(1.5)
-        return slow_roots(args, out)
-    monkeypatch.setattr(run, "data_roots", data_roots)
+        return real_data_roots(args, out)
+    monkeypatch.setattr(run, "data_roots", slow_data_roots)
     out = str(tmp_path / "run")
     run.main(TINY + ["--out", out, "--repeat", "1", "--max-steps", "1"])
     state = torch.load(os.path.join(out, "last.pt"), weights_only=True)
     step_s = sum(r["step_s"] + r["data_s"] for r in _log(out) if "loss" in r)
     assert state["minutes"] * 60 >= 1.5 + step_s
+
 
 class _BlasThreads(torch.utils.data.Dataset):
     def __len__(self):
