@@ -158,8 +158,8 @@ def test_help_renders(capsys):
 
 def test_shipped_demo_model_quality(one_thread):
     """Regression guard for the shipped demo model on 6 held-out generated rooms (seeds from
-    1,000,000; training used seeds 0-799). Measured when it was shipped: mAP@0.25 0.932,
-    mAP@0.5 0.851, layout F1 0.844 on these rooms (0.960 / 0.864 / 0.849 on 50)."""
+    1,000,000; training used seeds 0-799). Measured when it was shipped: mAP@0.25 0.941,
+    mAP@0.5 0.882, layout F1 0.831 on these rooms (0.951 / 0.866 / 0.851 on 50)."""
     from eval.scenes import SyntheticScenes
     from tun3d.predict import DEMO_CHECKPOINT
     if not os.path.isfile(DEMO_CHECKPOINT):

@@ -266,13 +266,30 @@ def test_autocast(scene, device):
     assert pred["boxes"].dtype == torch.float32 and pred["boxes"].device.type == device.type
 
 
-# fp16 / bf16 against fp32 with the shipped model: the tolerances of the low-precision promise
-# (measured on 2 held-out rooms with the demo model shipped 2026-12-14, CPU: box IoU >= 0.964 / 0.995,
-# score 0.007 / 0.0008, wall corners 13.5 / 3.7 mm, wall score 0.0026 / 0.0003 for bf16 / fp16)
+# fp16 / bf16 against fp32 with the shipped model: the tolerances of the low-precision promise.
+# Precision is checked where it lives, on every confident candidate of the heads (decoded box and
+# class scores of each location, decoded quad and score of each wall location, before NMS). The
+# final boxes are only checked to be the same objects: two candidates of one object whose fp32
+# scores differ by less than the bf16 error swap places in NMS, and the kept box then changes by
+# the gap between them (a door of room 1,000,000: scores 0.7917 / 0.7910, boxes IoU 0.70 apart).
+# Measured on 2 held-out rooms with the demo model shipped 2026-12-14 (second), CPU, bf16 / fp16:
+# candidate box IoU >= 0.951 / 0.993, score 0.006 / 0.0008, wall corners 25 / 2.4 mm, wall score
+# 0.0066 / 0.0010; final walls within 38 / 1.5 mm.
 LOW_PRECISION_TOLERANCE = {  # min box IoU, score, wall corner (m), wall score
     torch.bfloat16: (0.95, 0.02, 0.04, 0.01),
     torch.float16: (0.99, 0.005, 0.01, 0.002),
 }
+
+
+def _head_candidates(model, batch):
+    """Scene 0's decoded head outputs: boxes [N,6], class scores [N,C], wall quads [M,4,3] and
+    wall scores [M], all float32."""
+    from tun3d.model.boxes import decode_boxes
+    with torch.no_grad():
+        det, (wall_loc, _, wall_cls, wall_reg) = model._run(batch)
+    loc, _, reg, cls = model._scene_det(det, 0, model.config.datasets[0].name)
+    return (decode_boxes(loc.float(), reg.float()), cls.float().sigmoid(),
+            model.wall_param.decode_raw(wall_reg.float(), wall_loc.float()), wall_cls.float().sigmoid()[:, 0])
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["fp16", "bf16"])
@@ -285,18 +302,29 @@ def test_low_precision_predictions_match_fp32(device, dtype):
     min_iou, score_tol, corner_tol, wall_score_tol = LOW_PRECISION_TOLERANCE[dtype]
     for seed in (1_000_000, 1_000_001):  # held-out rooms
         points = torch.as_tensor(generate_scene(seed, max_points=40000)["points"], device=device)
+        batch = model._batch([{"points": points, "dataset": model.config.datasets[0].name}])
+        boxes, scores, quads, wall_scores = _head_candidates(model, batch)
+        with torch.autocast(device.type, dtype=dtype):
+            low_boxes, low_scores, low_quads, low_wall_scores = _head_candidates(model, batch)
+        # every candidate: scores within tolerance; confident ones: boxes and quads too
+        assert (scores - low_scores).abs().max() <= score_tol
+        assert (wall_scores - low_wall_scores).abs().max() <= wall_score_tol
+        conf = scores.max(1).values > 0.5
+        assert conf.sum() >= 20
+        assert box_iou(boxes[conf], low_boxes[conf]).diagonal().min() >= min_iou
+        conf = wall_scores > 0.5
+        assert conf.sum() >= 10
+        assert (quads[conf] - low_quads[conf]).abs().max() <= corner_tol
+
         with torch.no_grad():
             ref = model.predict(points)
             with torch.autocast(device.type, dtype=dtype):
                 low = model.predict(points)
-        # every confident fp32 box has a low-precision twin: same label, IoU, score
-        keep = ref["scores"] > 0.5
+        # every confident fp32 box is found in low precision too: same label, same object
+        keep = ref["scores"] > 0.5 + score_tol
         assert keep.sum() >= 10
-        iou = box_iou(ref["boxes"][keep], low["boxes"])
-        iou = iou * (ref["labels"][keep, None] == low["labels"][None])
-        best, twin = iou.max(1)
-        assert best.min() >= min_iou
-        assert (ref["scores"][keep] - low["scores"][twin]).abs().max() <= score_tol
+        iou = box_iou(ref["boxes"][keep], low["boxes"]) * (ref["labels"][keep, None] == low["labels"][None])
+        assert iou.max(1).values.min() >= 0.5
         # the same walls, each within the corner tolerance of its nearest low-precision wall
         assert low["walls"].shape == ref["walls"].shape and len(ref["walls"]) >= 4
         dist = (ref["walls"][:, None] - low["walls"][None]).abs().flatten(2).amax(-1)
