@@ -15,6 +15,7 @@ import time
 
 import torch
 
+from bench.timing import print_profile
 from kernels.sparse import SparseTensor
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
@@ -99,7 +100,8 @@ def main(argv=None):
         print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")
     print(f"{'predict':<12}{1e3 * statistics.median(totals):>12.1f}")
     if args.profile:
-        _profile(model, scene, device, args.profile)
+        with torch.no_grad():
+            print_profile(lambda: model.predict_batch([scene]), device, args.profile, "predict")
     if args.syncs and device.type == "cuda":
         _syncs(model, scene, device)
 
@@ -120,24 +122,6 @@ def _syncs(model, scene, device):
     print(f"host synchronisations in one predict: {sum(lines.values())}")
     for line, count in lines.most_common():
         print(f"{count:5d}  {line}")
-
-
-def _profile(model, scene, device, n):
-    """Print the torch profiler's top ops over ``n`` predicts and the runtime calls per predict."""
-    from torch.profiler import ProfilerActivity, profile
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    with torch.no_grad(), profile(activities=activities) as prof:
-        for _ in range(n):
-            model.predict_batch([scene])
-        _sync(device)
-    events = prof.key_averages()
-    sort = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
-    print(events.table(sort_by=sort, row_limit=25))
-    calls = {e.key: e.count for e in events}
-    for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
-                "cudaDeviceSynchronize"):
-        if key in calls:
-            print(f"{key}: {calls[key] / n:.0f} per predict")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import copy
 
 import torch
 
-from bench.timing import median_p90, times_ms
+from bench.timing import median_p90, print_profile, times_ms
 from kernels.sparse import SparseTensor
 from kernels.sparse import functional as sparse_functional
 from tun3d.data.synthetic import generate_scene
@@ -50,6 +50,10 @@ def main():
                    help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device, "
                         "training and inference convs alike (largest K x centres x channels run "
                         "on the padded layout; to tune it)")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="after the timings, profile N forwards and N training steps (surrogate loss) "
+                        "of ours and of the peer with the torch profiler: top ops, device vs wall "
+                        "time, launches and copies per call")
     args = p.parse_args()
     device = torch.device(args.device)
     if args.padded_max_elements is not None:
@@ -101,6 +105,7 @@ def main():
                 peer_eval(to_spconv(one.coords, feats, 1))
         peer_fwd = timed(peer_forward, device, args.repeats)
     rows.append(("backbone+neck+heads forward, 1 scene", *ours_fwd, peer_fwd))
+    profiled = [("forward (ours)", fwd)] + ([("forward (spconv)", peer_forward)] if peer is not None else [])
 
     if not args.no_train:
         model.train()
@@ -135,6 +140,9 @@ def main():
             peer_mem = peak_memory(peer_step, device)
             peer_step_t = timed(peer_step, device, max(3, args.repeats // 3), warmup=2)
         rows.append((f"train step (net fwd+bwd+AdamW), batch {args.batch}", *surrogate, peer_step_t))
+        profiled.append(("train step (ours)", lambda: ours_step(False)))
+        if peer is not None:
+            profiled.append(("train step (spconv)", peer_step))
         rows.append((f"train step with TUN3D losses + assignment, batch {args.batch}",
                      *timed(lambda: ours_step(True), device, max(3, args.repeats // 3), warmup=2), None))
         print(f"peak memory of the train step: ours {mem:.0f} MiB, spconv {peer_mem:.0f} MiB")
@@ -144,6 +152,8 @@ def main():
         peer_s = f"{peer_t[0]:.2f}" if peer_t else "-"
         ratio = f"{peer_t[0] / med:.2f}x" if peer_t else "-"
         print(f"| {name} | {med:.2f} | {p90:.2f} | {peer_s} | {ratio} |")
+    for what, fn in profiled if args.profile else ():
+        print_profile(fn, device, args.profile, what)
 
 
 if __name__ == "__main__":

@@ -28,3 +28,33 @@ def times_ms(fn, device, repeats: int, warmup: int = 1) -> list:
 
 def median_p90(times: list) -> tuple:
     return statistics.median(times), float(np.percentile(times, 90))
+
+
+def print_profile(fn, device, n: int, what: str) -> None:
+    """Run ``fn`` ``n`` times under the torch profiler and print its top ops (by self device time
+    on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
+    synchronisation calls per call. ``what`` names one call in the printout."""
+    from torch.profiler import ProfilerActivity, profile
+    device = torch.device(device)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    with profile(activities=activities) as prof:
+        for _ in range(n):
+            fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+    wall_ms = (time.perf_counter() - start) * 1e3 / n
+    events = prof.key_averages()
+    sort = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    print(f"\ntorch profiler, {n} x {what}:")
+    print(events.table(sort_by=sort, row_limit=25))
+    if device.type == "cuda":
+        device_ms = sum(e.self_device_time_total for e in events) / 1e3 / n
+        print(f"device time {device_ms:.2f} ms per {what} against {wall_ms:.2f} ms wall (profiled)")
+    calls = {e.key: e.count for e in events}
+    for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
+                "cudaDeviceSynchronize"):
+        if key in calls:
+            print(f"{key}: {calls[key] / n:.0f} per {what}")
