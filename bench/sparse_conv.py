@@ -1,15 +1,16 @@
 """Time one 3x3x3 submanifold kernels.sparse conv on surface-like clouds, CPU and (if present) GPU.
 
     python -m bench.sparse_conv [--sizes 1e4 1e5 1e6] [--channels 64 128] [--devices cpu cuda]
-                                [--paths pairs padded] [--repeats 5] [--threads N]
+                                [--paths pairs padded gather tile] [--repeats 5] [--threads N]
 
 Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per voxel in 3x3x3.
 Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
 forward+backward given the cached map, fp32, fp16 and (CPU) bf16, for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
-GEMM each, inference only (its fwd+bwd column is the pair path's backward); the library picks by
-``functional.PADDED_MAX_ELEMENTS`` and ``functional.GATHER_MIN_FILL``). Peers measured in the same run:
+GEMM each, inference only (its fwd+bwd column is the pair path's backward); "tile": one Warp tile
+kernel per direction, ``kernels.sparse.tile_conv``, its weight gradient on the pair path; the library
+picks by ``functional.PADDED_MAX_ELEMENTS``, ``functional.GATHER_MIN_FILL`` and ``functional.TILE_CONV``). Peers measured in the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
 ``fwd/mm`` = forward time over one dense ``mm`` of the same FLOPs ([pairs, C] @ [C, C]), i.e. how
 far the gather/scatter is from GEMM-bound.
@@ -74,6 +75,7 @@ def bench_one(coords, channels, device, dtype, path, repeats):
     fill = 0.0 if path == "gather" else None
     spf.PADDED_MAX_ELEMENTS = {"cpu": (limit, limit), "cuda": (limit, limit)}
     spf.GATHER_MIN_FILL = {"cpu": fill, "cuda": fill}
+    spf.TILE_CONV = {"cpu": path == "tile", "cuda": path == "tile"}
     coords = coords.to(device)
     feats = torch.randn(coords.shape[0], channels, device=device, dtype=dtype)
     conv = sp.Conv3d(channels, channels, 3).to(device)
@@ -83,6 +85,8 @@ def bench_one(coords, channels, device, dtype, path, repeats):
         kernel_map = x.manager.submanifold_map(x.coord_key, 3)
         if path == "pairs":
             return kernel_map.pairs
+        if path == "tile":
+            return kernel_map.tile_nbr
         return kernel_map.padded if path == "padded" else kernel_map.out_table
 
     build()
@@ -121,7 +125,7 @@ def main():
     parser.add_argument("--devices", nargs="+",
                         default=["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     parser.add_argument("--paths", nargs="+", default=["pairs", "padded"],
-                        choices=["pairs", "padded", "gather"])
+                        choices=["pairs", "padded", "gather", "tile"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float16", "bfloat16"],

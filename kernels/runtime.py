@@ -133,12 +133,14 @@ def _stream_for(device: torch.device):
     return stream
 
 
-def launch(kernel, dim, inputs: Sequence, device: torch.device | str) -> None:
+def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
+           block_dim: int | None = None) -> None:
     """Launch a Warp kernel on torch's current stream of ``device``.
 
     ``inputs`` may mix torch tensors (viewed zero-copy with their natural Warp dtype, which must be
     the parameter's dtype and ndim: checked), Warp arrays and scalars. Tensors go to non-generic
-    kernels as Warp's low-level array descriptors, to generic ones as ``wp.array`` views.
+    kernels as Warp's low-level array descriptors, to generic ones as ``wp.array`` views. With
+    ``block_dim``, a tiled launch: ``dim`` blocks of ``block_dim`` threads (one thread on CPU).
     """
     wp = warp()
     device = torch.device(device)
@@ -151,7 +153,11 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str) -> None:
     else:
         args = [_descriptor(kernel, param, a, device) if isinstance(a, torch.Tensor) else a
                 for param, a in zip(params, inputs)]
-    wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=_stream_for(device))
+    if block_dim is None:
+        wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=_stream_for(device))
+    else:
+        wp.launch_tiled(kernel, dim=dim, inputs=args, device=warp_device(device),
+                        stream=_stream_for(device), block_dim=block_dim)
 
 
 # --------------------------------------------------------------------------------------------

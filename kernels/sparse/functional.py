@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 
 from ..runtime import check_tensor
+from . import tile_conv
 from .kmap import KernelMap
 from .tensor import SparseTensor
 
@@ -48,17 +49,26 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # 200 steps at lr 1e-2 turn last-bit differences into a different wall solution).
 GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 
+# Tile layout (per device type): one implicit-GEMM Warp kernel per conv direction
+# (:mod:`kernels.sparse.tile_conv`; the weight gradient stays on the pair path). Experimental: off
+# until a GPU run measures it (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-conv``).
+TILE_CONV = {"cuda": False, "cpu": False}
+
 # elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
 # stays in cache between its gather and its GEMM
 _GATHER_BLOCK_ELEMENTS = 1 << 19
 
 
-def _layout(kernel_map: KernelMap, channels: int, needs_grad: bool) -> str:
-    """"pairs", "padded" or "gather" for one conv through ``kernel_map``; "gather" only when
-    no gradient is needed."""
+def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
+            needs_grad: bool) -> str:
+    """"pairs", "padded", "gather" or "tile" for one conv through ``kernel_map``; "gather" only
+    when no gradient is needed."""
     if kernel_map.nbr is None:
         return "pairs"  # the identity map: one plain GEMM
     device_type = kernel_map.device.type
+    if TILE_CONV.get(device_type) and tile_conv.supports(c_in, c_out, dtype):
+        return "tile"
+    channels = max(c_in, c_out)
     fill = GATHER_MIN_FILL.get(device_type)
     if fill is not None and not needs_grad and kernel_map.n_out and kernel_map.n_in:
         if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
@@ -175,6 +185,19 @@ def _padded_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     return (feats.t() @ _padded_gather(grad_out, idx)).view(c_in, k, c_out).permute(1, 0, 2)
 
 
+# ---- tile layout (``KernelMap.tile_nbr``)
+
+def _tile_conv(src: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap, forward: bool) -> torch.Tensor:
+    """Forward (in -> out with W) or input gradient (out -> in with W^T) on the tile kernels: a
+    gather onto the map's centres, a scatter onto their partners."""
+    if not forward:
+        w = w.transpose(1, 2)
+    n_dst = kernel_map.n_out if forward else kernel_map.n_in
+    onto_centres = kernel_map.centre_is_out == forward
+    run = tile_conv.gather_conv if onto_centres else tile_conv.scatter_conv
+    return run(src, w.contiguous(), kernel_map.tile_nbr, n_dst)
+
+
 # ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
 
 def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
@@ -208,6 +231,8 @@ class _SparseConvFunction(torch.autograd.Function):
                 out = _gather_mm(feats, w, kernel_map)
             elif layout == "padded":
                 out = _padded_forward(feats, w, kernel_map)
+            elif layout == "tile":
+                out = _tile_conv(feats, w, kernel_map, forward=True)
             else:
                 out = _pairs_forward(feats, w, kernel_map, transpose=False)
         ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
@@ -222,8 +247,12 @@ class _SparseConvFunction(torch.autograd.Function):
         grad_feats = grad_w = None
         with torch.autocast(grad_out.device.type, enabled=False):
             if ctx.needs_input_grad[0]:
-                grad_feats = (_padded_input_grad(grad_out, w, kernel_map) if layout == "padded"
-                              else _pairs_forward(grad_out, w, kernel_map, transpose=True))
+                if layout == "padded":
+                    grad_feats = _padded_input_grad(grad_out, w, kernel_map)
+                elif layout == "tile":
+                    grad_feats = _tile_conv(grad_out, w, kernel_map, forward=False)
+                else:
+                    grad_feats = _pairs_forward(grad_out, w, kernel_map, transpose=True)
             if ctx.needs_input_grad[1]:
                 grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if layout == "padded"
                           else _pairs_weight_grad(feats, grad_out, w, kernel_map))
@@ -261,7 +290,7 @@ def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
            out_key: int) -> SparseTensor:
     feats = x.feats.to(_compute_dtype(x.feats))
     needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
-    layout = _layout(kernel_map, max(weight.shape[1], weight.shape[2]), needs_grad)
+    layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
     out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)

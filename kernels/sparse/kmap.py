@@ -14,6 +14,7 @@ import functools
 import torch
 
 from .hashing import HashTable, check_coordinate_range, pack, unpack
+from .tile_conv import TILE_ROWS
 
 
 class KernelMap:
@@ -24,7 +25,8 @@ class KernelMap:
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded` and :attr:`out_table`.
+    Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded`, :attr:`out_table` and
+    :attr:`tile_nbr`.
     """
 
     def __init__(self, nbr: torch.Tensor | None, centre_is_out: bool, identity: int | None,
@@ -38,6 +40,7 @@ class KernelMap:
         self._pairs = None
         self._padded = None
         self._out_table = None
+        self._tile_nbr = None
         self._n_pairs = None
 
     @property
@@ -94,6 +97,15 @@ class KernelMap:
             table[self.nbr[k, m].long() * self.volume + k] = m
             self._out_table = table.view(self.n_out, self.volume)
         return self._out_table
+
+    @property
+    def tile_nbr(self) -> torch.Tensor:
+        """int32 [K, M']: ``nbr`` with -1 columns appended up to whole blocks of ``TILE_ROWS``
+        centres, the table of the tile kernels (:mod:`kernels.sparse.tile_conv`)."""
+        if self._tile_nbr is None:
+            pad = -self.nbr.shape[1] % TILE_ROWS
+            self._tile_nbr = torch.cat([self.nbr, self.nbr.new_full((self.volume, pad), -1)], 1)
+        return self._tile_nbr
 
     def all_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every pair including the identity offset's: (in_idx, out_idx) int64."""

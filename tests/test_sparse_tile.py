@@ -1,0 +1,108 @@
+"""The tile layout (kernels.sparse.tile_conv, one implicit-GEMM Warp kernel per conv direction)
+against the pair layout: forward, input and weight gradients of every conv kind, low precision,
+and when the layout is (not) chosen."""
+import pytest
+import torch
+
+import kernels.sparse as sp
+import kernels.sparse.functional as spf
+from kernels.sparse import tile_conv
+
+
+def _voxels(device, channels, seed=0):
+    """~1000 voxels of 2 batch items on a 12^3 grid at tensor stride 2: 16 whole tile blocks
+    and a partial one."""
+    gen = torch.Generator().manual_seed(seed)
+    coords = (torch.rand(2, 12, 12, 12, generator=gen) < 0.3).nonzero().int()
+    coords[:, 1:] *= 2
+    feats = torch.randn(len(coords), channels, generator=gen)
+    return sp.SparseTensor(feats.to(device), coords.to(device), 2)
+
+
+def _conv_of(kind, x):
+    """(input, kernel size, fn(input, weight) -> SparseTensor) of one conv kind on x's voxels."""
+    if kind == "submanifold":
+        return x, 3, lambda a, w: sp.conv(a, w, 3)
+    if kind == "strided2":
+        return x, 2, lambda a, w: sp.conv(a, w, 2, stride=2)
+    if kind == "strided3":
+        return x, 3, lambda a, w: sp.conv(a, w, 3, stride=2)
+    if kind == "transposed":  # from x's stride-4 downsampling back onto x's voxels
+        coarse = sp.max_pool(x, 2, 2)
+        return coarse, 3, lambda a, w: sp.conv_transpose(a, w, 3, 2, target=x)
+    return x, 2, lambda a, w: sp.conv_transpose(a, w, 2, 2, generative=True)
+
+
+def _run(x, weight, fn, tile, monkeypatch):
+    """Output and the gradients of a fixed linear loss, with the tile layout on or off."""
+    monkeypatch.setitem(spf.TILE_CONV, x.device.type, tile)
+    feats = x.feats.clone().requires_grad_(True)
+    w = weight.clone().requires_grad_(True)
+    out = fn(x.replace(feats), w).feats
+    probe = torch.linspace(-1, 1, out.numel(), device=out.device).view_as(out)
+    (out * probe).sum().backward()
+    return out.detach(), feats.grad, w.grad
+
+
+@pytest.mark.parametrize("kind", ["submanifold", "strided2", "strided3", "transposed", "generative"])
+def test_tile_layout_matches_pairs(device, kind, monkeypatch):
+    monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": (0, 0), "cuda": (0, 0)})
+    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": None, "cuda": None})
+    x, k, fn = _conv_of(kind, _voxels(device, 8))
+    weight = torch.randn(k ** 3, 8, 5, generator=torch.Generator().manual_seed(1)).to(device)
+    tile = _run(x, weight, fn, True, monkeypatch)
+    pairs = _run(x, weight, fn, False, monkeypatch)
+    assert tile[0].shape == pairs[0].shape and tile[0].shape[0] > tile_conv.TILE_ROWS
+    for got, want in zip(tile, pairs):  # fp32 sums of up to 27 x 8 products, another order
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_tile_layout_low_precision(device, dtype, monkeypatch):
+    x = _voxels(device, 16, seed=2)
+    weight = torch.randn(27, 16, 8, generator=torch.Generator().manual_seed(3)).to(device) / 8
+    ref = sp.conv(x, weight, 3).feats
+    monkeypatch.setitem(spf.TILE_CONV, device.type, True)
+    with torch.no_grad():
+        low = sp.conv(x.replace(x.feats.to(dtype)), weight, 3).feats
+    assert low.dtype == dtype
+    # fp32 accumulation: only the inputs' and the output's rounding (bf16 eps 7.8e-3, fp16 9.8e-4)
+    tol = 2e-2 if dtype == torch.bfloat16 else 3e-3
+    assert (low.float() - ref).abs().max() <= tol * ref.abs().max()
+
+
+def test_tile_layout_is_chosen_only_where_it_applies(device, monkeypatch):
+    x = _voxels(device, 4)
+    kmap = x.manager.submanifold_map(x.coord_key, 3)
+    monkeypatch.setitem(spf.TILE_CONV, device.type, True)
+    assert spf._layout(kmap, 4, 8, torch.float32, True) == "tile"
+    assert spf._layout(kmap, 4, 8, torch.float16, False) == "tile"
+    assert spf._layout(kmap, 4, tile_conv.MAX_CHANNELS + 1, torch.float32, True) != "tile"
+    assert spf._layout(kmap, 4, 8, torch.float64, True) != "tile"
+    identity = x.manager.submanifold_map(x.coord_key, 1)
+    assert spf._layout(identity, 4, 8, torch.float32, True) == "pairs"
+    monkeypatch.setitem(spf.TILE_CONV, device.type, False)
+    assert spf._layout(kmap, 4, 8, torch.float32, True) != "tile"
+
+
+def test_tile_nbr_pads_whole_blocks_with_misses(device):
+    x = _voxels(device, 4)
+    kmap = x.manager.submanifold_map(x.coord_key, 3)
+    table = kmap.tile_nbr
+    assert table.dtype == torch.int32 and table.shape[0] == 27
+    assert table.shape[1] % tile_conv.TILE_ROWS == 0
+    assert 0 < table.shape[1] - kmap.n_out < tile_conv.TILE_ROWS  # ~1000 voxels: a partial block
+    assert torch.equal(table[:, :kmap.n_out], kmap.nbr)
+    assert bool((table[:, kmap.n_out:] == -1).all())
+    assert kmap.tile_nbr is table  # built once
+
+
+def test_tile_kernels_reject_what_they_cannot_run(device):
+    nbr = torch.full((27, tile_conv.TILE_ROWS), -1, dtype=torch.int32, device=device)
+    src = torch.zeros(3, 4, device=device)
+    with pytest.raises(ValueError, match="channels"):
+        tile_conv.gather_conv(src.double(), torch.zeros(27, 4, 4, dtype=torch.float64, device=device), nbr, 3)
+    with pytest.raises(ValueError, match="whole blocks"):
+        tile_conv.gather_conv(src, torch.zeros(27, 4, 4, device=device), nbr[:, :5], 3)
+    with pytest.raises(ValueError, match="must match"):
+        tile_conv.scatter_conv(src, torch.zeros(27, 4, 4, dtype=torch.float16, device=device), nbr, 3)
