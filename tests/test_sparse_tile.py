@@ -11,7 +11,7 @@ from kernels.sparse import tile_conv
 
 def _voxels(device, channels, seed=0):
     """~1000 voxels of 2 batch items on a 12^3 grid at tensor stride 2: 16 whole tile blocks
-    and a partial one."""
+    and a partial one (two weight-gradient chunks)."""
     gen = torch.Generator().manual_seed(seed)
     coords = (torch.rand(2, 12, 12, 12, generator=gen) < 0.3).nonzero().int()
     coords[:, 1:] *= 2
@@ -61,14 +61,14 @@ def test_tile_layout_matches_pairs(device, kind, monkeypatch):
 def test_tile_layout_low_precision(device, dtype, monkeypatch):
     x = _voxels(device, 16, seed=2)
     weight = torch.randn(27, 16, 8, generator=torch.Generator().manual_seed(3)).to(device) / 8
-    ref = sp.conv(x, weight, 3).feats
-    monkeypatch.setitem(spf.TILE_CONV, device.type, True)
-    with torch.no_grad():
-        low = sp.conv(x.replace(x.feats.to(dtype)), weight, 3).feats
-    assert low.dtype == dtype
-    # fp32 accumulation: only the inputs' and the output's rounding (bf16 eps 7.8e-3, fp16 9.8e-4)
+    fn = lambda a, w: sp.conv(a, w, 3)
+    ref = _run(x, weight, fn, False, monkeypatch)
+    low = _run(x.replace(x.feats.to(dtype)), weight.to(dtype), fn, True, monkeypatch)
+    assert low[0].dtype == dtype
+    # fp32 accumulation: only the inputs' and the outputs' rounding (bf16 eps 7.8e-3, fp16 9.8e-4)
     tol = 2e-2 if dtype == torch.bfloat16 else 3e-3
-    assert (low.float() - ref).abs().max() <= tol * ref.abs().max()
+    for got, want in zip(low, ref):  # output, input gradient, weight gradient
+        assert (got.float() - want).abs().max() <= tol * want.abs().max()
 
 
 def test_tile_layout_is_chosen_only_where_it_applies(device, monkeypatch):
@@ -106,3 +106,5 @@ def test_tile_kernels_reject_what_they_cannot_run(device):
         tile_conv.gather_conv(src, torch.zeros(27, 4, 4, device=device), nbr[:, :5], 3)
     with pytest.raises(ValueError, match="must match"):
         tile_conv.scatter_conv(src, torch.zeros(27, 4, 4, dtype=torch.float16, device=device), nbr, 3)
+    with pytest.raises(ValueError, match="must match"):
+        tile_conv.weight_grad(src, src.half(), nbr, True)

@@ -49,8 +49,8 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # 200 steps at lr 1e-2 turn last-bit differences into a different wall solution).
 GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 
-# Tile layout (per device type): one implicit-GEMM Warp kernel per conv direction
-# (:mod:`kernels.sparse.tile_conv`; the weight gradient stays on the pair path). Experimental: off
+# Tile layout (per device type): one implicit-GEMM Warp kernel per conv direction and one for the
+# weight gradient (:mod:`kernels.sparse.tile_conv`). Experimental: off
 # until a GPU run measures it (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-conv``).
 TILE_CONV = {"cuda": False, "cpu": False}
 
@@ -254,8 +254,13 @@ class _SparseConvFunction(torch.autograd.Function):
                 else:
                     grad_feats = _pairs_forward(grad_out, w, kernel_map, transpose=True)
             if ctx.needs_input_grad[1]:
-                grad_w = (_padded_weight_grad(feats, grad_out, w, kernel_map) if layout == "padded"
-                          else _pairs_weight_grad(feats, grad_out, w, kernel_map))
+                if layout == "padded":
+                    grad_w = _padded_weight_grad(feats, grad_out, w, kernel_map)
+                elif layout == "tile":
+                    grad_w = tile_conv.weight_grad(feats, grad_out, kernel_map.tile_nbr,
+                                                   kernel_map.centre_is_out)
+                else:
+                    grad_w = _pairs_weight_grad(feats, grad_out, w, kernel_map)
                 grad_w = grad_w.to(ctx.weight_dtype)
         return grad_feats, grad_w, None, None
 

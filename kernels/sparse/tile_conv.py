@@ -7,7 +7,9 @@ that offset's weight on the block's tile cores (``wp.tile_matmul``), accumulatin
 - :func:`gather_conv`: ``dst[m] = sum_k src[nbr[k, m]] @ W[k]``, one store per block, no scatter
   (a conv's forward, a transposed conv's input gradient);
 - :func:`scatter_conv`: ``dst[nbr[k, m]] += src[m] @ W[k]`` through atomic adds (a transposed
-  conv's forward, a conv's input gradient).
+  conv's forward, a conv's input gradient);
+- :func:`weight_grad`: ``grad_W[k] = sum in_rows^T @ grad_rows`` over the pairs of offset k, one
+  partial sum per chunk of blocks, added atomically.
 
 Neither the gathered rows nor the per-offset products are written to memory, unlike the pair
 path of :mod:`kernels.sparse.functional` (gather, one ``mm`` per offset, ``index_add_``).
@@ -26,6 +28,7 @@ from ..runtime import launch
 TILE_ROWS = 64        # centres per block
 BLOCK_THREADS = 128   # threads per block on CUDA (CPU runs a block on one thread)
 MAX_CHANNELS = 128    # the block's tiles (rows x C_in, C_in x C_out, rows x C_out) stay in shared memory
+BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before its atomic add
 
 _WARP_DTYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
@@ -66,20 +69,55 @@ def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dty
     return scatter_add if scatter else gather
 
 
-def _check(src: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor) -> None:
-    if not supports(weight.shape[1], weight.shape[2], src.dtype):
+@functools.cache
+def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch.dtype):
+    """The weight-gradient tile kernel: block (k, chunk) sums ``in_rows^T @ grad_rows`` over the
+    ``BLOCKS_PER_CHUNK`` blocks of centres of its chunk, then adds the sum to ``grad_w[k]``
+    atomically. The inputs are gathered through nbr when the centres are the outputs
+    (``gather_inputs``), else the output gradients are."""
+    t = _WARP_DTYPES[dtype]
+    rows, chunk_blocks = TILE_ROWS, BLOCKS_PER_CHUNK
+
+    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    def weight_grad(feats: wp.array2d(dtype=t), grad_out: wp.array2d(dtype=t),
+                    nbr: wp.array2d(dtype=wp.int32), n_blocks: int, grad_w: wp.array3d(dtype=wp.float32)):
+        k, chunk = wp.tid()
+        acc = wp.tile_zeros(shape=(c_in, c_out), dtype=wp.float32)
+        for j in range(chunk_blocks):
+            block = chunk * chunk_blocks + j
+            if block < n_blocks:
+                idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
+                if wp.static(gather_inputs):
+                    ins = wp.tile_load_indexed(feats, indices=idx, shape=(rows, c_in), offset=(0, 0), axis=0)
+                    grads = wp.tile_load(grad_out, shape=(rows, c_out), offset=(block * rows, 0))
+                else:
+                    ins = wp.tile_load(feats, shape=(rows, c_in), offset=(block * rows, 0))
+                    grads = wp.tile_load_indexed(grad_out, indices=idx, shape=(rows, c_out), offset=(0, 0), axis=0)
+                wp.tile_matmul(wp.tile_transpose(ins), grads, acc)
+        wp.tile_atomic_add(grad_w[k], acc)
+
+    return weight_grad
+
+
+def _check(dtype: torch.dtype, other_dtype: torch.dtype, c_in: int, c_out: int, volume: int,
+           nbr: torch.Tensor) -> None:
+    """Raise ValueError unless the tile kernels take this conv (other_dtype: the weight's or the
+    output gradient's, which must match the feats')."""
+    if not supports(c_in, c_out, dtype):
         raise ValueError(f"tile conv takes up to {MAX_CHANNELS} channels in fp32/fp16/bf16, got "
-                         f"{weight.shape[1]}->{weight.shape[2]} in {src.dtype}")
-    if nbr.shape[1] % TILE_ROWS or nbr.shape[0] != weight.shape[0] or src.dtype != weight.dtype:
-        raise ValueError(f"tile conv: nbr {tuple(nbr.shape)} must have {weight.shape[0]} rows and "
-                         f"whole blocks of {TILE_ROWS}; weight {weight.dtype} must match src {src.dtype}")
+                         f"{c_in}->{c_out} in {dtype}")
+    if nbr.shape[1] % TILE_ROWS or nbr.shape[0] != volume:
+        raise ValueError(f"tile conv: nbr {tuple(nbr.shape)} must have {volume} rows and whole "
+                         f"blocks of {TILE_ROWS} columns")
+    if other_dtype != dtype:
+        raise ValueError(f"tile conv: {other_dtype} must match the feats' {dtype}")
 
 
 def gather_conv(src: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor, n_centres: int) -> torch.Tensor:
     """[n_centres, C_dst]: ``dst[m] = sum_k src[nbr[k, m]] @ weight[k]``.
 
     src [N, C_src], weight [K, C_src, C_dst] (same dtype), nbr int32 [K, M'] (``tile_nbr``)."""
-    _check(src, weight, nbr)
+    _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], nbr)
     dst = src.new_empty(nbr.shape[1], weight.shape[2])
     kernel = _kernel(False, weight.shape[0], weight.shape[1], weight.shape[2], src.dtype)
     launch(kernel, nbr.shape[1] // TILE_ROWS, [src.contiguous(), weight.contiguous(), nbr, dst],
@@ -89,12 +127,25 @@ def gather_conv(src: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor, n_ce
 
 def scatter_conv(src: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor, n_dst: int) -> torch.Tensor:
     """[n_dst, C_dst] in src's dtype: ``dst[nbr[k, m]] += src[m] @ weight[k]`` over the centres m
-    (src [M, C_src] with M <= M'), accumulated in fp32."""
-    _check(src, weight, nbr)
-    if src.shape[0] != nbr.shape[1]:  # whole blocks of centre rows, the padding rows zero
-        src = torch.cat([src, src.new_zeros(nbr.shape[1] - src.shape[0], src.shape[1])])
+    (src [M, C_src] with M <= M': the last block's rows past M load as zeros), accumulated in fp32."""
+    _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], nbr)
     dst = torch.zeros(n_dst, weight.shape[2], dtype=torch.float32, device=src.device)
     kernel = _kernel(True, weight.shape[0], weight.shape[1], weight.shape[2], src.dtype)
     launch(kernel, nbr.shape[1] // TILE_ROWS, [src.contiguous(), weight.contiguous(), nbr, dst],
            src.device, block_dim=BLOCK_THREADS)
     return dst.to(src.dtype)
+
+
+def weight_grad(feats: torch.Tensor, grad_out: torch.Tensor, nbr: torch.Tensor,
+                centre_is_out: bool) -> torch.Tensor:
+    """float32 [K, C_in, C_out]: ``sum over pairs (i, o) of offset k of feats[i]^T grad_out[o]``,
+    the pairs read from nbr [K, M'] (``tile_nbr``; centres o when ``centre_is_out``, else i)."""
+    _check(feats.dtype, grad_out.dtype, feats.shape[1], grad_out.shape[1], nbr.shape[0], nbr)
+    grad_w = torch.zeros(nbr.shape[0], feats.shape[1], grad_out.shape[1], dtype=torch.float32,
+                         device=feats.device)
+    n_blocks = nbr.shape[1] // TILE_ROWS
+    kernel = _weight_grad_kernel(centre_is_out, feats.shape[1], grad_out.shape[1], feats.dtype)
+    launch(kernel, (nbr.shape[0], -(-n_blocks // BLOCKS_PER_CHUNK)),
+           [feats.contiguous(), grad_out.contiguous(), nbr, n_blocks, grad_w], feats.device,
+           block_dim=BLOCK_THREADS)
+    return grad_w
