@@ -9,7 +9,7 @@ forward+backward given the cached map, fp32, fp16 and (CPU) bf16, for each featu
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
 GEMM each, inference only (its fwd+bwd column is the pair path's backward); "tile": one Warp tile
-kernel per direction, ``kernels.sparse.tile_conv``, its weight gradient on the pair path; the library
+kernel per direction and one for the weight gradient, ``kernels.sparse.tile_conv``; the library
 picks by ``functional.PADDED_MAX_ELEMENTS``, ``functional.GATHER_MIN_FILL`` and ``functional.TILE_CONV``). Peers measured in the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
 ``fwd/mm`` = forward time over one dense ``mm`` of the same FLOPs ([pairs, C] @ [C, C]), i.e. how
