@@ -219,6 +219,24 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> t
     return out
 
 
+def _tile_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
+    return tile_conv.weight_grad(feats, grad_out, kernel_map.tile_nbr, kernel_map.centre_is_out)
+
+
+# per layout: forward (feats, w, map), input gradient (grad_out, w, map) and weight gradient
+# (feats, grad_out, w, map); the gather layout runs only where no gradient is needed
+_LAYOUT_FUNCTIONS = {
+    "pairs": (lambda feats, w, m: _pairs_forward(feats, w, m, transpose=False),
+              lambda grad_out, w, m: _pairs_forward(grad_out, w, m, transpose=True),
+              _pairs_weight_grad),
+    "padded": (_padded_forward, _padded_input_grad, _padded_weight_grad),
+    "gather": (_gather_mm, None, None),
+    "tile": (lambda feats, w, m: _tile_conv(feats, w, m, forward=True),
+             lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
+             _tile_weight_grad),
+}
+
+
 class _SparseConvFunction(torch.autograd.Function):
     """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map, in
     ``layout`` (see :func:`_layout`)."""
@@ -227,14 +245,7 @@ class _SparseConvFunction(torch.autograd.Function):
     def forward(ctx, feats, weight, kernel_map, layout):
         with torch.autocast(feats.device.type, enabled=False):
             w = weight.to(feats.dtype)
-            if layout == "gather":
-                out = _gather_mm(feats, w, kernel_map)
-            elif layout == "padded":
-                out = _padded_forward(feats, w, kernel_map)
-            elif layout == "tile":
-                out = _tile_conv(feats, w, kernel_map, forward=True)
-            else:
-                out = _pairs_forward(feats, w, kernel_map, transpose=False)
+            out = _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map)
         ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
         ctx.save_for_backward(feats, w)
         return out
@@ -242,26 +253,14 @@ class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         feats, w = ctx.saved_tensors
-        kernel_map, layout = ctx.kernel_map, ctx.layout
+        _, input_grad, weight_grad = _LAYOUT_FUNCTIONS[ctx.layout]
         grad_out = grad_out.to(feats.dtype).contiguous()
         grad_feats = grad_w = None
         with torch.autocast(grad_out.device.type, enabled=False):
             if ctx.needs_input_grad[0]:
-                if layout == "padded":
-                    grad_feats = _padded_input_grad(grad_out, w, kernel_map)
-                elif layout == "tile":
-                    grad_feats = _tile_conv(grad_out, w, kernel_map, forward=False)
-                else:
-                    grad_feats = _pairs_forward(grad_out, w, kernel_map, transpose=True)
+                grad_feats = input_grad(grad_out, w, ctx.kernel_map)
             if ctx.needs_input_grad[1]:
-                if layout == "padded":
-                    grad_w = _padded_weight_grad(feats, grad_out, w, kernel_map)
-                elif layout == "tile":
-                    grad_w = tile_conv.weight_grad(feats, grad_out, kernel_map.tile_nbr,
-                                                   kernel_map.centre_is_out)
-                else:
-                    grad_w = _pairs_weight_grad(feats, grad_out, w, kernel_map)
-                grad_w = grad_w.to(ctx.weight_dtype)
+                grad_w = weight_grad(feats, grad_out, w, ctx.kernel_map).to(ctx.weight_dtype)
         return grad_feats, grad_w, None, None
 
 
