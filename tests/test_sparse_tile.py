@@ -57,6 +57,19 @@ def test_tile_layout_matches_pairs(device, kind, monkeypatch):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
 
 
+@pytest.mark.parametrize("kind", ["submanifold", "strided2"])
+def test_tile_layout_at_the_channel_limit(device, kind, monkeypatch):
+    """MAX_CHANNELS in and out: the block's tiles must fit its shared memory (on CPU Warp's 256 KiB
+    tile arena, on CUDA the SM's), so no kernel may keep one set of tiles per offset."""
+    c = tile_conv.MAX_CHANNELS
+    x, k, fn = _conv_of(kind, _voxels(device, c, seed=4))
+    weight = torch.randn(k ** 3, c, c, generator=torch.Generator().manual_seed(5)).to(device) / c
+    tile = _run(x, weight, fn, True, monkeypatch)
+    pairs = _run(x, weight, fn, False, monkeypatch)
+    for got, want in zip(tile, pairs):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_tile_layout_low_precision(device, dtype, monkeypatch):
     x = _voxels(device, 16, seed=2)

@@ -32,6 +32,10 @@ BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before
 
 _WARP_DTYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
+# no adjoints (bf16 tile_matmul has none; autograd is torch's); loops stay loops: an unrolled loop
+# gives every iteration its own shared-memory tiles (27 offsets x 128 channels would not fit)
+_MODULE_OPTIONS = {"enable_backward": False, "max_unroll": 1}
+
 
 def supports(c_in: int, c_out: int, dtype: torch.dtype) -> bool:
     """Whether the tile kernels take a conv of these channels and dtype."""
@@ -44,7 +48,7 @@ def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dty
     t = _WARP_DTYPES[dtype]
     rows = TILE_ROWS
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def gather(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
                nbr: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=t)):
         block = wp.tid()
@@ -55,7 +59,7 @@ def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dty
             wp.tile_matmul(rows_k, wp.tile_load(weight[k], shape=(c_src, c_dst)), acc)
         wp.tile_store(dst, wp.tile_astype(acc, t), offset=(block * rows, 0))
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def scatter_add(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
                     nbr: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.float32)):
         block = wp.tid()
@@ -78,7 +82,7 @@ def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch
     t = _WARP_DTYPES[dtype]
     rows, chunk_blocks = TILE_ROWS, BLOCKS_PER_CHUNK
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def weight_grad(feats: wp.array2d(dtype=t), grad_out: wp.array2d(dtype=t),
                     nbr: wp.array2d(dtype=wp.int32), n_blocks: int, grad_w: wp.array3d(dtype=wp.float32)):
         k, chunk = wp.tid()
