@@ -50,9 +50,10 @@ def main():
                    help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device, "
                         "training and inference convs alike (largest K x centres x channels run "
                         "on the padded layout; to tune it)")
-    p.add_argument("--tile-conv", action="store_true",
-                   help="run our convs on the tile layout (kernels.sparse.tile_conv; "
-                        "functional.TILE_CONV, experimental)")
+    p.add_argument("--tile-min-fill", type=float, default=None, metavar="F",
+                   help="run our convs whose kernel maps fill at least F of their K x centres table "
+                        "on the tile layout (kernels.sparse.tile_conv, functional.TILE_MIN_FILL; "
+                        "experimental; 0: every conv it takes)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
@@ -61,11 +62,11 @@ def main():
     device = torch.device(args.device)
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
-    if args.tile_conv:
-        sparse_functional.TILE_CONV[device.type] = True
+    if args.tile_min_fill is not None:
+        sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
-          f"tile layout {'on' if sparse_functional.TILE_CONV.get(device.type) else 'off'}")
+          f"tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]

@@ -10,7 +10,7 @@ one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skippe
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
 GEMM each, inference only (its fwd+bwd column is the pair path's backward); "tile": one Warp tile
 kernel per direction and one for the weight gradient, ``kernels.sparse.tile_conv``; the library
-picks by ``functional.PADDED_MAX_ELEMENTS``, ``functional.GATHER_MIN_FILL`` and ``functional.TILE_CONV``). Peers measured in the same run:
+picks by ``functional.PADDED_MAX_ELEMENTS``, ``functional.GATHER_MIN_FILL`` and ``functional.TILE_MIN_FILL``). Peers measured in the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
 ``fwd/mm`` = forward time over one dense ``mm`` of the same FLOPs ([pairs, C] @ [C, C]), i.e. how
 far the gather/scatter is from GEMM-bound.
@@ -75,7 +75,8 @@ def bench_one(coords, channels, device, dtype, path, repeats):
     fill = 0.0 if path == "gather" else None
     spf.PADDED_MAX_ELEMENTS = {"cpu": (limit, limit), "cuda": (limit, limit)}
     spf.GATHER_MIN_FILL = {"cpu": fill, "cuda": fill}
-    spf.TILE_CONV = {"cpu": path == "tile", "cuda": path == "tile"}
+    tile_fill = 0.0 if path == "tile" else None
+    spf.TILE_MIN_FILL = {"cpu": tile_fill, "cuda": tile_fill}
     coords = coords.to(device)
     feats = torch.randn(coords.shape[0], channels, device=device, dtype=dtype)
     conv = sp.Conv3d(channels, channels, 3).to(device)

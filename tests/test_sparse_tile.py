@@ -35,7 +35,7 @@ def _conv_of(kind, x):
 
 def _run(x, weight, fn, tile, monkeypatch):
     """Output and the gradients of a fixed linear loss, with the tile layout on or off."""
-    monkeypatch.setitem(spf.TILE_CONV, x.device.type, tile)
+    monkeypatch.setitem(spf.TILE_MIN_FILL, x.device.type, 0.0 if tile else None)
     feats = x.feats.clone().requires_grad_(True)
     w = weight.clone().requires_grad_(True)
     out = fn(x.replace(feats), w).feats
@@ -87,14 +87,17 @@ def test_tile_layout_low_precision(device, dtype, monkeypatch):
 def test_tile_layout_is_chosen_only_where_it_applies(device, monkeypatch):
     x = _voxels(device, 4)
     kmap = x.manager.submanifold_map(x.coord_key, 3)
-    monkeypatch.setitem(spf.TILE_CONV, device.type, True)
+    fill = kmap.n_pairs / (kmap.volume * kmap.n_centres)
+    monkeypatch.setitem(spf.TILE_MIN_FILL, device.type, fill)
     assert spf._layout(kmap, 4, 8, torch.float32, True) == "tile"
     assert spf._layout(kmap, 4, 8, torch.float16, False) == "tile"
     assert spf._layout(kmap, 4, tile_conv.MAX_CHANNELS + 1, torch.float32, True) != "tile"
     assert spf._layout(kmap, 4, 8, torch.float64, True) != "tile"
     identity = x.manager.submanifold_map(x.coord_key, 1)
     assert spf._layout(identity, 4, 8, torch.float32, True) == "pairs"
-    monkeypatch.setitem(spf.TILE_CONV, device.type, False)
+    monkeypatch.setitem(spf.TILE_MIN_FILL, device.type, fill * 1.01)  # a sparser map than asked for
+    assert spf._layout(kmap, 4, 8, torch.float32, True) != "tile"
+    monkeypatch.setitem(spf.TILE_MIN_FILL, device.type, None)
     assert spf._layout(kmap, 4, 8, torch.float32, True) != "tile"
 
 

@@ -49,10 +49,14 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # 200 steps at lr 1e-2 turn last-bit differences into a different wall solution).
 GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 
-# Tile layout (per device type): one implicit-GEMM Warp kernel per conv direction and one for the
-# weight gradient (:mod:`kernels.sparse.tile_conv`). Experimental: off
-# until a GPU run measures it (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-conv``).
-TILE_CONV = {"cuda": False, "cpu": False}
+# Tile layout (per device type; None: never): one implicit-GEMM Warp kernel per conv direction and
+# one for the weight gradient (:mod:`kernels.sparse.tile_conv`), used when the pairs fill at least
+# this fraction of the map's K x centres table (its GEMMs multiply every entry, misses as zero
+# rows: a 100k-point room at 1 cm fills 0.06, at 2 cm 0.15; the count waits for the device once
+# per map). Experimental: off until a GPU run
+# measures it (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-min-fill F``); on
+# CPU, where Warp runs a block on one thread, it is 10-20x slower than the pair path.
+TILE_MIN_FILL = {"cuda": None, "cpu": None}
 
 # elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
 # stays in cache between its gather and its GEMM
@@ -66,8 +70,10 @@ def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
     if kernel_map.nbr is None:
         return "pairs"  # the identity map: one plain GEMM
     device_type = kernel_map.device.type
-    if TILE_CONV.get(device_type) and tile_conv.supports(c_in, c_out, dtype):
-        return "tile"
+    tile_fill = TILE_MIN_FILL.get(device_type)
+    if tile_fill is not None and tile_conv.supports(c_in, c_out, dtype) and kernel_map.n_centres:
+        if kernel_map.n_pairs >= tile_fill * kernel_map.volume * kernel_map.n_centres:
+            return "tile"
     channels = max(c_in, c_out)
     fill = GATHER_MIN_FILL.get(device_type)
     if fill is not None and not needs_grad and kernel_map.n_out and kernel_map.n_in:
