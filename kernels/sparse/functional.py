@@ -53,9 +53,9 @@ GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 # one for the weight gradient (:mod:`kernels.sparse.tile_conv`), used when the pairs fill at least
 # this fraction of the map's K x centres table (its GEMMs multiply every entry, misses as zero
 # rows: a 100k-point room at 1 cm fills 0.06, at 2 cm 0.15; the count waits for the device once
-# per map). Experimental: off until a GPU run
-# measures it (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-min-fill F``); on
-# CPU, where Warp runs a block on one thread, it is 10-20x slower than the pair path.
+# per map). Experimental: off until a GPU run measures it (``bench.sparse_conv --paths tile``,
+# ``bench.model_speed --tile-min-fill F``); on CPU, where Warp runs a block on one thread, it is
+# 10-20x slower than the pair path.
 TILE_MIN_FILL = {"cuda": None, "cpu": None}
 
 # elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
