@@ -28,7 +28,7 @@ def _sync(device):
 
 
 def _stages(model, scene, device):
-    """Wall time (s) of each stage of one eval forward."""
+    """Wall time (s) of each stage of one eval forward, the voxel counts, and the manager."""
     times, t = {}, time.perf_counter()
 
     def lap(name):
@@ -55,7 +55,8 @@ def _stages(model, scene, device):
     postprocess_detections(loc, reg, cls, model.config.test)
     postprocess_walls(wall_loc, wall_reg, wall_cls, model.wall_param, model.config.test)
     lap("decoding")
-    return times, [len(batch.coords)] + [len(s) for s in stages] + [len(lv) for lv in levels]
+    sizes = [len(batch.coords)] + [len(s) for s in stages] + [len(lv) for lv in levels]
+    return times, sizes, stages[0].manager
 
 
 def main(argv=None):
@@ -85,7 +86,7 @@ def main(argv=None):
     rows, totals = [], []
     with torch.no_grad():
         for i in range(args.repeats + 1):  # the first run compiles kernels and is dropped
-            times, sizes = _stages(model, scene, device)
+            times, sizes, manager = _stages(model, scene, device)
             _sync(device)
             t = time.perf_counter()
             model.predict_batch([scene])
@@ -95,6 +96,10 @@ def main(argv=None):
                 totals.append(time.perf_counter() - t)
     print("voxels: input {} | stages {} | head levels {}".format(
         sizes[0], " / ".join(map(str, sizes[1:5])), " / ".join(map(str, sizes[5:]))))
+    # how full each kernel map's K x centres table is (the tile layout's functional.TILE_MIN_FILL)
+    print("kernel maps, pairs / (K x centres):", ", ".join(
+        f"{name[0]} stride {manager.stride(name[1])} K{m.volume}: {m.n_pairs / (m.volume * m.n_centres):.2f}"
+        for name, m in manager.kernel_maps().items() if m.n_centres))
     print(f"{'stage':<12}{'median ms':>12}")
     for name in rows[0]:
         print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")

@@ -307,6 +307,9 @@ def test_kernel_map_cached_and_shared(device):
     misses = manager.misses
     c1(x), sp.Conv3d(3, 4, 3, stride=2).double().to(device)(x)
     assert manager.misses == misses
+    maps = manager.kernel_maps()  # the submanifold map and the two strided ones, nothing else
+    assert sorted(name[0] for name in maps) == ["strided", "strided", "sub"]
+    assert maps[("sub", x.coord_key, 3)] is kmap
 
 
 def test_state_dict_round_trip(device):

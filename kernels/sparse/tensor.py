@@ -100,6 +100,12 @@ class CoordinateManager:
             self.hits += 1
         return value
 
+    def kernel_maps(self) -> dict:
+        """The kernel maps built so far, by cache key: ``(kind, input set key, ...)`` with kind
+        "sub", "strided", "transposed" or "generative"."""
+        return {name: value for name, value in self._cache.items()
+                if isinstance(value, _kmap.KernelMap)}
+
     # ---- derived structures (all cached)
     def submanifold_map(self, key: int, kernel_size: int) -> _kmap.KernelMap:
         s = self._sets[key]
