@@ -2,7 +2,7 @@
 
 A block of ``TILE_ROWS`` centres of a kernel map (``KernelMap.tile_nbr``: [K, M'] partners, -1 for
 none, padded to whole blocks) walks the K offsets and multiplies each offset's partner rows by
-that offset's weight (``wp.tile_matmul``: cuBLASDx on tensor cores on CUDA), accumulating in fp32:
+that offset's weight (``wp.tile_matmul``, through cuBLASDx on CUDA), accumulating in fp32:
 
 - :func:`gather_conv`: ``dst[m] = sum_k src[nbr[k, m]] @ W[k]``, one store per block, no scatter
   (a conv's forward, a transposed conv's input gradient);
