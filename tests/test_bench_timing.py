@@ -1,0 +1,20 @@
+"""bench.timing: the wall-clock helpers and the profiler printout the bench scripts share."""
+import torch
+
+from bench.timing import median_p90, print_profile, times_ms
+
+
+def test_times_ms_runs_warmup_then_repeats():
+    calls = []
+    times = times_ms(lambda: calls.append(1), "cpu", repeats=4, warmup=2)
+    assert len(calls) == 6 and len(times) == 4 and all(t >= 0 for t in times)
+    med, p90 = median_p90([1.0, 2.0, 3.0, 4.0, 100.0])
+    assert med == 3.0 and 4.0 < p90 < 100.0
+
+
+def test_print_profile_names_the_call_and_its_ops(capsys):
+    x = torch.arange(1000.0)
+    print_profile(lambda: (x * 2).sum(), "cpu", 3, "doubling sum")
+    out = capsys.readouterr().out
+    assert "torch profiler, 3 x doubling sum:" in out
+    assert "aten::mul" in out and "aten::sum" in out
