@@ -1,5 +1,5 @@
-"""The tile layout (kernels.sparse.tile_conv, one implicit-GEMM Warp kernel per conv direction)
-against the pair layout: forward, input and weight gradients of every conv kind, low precision,
+"""The tile layout (kernels.sparse.tile_conv: implicit-GEMM Warp kernels for a conv and its
+gradients) against the pair layout: forward, input and weight gradients of every conv kind, low precision,
 and when the layout is (not) chosen."""
 import pytest
 import torch
@@ -44,17 +44,23 @@ def _run(x, weight, fn, tile, monkeypatch):
     return out.detach(), feats.grad, w.grad
 
 
-@pytest.mark.parametrize("kind", ["submanifold", "strided2", "strided3", "transposed", "generative"])
-def test_tile_layout_matches_pairs(device, kind, monkeypatch):
+def _assert_tile_matches_pairs(x, weight, fn, monkeypatch):
+    """Output, input and weight gradients of the tile layout equal the pair layout's (fp32 sums of
+    the same products in another order)."""
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": (0, 0), "cuda": (0, 0)})
     monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": None, "cuda": None})
-    x, k, fn = _conv_of(kind, _voxels(device, 8))
-    weight = torch.randn(k ** 3, 8, 5, generator=torch.Generator().manual_seed(1)).to(device)
     tile = _run(x, weight, fn, True, monkeypatch)
     pairs = _run(x, weight, fn, False, monkeypatch)
     assert tile[0].shape == pairs[0].shape and tile[0].shape[0] > tile_conv.TILE_ROWS
-    for got, want in zip(tile, pairs):  # fp32 sums of up to 27 x 8 products, another order
+    for got, want in zip(tile, pairs):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
+
+
+@pytest.mark.parametrize("kind", ["submanifold", "strided2", "strided3", "transposed", "generative"])
+def test_tile_layout_matches_pairs(device, kind, monkeypatch):
+    x, k, fn = _conv_of(kind, _voxels(device, 8))
+    weight = torch.randn(k ** 3, 8, 5, generator=torch.Generator().manual_seed(1)).to(device)
+    _assert_tile_matches_pairs(x, weight, fn, monkeypatch)
 
 
 @pytest.mark.parametrize("kind", ["submanifold", "strided2"])
@@ -64,10 +70,7 @@ def test_tile_layout_at_the_channel_limit(device, kind, monkeypatch):
     c = tile_conv.MAX_CHANNELS
     x, k, fn = _conv_of(kind, _voxels(device, c, seed=4))
     weight = torch.randn(k ** 3, c, c, generator=torch.Generator().manual_seed(5)).to(device) / c
-    tile = _run(x, weight, fn, True, monkeypatch)
-    pairs = _run(x, weight, fn, False, monkeypatch)
-    for got, want in zip(tile, pairs):
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
+    _assert_tile_matches_pairs(x, weight, fn, monkeypatch)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
