@@ -47,6 +47,18 @@ def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dty
     """The tile kernel of one direction, offset count, channel pair and dtype (compiled once)."""
     t = _WARP_DTYPES[dtype]
     rows = TILE_ROWS
+    if scatter:
+        @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
+        def scatter_add(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
+                        nbr: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.float32)):
+            block = wp.tid()
+            centre_rows = wp.tile_load(src, shape=(rows, c_src), offset=(block * rows, 0))
+            for k in range(volume):
+                idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
+                part = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
+                wp.tile_matmul(centre_rows, wp.tile_load(weight[k], shape=(c_src, c_dst)), part)
+                wp.tile_atomic_add_indexed(dst, indices=idx, t=part, offset=(0, 0), axis=0)
+        return scatter_add
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def gather(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
@@ -58,19 +70,7 @@ def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dty
             rows_k = wp.tile_load_indexed(src, indices=idx, shape=(rows, c_src), offset=(0, 0), axis=0)
             wp.tile_matmul(rows_k, wp.tile_load(weight[k], shape=(c_src, c_dst)), acc)
         wp.tile_store(dst, wp.tile_astype(acc, t), offset=(block * rows, 0))
-
-    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
-    def scatter_add(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
-                    nbr: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.float32)):
-        block = wp.tid()
-        centre_rows = wp.tile_load(src, shape=(rows, c_src), offset=(block * rows, 0))
-        for k in range(volume):
-            idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
-            part = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
-            wp.tile_matmul(centre_rows, wp.tile_load(weight[k], shape=(c_src, c_dst)), part)
-            wp.tile_atomic_add_indexed(dst, indices=idx, t=part, offset=(0, 0), axis=0)
-
-    return scatter_add if scatter else gather
+    return gather
 
 
 @functools.cache
