@@ -50,9 +50,11 @@ def cgroup_file(name: str) -> str | None:
 def cgroup_throttled_ms() -> float | None:
     """CPU time this process's cgroup has been throttled so far (ms); None without one."""
     text = cgroup_file("cpu.stat")
+    if text is None:
+        return None
     try:
         return int(dict(line.split() for line in text.splitlines())["throttled_usec"]) / 1e3
-    except (AttributeError, KeyError, ValueError):
+    except (KeyError, ValueError):
         return None
 
 
