@@ -96,10 +96,12 @@ def main(argv=None):
                 totals.append(time.perf_counter() - t)
     print("voxels: input {} | stages {} | head levels {}".format(
         sizes[0], " / ".join(map(str, sizes[1:5])), " / ".join(map(str, sizes[5:]))))
-    # how full each kernel map's K x centres table is (the tile layout's functional.TILE_MIN_FILL)
-    print("kernel maps, pairs / (K x centres):", ", ".join(
-        f"{name[0]} stride {manager.stride(name[1])} K{m.volume}: {m.n_pairs / (m.volume * m.n_centres):.2f}"
-        for name, m in manager.kernel_maps().items() if m.n_centres))
+    # how full each kernel map's K x centres table is, and the rows of its active tile blocks
+    # (the tile layout's functional.TILE_MIN_FILL compares the second)
+    print("kernel maps, pairs / (K x centres) | pairs / tile rows:", ", ".join(
+        f"{name[0]} stride {manager.stride(name[1])} K{m.volume}: "
+        f"{m.n_pairs / (m.volume * m.n_centres):.2f} | {m.tile_fill:.2f}"
+        for name, m in manager.kernel_maps().items() if m.n_centres and m.nbr is not None))
     print(f"{'stage':<12}{'median ms':>12}")
     for name in rows[0]:
         print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")

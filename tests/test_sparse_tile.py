@@ -63,6 +63,27 @@ def test_tile_layout_matches_pairs(device, kind, monkeypatch):
     _assert_tile_matches_pairs(x, weight, fn, monkeypatch)
 
 
+@pytest.mark.parametrize("kind", ["submanifold", "strided3", "transposed"])
+def test_tile_layout_skips_offsets_no_centre_of_a_block_has(device, kind, monkeypatch):
+    """A floor and a wall (planes of voxels): no block of centres has a partner off its plane, so
+    the kernels skip those (offset, block) GEMMs, and still equal the pair layout."""
+    grid = torch.stack(torch.meshgrid(torch.arange(36), torch.arange(36), indexing="ij"), -1).reshape(-1, 2)
+    zeros = torch.zeros(len(grid), 1, dtype=torch.int64)
+    floor = torch.cat([zeros, grid, zeros], 1)
+    wall = torch.cat([zeros, grid[:, :1], zeros + 40, grid[:, 1:]], 1)
+    coords = (torch.cat([floor, wall]) * torch.tensor([1, 2, 2, 2])).int()
+    feats = torch.randn(len(coords), 8, generator=torch.Generator().manual_seed(6))
+    x, k, fn = _conv_of(kind, sp.SparseTensor(feats.to(device), coords.to(device), 2))
+    weight = torch.randn(k ** 3, 8, 6, generator=torch.Generator().manual_seed(7)).to(device)
+    monkeypatch.setitem(spf.TILE_MIN_FILL, device.type, 0.0)
+    out = fn(x, weight)
+    kmap, = [m for m in x.manager.kernel_maps().values() if m.nbr is not None and m.volume == k ** 3]
+    skipped = 1 - kmap.tile.active.float().mean().item()
+    assert skipped > 0.3, skipped
+    assert out.feats.shape[0] > tile_conv.TILE_ROWS
+    _assert_tile_matches_pairs(x, weight, fn, monkeypatch)
+
+
 @pytest.mark.parametrize("kind", ["submanifold", "strided2"])
 def test_tile_layout_at_the_channel_limit(device, kind, monkeypatch):
     """MAX_CHANNELS in and out: the block's tiles must fit its shared memory (on CPU Warp's 256 KiB
@@ -90,7 +111,7 @@ def test_tile_layout_low_precision(device, dtype, monkeypatch):
 def test_tile_layout_is_chosen_only_where_it_applies(device, monkeypatch):
     x = _voxels(device, 4)
     kmap = x.manager.submanifold_map(x.coord_key, 3)
-    fill = kmap.n_pairs / (kmap.volume * kmap.n_centres)
+    fill = kmap.tile_fill
     monkeypatch.setitem(spf.TILE_MIN_FILL, device.type, fill)
     assert spf._layout(kmap, 4, 8, torch.float32, True) == "tile"
     assert spf._layout(kmap, 4, 8, torch.float16, False) == "tile"
@@ -104,26 +125,42 @@ def test_tile_layout_is_chosen_only_where_it_applies(device, monkeypatch):
     assert spf._layout(kmap, 4, 8, torch.float32, True) != "tile"
 
 
-def test_tile_nbr_pads_whole_blocks_with_misses(device):
+def test_tile_table_sorts_centres_by_their_offsets_in_whole_blocks(device):
     x = _voxels(device, 4)
     kmap = x.manager.submanifold_map(x.coord_key, 3)
-    table = kmap.tile_nbr
-    assert table.dtype == torch.int32 and table.shape[0] == 27
-    assert table.shape[1] % tile_conv.TILE_ROWS == 0
-    assert 0 < table.shape[1] - kmap.n_out < tile_conv.TILE_ROWS  # ~1000 voxels: a partial block
-    assert torch.equal(table[:, :kmap.n_out], kmap.nbr)
-    assert bool((table[:, kmap.n_out:] == -1).all())
-    assert kmap.tile_nbr is table  # built once
+    table = kmap.tile
+    rows = table.order.shape[0]
+    assert all(t.dtype == torch.int32 for t in table)
+    assert rows % tile_conv.TILE_ROWS == 0 and 0 < rows - kmap.n_out < tile_conv.TILE_ROWS
+    order = table.order[:kmap.n_out].long()
+    assert torch.equal(order.sort().values, torch.arange(kmap.n_out, device=device))  # a permutation
+    assert bool((table.order[kmap.n_out:] == -1).all())
+    assert torch.equal(table.nbr[:, :kmap.n_out], kmap.nbr[:, order])
+    assert bool((table.nbr[:, kmap.n_out:] == -1).all())
+    masks = ((table.nbr[:, :kmap.n_out] >= 0).long() << torch.arange(27, device=device).view(-1, 1)).sum(0)
+    assert bool((masks[1:] >= masks[:-1]).all())  # sorted by which offsets have a partner
+    blocks = table.nbr.view(27, -1, tile_conv.TILE_ROWS)
+    assert torch.equal(table.active, (blocks >= 0).any(2).int())
+    assert kmap.tile_fill == pytest.approx(kmap.n_pairs / (int(table.active.sum()) * tile_conv.TILE_ROWS))
+    assert kmap.tile is table  # built once
 
 
 def test_tile_kernels_reject_what_they_cannot_run(device):
-    nbr = torch.full((27, tile_conv.TILE_ROWS), -1, dtype=torch.int32, device=device)
+    r = tile_conv.TILE_ROWS
+    table = tile_conv.TileTable(torch.full((r,), -1, dtype=torch.int32, device=device),
+                                torch.full((27, r), -1, dtype=torch.int32, device=device),
+                                torch.ones(27, 1, dtype=torch.int32, device=device))
     src = torch.zeros(3, 4, device=device)
+    w = torch.zeros(27, 4, 4, device=device)
     with pytest.raises(ValueError, match="channels"):
-        tile_conv.gather_conv(src.double(), torch.zeros(27, 4, 4, dtype=torch.float64, device=device), nbr, 3)
+        tile_conv.gather_conv(src.double(), w.double(), table, 3)
     with pytest.raises(ValueError, match="whole blocks"):
-        tile_conv.gather_conv(src, torch.zeros(27, 4, 4, device=device), nbr[:, :5], 3)
+        tile_conv.gather_conv(src, w, table._replace(nbr=table.nbr[:, :5]), 3)
+    with pytest.raises(ValueError, match="active must be"):
+        tile_conv.gather_conv(src, w, table._replace(active=table.active[:5]), 3)
+    with pytest.raises(ValueError, match="must be int32"):
+        tile_conv.gather_conv(src, w, table._replace(active=table.active.long()), 3)
     with pytest.raises(ValueError, match="must match"):
-        tile_conv.scatter_conv(src, torch.zeros(27, 4, 4, dtype=torch.float16, device=device), nbr, 3)
+        tile_conv.scatter_conv(src, w.half(), table, 3)
     with pytest.raises(ValueError, match="must match"):
-        tile_conv.weight_grad(src, src.half(), nbr, True)
+        tile_conv.weight_grad(src, src.half(), table, True)

@@ -51,11 +51,12 @@ GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 
 # Tile layout (per device type; None: never): one implicit-GEMM Warp kernel per conv direction and
 # one for the weight gradient (:mod:`kernels.sparse.tile_conv`), used when the pairs fill at least
-# this fraction of the map's K x centres table (its GEMMs multiply every entry, misses as zero
-# rows: a 100k-point room at 1 cm fills 0.06, at 2 cm 0.15; the count waits for the device once
-# per map). Experimental: off until a GPU run measures it (``bench.sparse_conv --paths tile``,
-# ``bench.model_speed --tile-min-fill F``); on CPU, where Warp runs a block on one thread, it is
-# 10-20x slower than the pair path.
+# this fraction of the rows its GEMMs multiply (``KernelMap.tile_fill``: a block of centres runs
+# every offset where one of them has a partner, misses as zero rows; with the centres sorted by
+# their offsets a 100k-point room at 1 cm fills 0.50 at the stem and 0.44-0.99 elsewhere; the count
+# waits for the device once per map). Experimental: off until a GPU run measures it
+# (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-min-fill F``); on CPU, where Warp
+# runs a block on one thread, it is 10-20x slower than the pair path.
 TILE_MIN_FILL = {"cuda": None, "cpu": None}
 
 # elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
@@ -72,7 +73,7 @@ def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
     device_type = kernel_map.device.type
     tile_fill = TILE_MIN_FILL.get(device_type)
     if tile_fill is not None and tile_conv.supports(c_in, c_out, dtype) and kernel_map.n_centres:
-        if kernel_map.n_pairs >= tile_fill * kernel_map.volume * kernel_map.n_centres:
+        if kernel_map.tile_fill >= tile_fill:
             return "tile"
     channels = max(c_in, c_out)
     fill = GATHER_MIN_FILL.get(device_type)
@@ -191,7 +192,7 @@ def _padded_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     return (feats.t() @ _padded_gather(grad_out, idx)).view(c_in, k, c_out).permute(1, 0, 2)
 
 
-# ---- tile layout (``KernelMap.tile_nbr``)
+# ---- tile layout (``KernelMap.tile``)
 
 def _tile_conv(src: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap, forward: bool) -> torch.Tensor:
     """Forward (in -> out with W) or input gradient (out -> in with W^T) on the tile kernels: a
@@ -201,7 +202,7 @@ def _tile_conv(src: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap, forwar
     n_dst = kernel_map.n_out if forward else kernel_map.n_in
     onto_centres = kernel_map.centre_is_out == forward
     run = tile_conv.gather_conv if onto_centres else tile_conv.scatter_conv
-    return run(src, w.contiguous(), kernel_map.tile_nbr, n_dst)
+    return run(src, w.contiguous(), kernel_map.tile, n_dst)
 
 
 # ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
@@ -226,7 +227,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> t
 
 
 def _tile_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
-    return tile_conv.weight_grad(feats, grad_out, kernel_map.tile_nbr, kernel_map.centre_is_out)
+    return tile_conv.weight_grad(feats, grad_out, kernel_map.tile, kernel_map.centre_is_out)
 
 
 # per layout: forward (feats, w, map), input gradient (grad_out, w, map) and weight gradient

@@ -14,7 +14,7 @@ import functools
 import torch
 
 from .hashing import HashTable, check_coordinate_range, pack, unpack
-from .tile_conv import TILE_ROWS
+from .tile_conv import TILE_ROWS, TileTable
 
 
 class KernelMap:
@@ -26,7 +26,7 @@ class KernelMap:
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
     Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded`, :attr:`out_table` and
-    :attr:`tile_nbr`.
+    :attr:`tile`.
     """
 
     def __init__(self, nbr: torch.Tensor | None, centre_is_out: bool, identity: int | None,
@@ -40,7 +40,8 @@ class KernelMap:
         self._pairs = None
         self._padded = None
         self._out_table = None
-        self._tile_nbr = None
+        self._tile = None
+        self._tile_fill = None
         self._n_pairs = None
 
     @property
@@ -99,13 +100,30 @@ class KernelMap:
         return self._out_table
 
     @property
-    def tile_nbr(self) -> torch.Tensor:
-        """int32 [K, M']: ``nbr`` with -1 columns appended up to whole blocks of ``TILE_ROWS``
-        centres, the table of the tile kernels (:mod:`kernels.sparse.tile_conv`)."""
-        if self._tile_nbr is None:
+    def tile(self) -> TileTable:
+        """The tile kernels' table (:mod:`kernels.sparse.tile_conv`): the centres sorted by which
+        offsets have a partner, so most blocks of ``TILE_ROWS`` share a few offsets and skip the
+        rest, padded with -1 to whole blocks."""
+        if self._tile is None:
+            offsets = torch.arange(self.volume, device=self.device)
+            bits = torch.where(offsets < 62, 1 << offsets.clamp(max=61), 0)  # the first 62 offsets sort
+            masks = ((self.nbr >= 0).long() * bits.view(-1, 1)).sum(0)
+            order = torch.argsort(masks, stable=True).int()
             pad = -self.nbr.shape[1] % TILE_ROWS
-            self._tile_nbr = torch.cat([self.nbr, self.nbr.new_full((self.volume, pad), -1)], 1)
-        return self._tile_nbr
+            nbr = self.nbr.index_select(1, order)
+            nbr = torch.cat([nbr, nbr.new_full((self.volume, pad), -1)], 1)
+            active = (nbr.view(self.volume, -1, TILE_ROWS) >= 0).any(2).int()
+            self._tile = TileTable(torch.cat([order, order.new_full((pad,), -1)]), nbr, active)
+        return self._tile
+
+    @property
+    def tile_fill(self) -> float:
+        """The fraction of the rows the tile kernels multiply (``TILE_ROWS`` per active (offset,
+        block)) that are pairs, the identity offset's included; waits for the device once."""
+        if self._tile_fill is None:
+            slots = int(self.tile.active.sum()) * TILE_ROWS
+            self._tile_fill = self.n_pairs / slots if slots else 0.0
+        return self._tile_fill
 
     def all_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every pair including the identity offset's: (in_idx, out_idx) int64."""

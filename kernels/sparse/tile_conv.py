@@ -1,8 +1,10 @@
 """Implicit-GEMM sparse convolution: Warp tile kernels for a conv and its gradients (experimental).
 
-A block of ``TILE_ROWS`` centres of a kernel map (``KernelMap.tile_nbr``: [K, M'] partners, -1 for
-none, padded to whole blocks) walks the K offsets and multiplies each offset's partner rows by
-that offset's weight (``wp.tile_matmul``, through cuBLASDx on CUDA), accumulating in fp32:
+A kernel map's :class:`TileTable` (``KernelMap.tile``) lists its centres in blocks of ``TILE_ROWS``,
+sorted so that a block's centres have partners at the same few offsets. A block walks the K
+offsets, skips those where none of its centres has a partner, and multiplies each other offset's
+partner rows by that offset's weight (``wp.tile_matmul``, through cuBLASDx on CUDA), accumulating
+in fp32:
 
 - :func:`gather_conv`: ``dst[m] = sum_k src[nbr[k, m]] @ W[k]``, one store per block, no scatter
   (a conv's forward, a transposed conv's input gradient);
@@ -19,6 +21,7 @@ which is not used here). Off by default (``functional.TILE_MIN_FILL``) until a G
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # variables of the enclosing factory)
 import functools
+from typing import NamedTuple
 
 import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
@@ -37,6 +40,14 @@ _WARP_DTYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bflo
 _MODULE_OPTIONS = {"enable_backward": False, "max_unroll": 1}
 
 
+class TileTable(NamedTuple):
+    """A kernel map's table for the tile kernels, rows in blocks of ``TILE_ROWS`` (M' rows in all,
+    -1 padding past the last centre)."""
+    order: torch.Tensor   # int32 [M']: the centre of row r
+    nbr: torch.Tensor     # int32 [K, M']: the partner of row r's centre at offset k, -1 for none
+    active: torch.Tensor  # int32 [K, M' / TILE_ROWS]: 1 where block b has a partner at offset k
+
+
 def supports(c_in: int, c_out: int, dtype: torch.dtype) -> bool:
     """Whether the tile kernels take a conv of these channels and dtype."""
     return max(c_in, c_out) <= MAX_CHANNELS and dtype in _WARP_DTYPES
@@ -50,26 +61,32 @@ def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dty
     if scatter:
         @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
         def scatter_add(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
-                        nbr: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.float32)):
+                        order: wp.array(dtype=wp.int32), nbr: wp.array2d(dtype=wp.int32),
+                        active: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.float32)):
             block = wp.tid()
-            centre_rows = wp.tile_load(src, shape=(rows, c_src), offset=(block * rows, 0))
+            centres = wp.tile_load(order, shape=rows, offset=block * rows)
+            centre_rows = wp.tile_load_indexed(src, indices=centres, shape=(rows, c_src), offset=(0, 0), axis=0)
             for k in range(volume):
-                idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
-                part = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
-                wp.tile_matmul(centre_rows, wp.tile_load(weight[k], shape=(c_src, c_dst)), part)
-                wp.tile_atomic_add_indexed(dst, indices=idx, t=part, offset=(0, 0), axis=0)
+                if active[k, block] != 0:
+                    idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
+                    part = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
+                    wp.tile_matmul(centre_rows, wp.tile_load(weight[k], shape=(c_src, c_dst)), part)
+                    wp.tile_atomic_add_indexed(dst, indices=idx, t=part, offset=(0, 0), axis=0)
         return scatter_add
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def gather(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
-               nbr: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=t)):
+               order: wp.array(dtype=wp.int32), nbr: wp.array2d(dtype=wp.int32),
+               active: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=t)):
         block = wp.tid()
         acc = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
         for k in range(volume):
-            idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
-            rows_k = wp.tile_load_indexed(src, indices=idx, shape=(rows, c_src), offset=(0, 0), axis=0)
-            wp.tile_matmul(rows_k, wp.tile_load(weight[k], shape=(c_src, c_dst)), acc)
-        wp.tile_store(dst, wp.tile_astype(acc, t), offset=(block * rows, 0))
+            if active[k, block] != 0:
+                idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
+                rows_k = wp.tile_load_indexed(src, indices=idx, shape=(rows, c_src), offset=(0, 0), axis=0)
+                wp.tile_matmul(rows_k, wp.tile_load(weight[k], shape=(c_src, c_dst)), acc)
+        centres = wp.tile_load(order, shape=rows, offset=block * rows)
+        wp.tile_store_indexed(dst, indices=centres, t=wp.tile_astype(acc, t), offset=(0, 0), axis=0)
     return gather
 
 
@@ -84,18 +101,22 @@ def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def weight_grad(feats: wp.array2d(dtype=t), grad_out: wp.array2d(dtype=t),
-                    nbr: wp.array2d(dtype=wp.int32), n_blocks: int, grad_w: wp.array3d(dtype=wp.float32)):
+                    order: wp.array(dtype=wp.int32), nbr: wp.array2d(dtype=wp.int32),
+                    active: wp.array2d(dtype=wp.int32), n_blocks: int, grad_w: wp.array3d(dtype=wp.float32)):
         k, chunk = wp.tid()
         acc = wp.tile_zeros(shape=(c_in, c_out), dtype=wp.float32)
         for j in range(chunk_blocks):
             block = chunk * chunk_blocks + j
             if block < n_blocks:
+                if active[k, block] == 0:
+                    continue
                 idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
+                centres = wp.tile_load(order, shape=rows, offset=block * rows)
                 if wp.static(gather_inputs):
                     ins = wp.tile_load_indexed(feats, indices=idx, shape=(rows, c_in), offset=(0, 0), axis=0)
-                    grads = wp.tile_load(grad_out, shape=(rows, c_out), offset=(block * rows, 0))
+                    grads = wp.tile_load_indexed(grad_out, indices=centres, shape=(rows, c_out), offset=(0, 0), axis=0)
                 else:
-                    ins = wp.tile_load(feats, shape=(rows, c_in), offset=(block * rows, 0))
+                    ins = wp.tile_load_indexed(feats, indices=centres, shape=(rows, c_in), offset=(0, 0), axis=0)
                     grads = wp.tile_load_indexed(grad_out, indices=idx, shape=(rows, c_out), offset=(0, 0), axis=0)
                 wp.tile_matmul(wp.tile_transpose(ins), grads, acc)
         wp.tile_atomic_add(grad_w[k], acc)
@@ -104,52 +125,61 @@ def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch
 
 
 def _check(dtype: torch.dtype, other_dtype: torch.dtype, c_in: int, c_out: int, volume: int,
-           nbr: torch.Tensor) -> None:
+           table: TileTable) -> None:
     """Raise ValueError unless the tile kernels take this conv (other_dtype: the weight's or the
     output gradient's, which must match the feats')."""
     if not supports(c_in, c_out, dtype):
         raise ValueError(f"tile conv takes up to {MAX_CHANNELS} channels in fp32/fp16/bf16, got "
                          f"{c_in}->{c_out} in {dtype}")
-    if nbr.shape[1] % TILE_ROWS or nbr.shape[0] != volume:
-        raise ValueError(f"tile conv: nbr {tuple(nbr.shape)} must have {volume} rows and whole "
-                         f"blocks of {TILE_ROWS} columns")
+    rows = table.order.shape[0]
+    if rows % TILE_ROWS or tuple(table.nbr.shape) != (volume, rows):
+        raise ValueError(f"tile conv: nbr {tuple(table.nbr.shape)} must be [{volume}, {rows}] and "
+                         f"{rows} rows whole blocks of {TILE_ROWS}")
+    if tuple(table.active.shape) != (volume, rows // TILE_ROWS):
+        raise ValueError(f"tile conv: active must be [{volume}, {rows // TILE_ROWS}], got "
+                         f"{tuple(table.active.shape)}")
+    if any(t.dtype != torch.int32 for t in table):
+        raise ValueError(f"tile conv: the table must be int32, got {[str(t.dtype) for t in table]}")
     if other_dtype != dtype:
         raise ValueError(f"tile conv: {other_dtype} must match the feats' {dtype}")
 
 
-def gather_conv(src: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor, n_centres: int) -> torch.Tensor:
+def _launch(kernel, dim, src: torch.Tensor, other: torch.Tensor, table: TileTable, *outputs) -> None:
+    launch(kernel, dim, [src.contiguous(), other.contiguous(), *table, *outputs], src.device,
+           block_dim=BLOCK_THREADS)
+
+
+def gather_conv(src: torch.Tensor, weight: torch.Tensor, table: TileTable, n_centres: int) -> torch.Tensor:
     """[n_centres, C_dst]: ``dst[m] = sum_k src[nbr[k, m]] @ weight[k]``.
 
-    src [N, C_src], weight [K, C_src, C_dst] (same dtype), nbr int32 [K, M'] (``tile_nbr``)."""
-    _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], nbr)
-    dst = src.new_empty(nbr.shape[1], weight.shape[2])
+    src [N, C_src], weight [K, C_src, C_dst] (same dtype), table: the map's ``KernelMap.tile``."""
+    _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], table)
+    dst = src.new_empty(n_centres, weight.shape[2])
     kernel = _kernel(False, weight.shape[0], weight.shape[1], weight.shape[2], src.dtype)
-    launch(kernel, nbr.shape[1] // TILE_ROWS, [src.contiguous(), weight.contiguous(), nbr, dst],
-           src.device, block_dim=BLOCK_THREADS)
-    return dst[:n_centres]
+    _launch(kernel, table.order.shape[0] // TILE_ROWS, src, weight, table, dst)
+    return dst
 
 
-def scatter_conv(src: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor, n_dst: int) -> torch.Tensor:
+def scatter_conv(src: torch.Tensor, weight: torch.Tensor, table: TileTable, n_dst: int) -> torch.Tensor:
     """[n_dst, C_dst] in src's dtype: ``dst[nbr[k, m]] += src[m] @ weight[k]`` over the centres m
-    (src [M, C_src] with M <= M': the last block's rows past M load as zeros), accumulated in fp32."""
-    _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], nbr)
+    (src [M, C_src]), accumulated in fp32; table as in :func:`gather_conv`."""
+    _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], table)
     dst = torch.zeros(n_dst, weight.shape[2], dtype=torch.float32, device=src.device)
     kernel = _kernel(True, weight.shape[0], weight.shape[1], weight.shape[2], src.dtype)
-    launch(kernel, nbr.shape[1] // TILE_ROWS, [src.contiguous(), weight.contiguous(), nbr, dst],
-           src.device, block_dim=BLOCK_THREADS)
+    _launch(kernel, table.order.shape[0] // TILE_ROWS, src, weight, table, dst)
     return dst.to(src.dtype)
 
 
-def weight_grad(feats: torch.Tensor, grad_out: torch.Tensor, nbr: torch.Tensor,
+def weight_grad(feats: torch.Tensor, grad_out: torch.Tensor, table: TileTable,
                 centre_is_out: bool) -> torch.Tensor:
     """float32 [K, C_in, C_out]: ``sum over pairs (i, o) of offset k of feats[i]^T grad_out[o]``,
-    the pairs read from nbr [K, M'] (``tile_nbr``; centres o when ``centre_is_out``, else i)."""
-    _check(feats.dtype, grad_out.dtype, feats.shape[1], grad_out.shape[1], nbr.shape[0], nbr)
-    grad_w = torch.zeros(nbr.shape[0], feats.shape[1], grad_out.shape[1], dtype=torch.float32,
+    the pairs read from the table (its centres are the outputs o when ``centre_is_out``, else the
+    inputs i)."""
+    _check(feats.dtype, grad_out.dtype, feats.shape[1], grad_out.shape[1], table.nbr.shape[0], table)
+    volume = table.nbr.shape[0]
+    grad_w = torch.zeros(volume, feats.shape[1], grad_out.shape[1], dtype=torch.float32,
                          device=feats.device)
-    n_blocks = nbr.shape[1] // TILE_ROWS
+    n_blocks = table.order.shape[0] // TILE_ROWS
     kernel = _weight_grad_kernel(centre_is_out, feats.shape[1], grad_out.shape[1], feats.dtype)
-    launch(kernel, (nbr.shape[0], -(-n_blocks // BLOCKS_PER_CHUNK)),
-           [feats.contiguous(), grad_out.contiguous(), nbr, n_blocks, grad_w], feats.device,
-           block_dim=BLOCK_THREADS)
+    _launch(kernel, (volume, -(-n_blocks // BLOCKS_PER_CHUNK)), feats, grad_out, table, n_blocks, grad_w)
     return grad_w
