@@ -87,7 +87,7 @@ def bench_one(coords, channels, device, dtype, path, repeats):
         if path == "pairs":
             return kernel_map.pairs
         if path == "tile":
-            return kernel_map.tile_nbr
+            return kernel_map.tile
         return kernel_map.padded if path == "padded" else kernel_map.out_table
 
     build()

@@ -36,8 +36,9 @@ BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before
 _WARP_DTYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
 # no adjoints (bf16 tile_matmul has none; autograd is torch's); loops stay loops: an unrolled loop
-# gives every iteration its own shared-memory tiles (27 offsets x 128 channels would not fit)
-_MODULE_OPTIONS = {"enable_backward": False, "max_unroll": 1}
+# gives every iteration its own shared-memory tiles (27 offsets x 128 channels would not fit); the
+# block size the kernels launch with, so that a module compiled ahead of time has the launch's hash
+_MODULE_OPTIONS = {"enable_backward": False, "max_unroll": 1, "block_dim": BLOCK_THREADS}
 
 
 class TileTable(NamedTuple):
