@@ -31,6 +31,7 @@ from ..runtime import launch
 TILE_ROWS = 64        # centres per block
 BLOCK_THREADS = 128   # threads per block on CUDA (CPU runs a block on one thread)
 MAX_CHANNELS = 128    # the block's tiles (rows x C_in, C_in x C_out, rows x C_out) stay in shared memory
+TILE_COLS = 64        # output channels per block (C_out a multiple of it splits; else one block takes all)
 BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before its atomic add
 
 _WARP_DTYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
@@ -54,58 +55,66 @@ def supports(c_in: int, c_out: int, dtype: torch.dtype) -> bool:
     return max(c_in, c_out) <= MAX_CHANNELS and dtype in _WARP_DTYPES
 
 
+def _cols(c_dst: int) -> int:
+    """Output channels one block computes: ``TILE_COLS`` where they divide C_out, else all: a
+    128 x 128 fp32 weight tile alone would take 64 KiB of the SM's shared memory per block."""
+    return TILE_COLS if c_dst % TILE_COLS == 0 else c_dst
+
+
 @functools.cache
 def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dtype):
-    """The tile kernel of one direction, offset count, channel pair and dtype (compiled once)."""
+    """The tile kernel of one direction, offset count, channel pair and dtype (compiled once):
+    block (b, j) computes the ``_cols(c_dst)`` output channels j of block b of centres."""
     t = _WARP_DTYPES[dtype]
-    rows = TILE_ROWS
+    rows, cols = TILE_ROWS, _cols(c_dst)
     if scatter:
         @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
         def scatter_add(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
                         order: wp.array(dtype=wp.int32), nbr: wp.array2d(dtype=wp.int32),
                         active: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=wp.float32)):
-            block = wp.tid()
+            block, col = wp.tid()
             centres = wp.tile_load(order, shape=rows, offset=block * rows)
             centre_rows = wp.tile_load_indexed(src, indices=centres, shape=(rows, c_src), offset=(0, 0), axis=0)
             for k in range(volume):
                 if active[k, block] != 0:
                     idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
-                    part = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
-                    wp.tile_matmul(centre_rows, wp.tile_load(weight[k], shape=(c_src, c_dst)), part)
-                    wp.tile_atomic_add_indexed(dst, indices=idx, t=part, offset=(0, 0), axis=0)
+                    part = wp.tile_zeros(shape=(rows, cols), dtype=wp.float32)
+                    w_k = wp.tile_load(weight[k], shape=(c_src, cols), offset=(0, col * cols))
+                    wp.tile_matmul(centre_rows, w_k, part)
+                    wp.tile_atomic_add_indexed(dst, indices=idx, t=part, offset=(0, col * cols), axis=0)
         return scatter_add
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def gather(src: wp.array2d(dtype=t), weight: wp.array3d(dtype=t),
                order: wp.array(dtype=wp.int32), nbr: wp.array2d(dtype=wp.int32),
                active: wp.array2d(dtype=wp.int32), dst: wp.array2d(dtype=t)):
-        block = wp.tid()
-        acc = wp.tile_zeros(shape=(rows, c_dst), dtype=wp.float32)
+        block, col = wp.tid()
+        acc = wp.tile_zeros(shape=(rows, cols), dtype=wp.float32)
         for k in range(volume):
             if active[k, block] != 0:
                 idx = wp.tile_load(nbr[k], shape=rows, offset=block * rows)
                 rows_k = wp.tile_load_indexed(src, indices=idx, shape=(rows, c_src), offset=(0, 0), axis=0)
-                wp.tile_matmul(rows_k, wp.tile_load(weight[k], shape=(c_src, c_dst)), acc)
+                wp.tile_matmul(rows_k, wp.tile_load(weight[k], shape=(c_src, cols), offset=(0, col * cols)), acc)
         centres = wp.tile_load(order, shape=rows, offset=block * rows)
-        wp.tile_store_indexed(dst, indices=centres, t=wp.tile_astype(acc, t), offset=(0, 0), axis=0)
+        wp.tile_store_indexed(dst, indices=centres, t=wp.tile_astype(acc, t), offset=(0, col * cols), axis=0)
     return gather
 
 
 @functools.cache
 def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch.dtype):
-    """The weight-gradient tile kernel: block (k, chunk) sums ``in_rows^T @ grad_rows`` over the
-    ``BLOCKS_PER_CHUNK`` blocks of centres of its chunk, then adds the sum to ``grad_w[k]``
-    atomically. The inputs are gathered through nbr when the centres are the outputs
-    (``gather_inputs``), else the output gradients are."""
+    """The weight-gradient tile kernel: block (k, chunk, j) sums ``in_rows^T @ grad_rows`` (output
+    channels j, as in :func:`_kernel`) over the ``BLOCKS_PER_CHUNK`` blocks of centres of its chunk,
+    then adds the sum to ``grad_w[k]`` atomically. The inputs are gathered through nbr when the
+    centres are the outputs (``gather_inputs``), else the output gradients are."""
     t = _WARP_DTYPES[dtype]
-    rows, chunk_blocks = TILE_ROWS, BLOCKS_PER_CHUNK
+    rows, cols, chunk_blocks = TILE_ROWS, _cols(c_out), BLOCKS_PER_CHUNK
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def weight_grad(feats: wp.array2d(dtype=t), grad_out: wp.array2d(dtype=t),
                     order: wp.array(dtype=wp.int32), nbr: wp.array2d(dtype=wp.int32),
                     active: wp.array2d(dtype=wp.int32), n_blocks: int, grad_w: wp.array3d(dtype=wp.float32)):
-        k, chunk = wp.tid()
-        acc = wp.tile_zeros(shape=(c_in, c_out), dtype=wp.float32)
+        k, chunk, col = wp.tid()
+        acc = wp.tile_zeros(shape=(c_in, cols), dtype=wp.float32)
         for j in range(chunk_blocks):
             block = chunk * chunk_blocks + j
             if block < n_blocks:
@@ -115,12 +124,12 @@ def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch
                 centres = wp.tile_load(order, shape=rows, offset=block * rows)
                 if wp.static(gather_inputs):
                     ins = wp.tile_load_indexed(feats, indices=idx, shape=(rows, c_in), offset=(0, 0), axis=0)
-                    grads = wp.tile_load_indexed(grad_out, indices=centres, shape=(rows, c_out), offset=(0, 0), axis=0)
+                    grads = wp.tile_load_indexed(grad_out, indices=centres, shape=(rows, cols), offset=(0, col * cols), axis=0)
                 else:
                     ins = wp.tile_load_indexed(feats, indices=centres, shape=(rows, c_in), offset=(0, 0), axis=0)
-                    grads = wp.tile_load_indexed(grad_out, indices=idx, shape=(rows, c_out), offset=(0, 0), axis=0)
+                    grads = wp.tile_load_indexed(grad_out, indices=idx, shape=(rows, cols), offset=(0, col * cols), axis=0)
                 wp.tile_matmul(wp.tile_transpose(ins), grads, acc)
-        wp.tile_atomic_add(grad_w[k], acc)
+        wp.tile_atomic_add(grad_w[k], acc, offset=(0, col * cols))
 
     return weight_grad
 
@@ -157,7 +166,8 @@ def gather_conv(src: torch.Tensor, weight: torch.Tensor, table: TileTable, n_cen
     _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], table)
     dst = src.new_empty(n_centres, weight.shape[2])
     kernel = _kernel(False, weight.shape[0], weight.shape[1], weight.shape[2], src.dtype)
-    _launch(kernel, table.order.shape[0] // TILE_ROWS, src, weight, table, dst)
+    _launch(kernel, (table.order.shape[0] // TILE_ROWS, weight.shape[2] // _cols(weight.shape[2])),
+            src, weight, table, dst)
     return dst
 
 
@@ -167,7 +177,8 @@ def scatter_conv(src: torch.Tensor, weight: torch.Tensor, table: TileTable, n_ds
     _check(src.dtype, weight.dtype, *weight.shape[1:], weight.shape[0], table)
     dst = torch.zeros(n_dst, weight.shape[2], dtype=torch.float32, device=src.device)
     kernel = _kernel(True, weight.shape[0], weight.shape[1], weight.shape[2], src.dtype)
-    _launch(kernel, table.order.shape[0] // TILE_ROWS, src, weight, table, dst)
+    _launch(kernel, (table.order.shape[0] // TILE_ROWS, weight.shape[2] // _cols(weight.shape[2])),
+            src, weight, table, dst)
     return dst.to(src.dtype)
 
 
@@ -182,5 +193,6 @@ def weight_grad(feats: torch.Tensor, grad_out: torch.Tensor, table: TileTable,
                          device=feats.device)
     n_blocks = table.order.shape[0] // TILE_ROWS
     kernel = _weight_grad_kernel(centre_is_out, feats.shape[1], grad_out.shape[1], feats.dtype)
-    _launch(kernel, (volume, -(-n_blocks // BLOCKS_PER_CHUNK)), feats, grad_out, table, n_blocks, grad_w)
+    n_cols = grad_out.shape[1] // _cols(grad_out.shape[1])
+    _launch(kernel, (volume, -(-n_blocks // BLOCKS_PER_CHUNK), n_cols), feats, grad_out, table, n_blocks, grad_w)
     return grad_w
