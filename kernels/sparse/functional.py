@@ -54,9 +54,10 @@ GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 # this fraction of the rows its GEMMs multiply (``KernelMap.tile_fill``: a block of centres runs
 # every offset where one of them has a partner, misses as zero rows; with the centres sorted by
 # their offsets a 100k-point room at 1 cm fills 0.50 at the stem and 0.44-0.99 elsewhere; the count
-# waits for the device once per map). Experimental: off until a GPU run measures it
-# (``bench.sparse_conv --paths tile``, ``bench.model_speed --tile-min-fill F``); on CPU, where Warp
-# runs a block on one thread, it is 10-20x slower than the pair path.
+# waits for the device once per map). Off on both devices: on an H100 one 64-channel conv's forward
+# ran 1.3-1.6x faster than on the pairs, a 128-channel one 2-3x slower, and both networks' forwards
+# slower with it (bench/README.md); on CPU, where Warp runs a block on one thread, it is 10-20x
+# slower. ``bench.sparse_conv --paths tile`` and ``bench.model_speed --tile-min-fill F`` measure it.
 TILE_MIN_FILL = {"cuda": None, "cpu": None}
 
 # elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block

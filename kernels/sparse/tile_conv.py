@@ -16,7 +16,8 @@ in fp32:
 Neither the gathered rows nor the per-offset products are written to memory, unlike the pair
 path of :mod:`kernels.sparse.functional` (gather, one ``mm`` per offset, ``index_add_``).
 Channels up to ``MAX_CHANNELS``; fp32, fp16 and bf16 feats (bf16 kernels have no Warp adjoint,
-which is not used here). Off by default (``functional.TILE_MIN_FILL``) until a GPU run measures it.
+which is not used here). Off by default (``functional.TILE_MIN_FILL``): slower than the pair
+and padded layouts in the networks measured so far (bench/README.md).
 """
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # variables of the enclosing factory)
