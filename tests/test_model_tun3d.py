@@ -272,13 +272,21 @@ def test_autocast(scene, device):
 # final boxes are only checked to be the same objects: two candidates of one object whose fp32
 # scores differ by less than the bf16 error swap places in NMS, and the kept box then changes by
 # the gap between them (a door of room 1,000,000: scores 0.7917 / 0.7910, boxes IoU 0.70 apart).
-# Measured on 2 held-out rooms with the demo model shipped 2026-12-14 (second), CPU, bf16 / fp16:
-# candidate box IoU >= 0.951 / 0.993, score 0.006 / 0.0008, wall corners 25 / 2.4 mm, wall score
-# 0.0066 / 0.0010; final walls within 38 / 1.5 mm.
-LOW_PRECISION_TOLERANCE = {  # min box IoU, score, wall corner (m), wall score
-    torch.bfloat16: (0.95, 0.02, 0.04, 0.01),
-    torch.float16: (0.99, 0.005, 0.01, 0.002),
+# Boxes are compared by their faces in metres, like the walls by their corners: the IoU of a thin
+# box (a 4 cm picture) drops to 0.95 when one face moves 1 mm. Measured on 2 held-out rooms with
+# the demo model shipped 2026-12-14 (second), CPU, bf16 / fp16: candidate box faces 5.8 / 0.9 mm
+# (IoU >= 0.951 / 0.993), score 0.006 / 0.0008, wall corners 25 / 2.4 mm, wall score 0.0066 /
+# 0.0010; final walls within 38 / 1.5 mm. The metre tolerances are below one ulp of a 4-8 m
+# coordinate (bf16 31 mm, fp16 3.9 mm) for boxes and about one ulp for wall corners.
+LOW_PRECISION_TOLERANCE = {  # box face (m), score, wall corner (m), wall score
+    torch.bfloat16: (0.02, 0.02, 0.04, 0.01),
+    torch.float16: (0.003, 0.005, 0.01, 0.002),
 }
+
+
+def _box_faces(boxes):
+    """[N, 6] centre + size boxes -> [N, 6] min and max faces (m)."""
+    return torch.cat([boxes[:, :3] - boxes[:, 3:6] / 2, boxes[:, :3] + boxes[:, 3:6] / 2], 1)
 
 
 def _head_candidates(model, batch):
@@ -299,7 +307,7 @@ def test_low_precision_predictions_match_fp32(device, dtype):
     if not os.path.isfile(DEMO_CHECKPOINT):
         pytest.skip("tun3d/weights/synthetic_demo.safetensors is not present")
     model = tun3d.TUN3D.from_checkpoint(DEMO_CHECKPOINT, map_location=device).eval()
-    min_iou, score_tol, corner_tol, wall_score_tol = LOW_PRECISION_TOLERANCE[dtype]
+    face_tol, score_tol, corner_tol, wall_score_tol = LOW_PRECISION_TOLERANCE[dtype]
     for seed in (1_000_000, 1_000_001):  # held-out rooms
         points = torch.as_tensor(generate_scene(seed, max_points=40000)["points"], device=device)
         batch = model._batch([{"points": points, "dataset": model.config.datasets[0].name}])
@@ -311,7 +319,7 @@ def test_low_precision_predictions_match_fp32(device, dtype):
         assert (wall_scores - low_wall_scores).abs().max() <= wall_score_tol
         conf = scores.max(1).values > 0.5
         assert conf.sum() >= 20
-        assert box_iou(boxes[conf], low_boxes[conf]).diagonal().min() >= min_iou
+        assert (_box_faces(boxes[conf]) - _box_faces(low_boxes[conf])).abs().max() <= face_tol
         conf = wall_scores > 0.5
         assert conf.sum() >= 10
         assert (quads[conf] - low_quads[conf]).abs().max() <= corner_tol
