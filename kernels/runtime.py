@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import os
 import tempfile
-from typing import Iterable, Sequence
+import warnings
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 
 __all__ = [
-    "warp", "taichi", "warp_device", "launch",
+    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules",
     "check_tensor", "check_same_device", "check_positive", "small_matrix",
 ]
 
@@ -158,6 +160,36 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
     else:
         wp.launch_tiled(kernel, dim=dim, inputs=args, device=warp_device(device),
                         stream=_stream_for(device), block_dim=block_dim)
+
+
+def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathLike | None = None,
+                           progress: Callable[[int, int], None] | None = None) -> list[Path]:
+    """Compile every Warp module loaded so far for each CUDA architecture (e.g. 90 for H100 /
+    H200), ahead of time and without a GPU (Warp's bundled NVRTC); returns the files written.
+
+    Each architecture gets a CUBIN and a PTX for ``min(arch, Warp's PTX target)``: on a GPU,
+    Warp loads PTX when the driver is at least as new as its CUDA toolkit, else CUBIN. Files go to
+    Warp's kernel cache (the layout it loads from) unless ``module_dir`` is given. A module's
+    binary is found at launch only if it holds the same kernels (generic kernels: the same
+    overloads) as when it was compiled: run the workload first, then compile.
+    ``progress(done, total)`` is called after each module.
+    """
+    wp = warp()
+    from warp._src import context as _wp_context
+
+    modules = [m for m in _wp_context.user_modules.values()
+               if any(not k.is_generic or k.overloads for k in m.kernels.values())]
+    ptx_arch = wp.config.ptx_target_arch or _wp_context.runtime.default_ptx_arch
+    targets = sorted({(int(a), False) for a in cuda_archs} | {(min(int(a), ptx_arch), True) for a in cuda_archs})
+    written = []
+    for done, module in enumerate(modules, 1):
+        with warnings.catch_warnings():  # generic kernels never launched are skipped, as they should be
+            warnings.filterwarnings("ignore", message="Generic kernels without overloads")
+            for arch, use_ptx in targets:
+                written += wp.compile_aot_module(module, arch=arch, module_dir=module_dir, use_ptx=use_ptx)
+        if progress is not None:
+            progress(done, len(modules))
+    return written
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,40 @@
+"""Ahead-of-time CUDA compilation without a GPU (``python -m tun3d.precompile``,
+``kernels.runtime.compile_loaded_modules``)."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from kernels.runtime import warp
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_precompile_writes_cubin_and_ptx_of_the_pipelines_modules(tmp_path):
+    # a fresh process: this one holds every kernel variant the other tests created
+    run = subprocess.run([sys.executable, "-m", "tun3d.precompile", "--cuda-arch", "90", "--out", str(tmp_path)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "files for" in run.stdout
+    files = os.listdir(tmp_path)
+    for name in ("kernels.nms", "kernels.voxelization", "kernels.sparse.hashing", "kernels.tsdf"):
+        cubins = [f for f in files if f.startswith(f"wp_{name}_") and f.endswith(".sm90.cubin")]
+        ptxs = [f for f in files if f.startswith(f"wp_{name}_") and f.endswith(".sm75.ptx")]
+        assert len(cubins) == 1 and len(ptxs) == 1, (name, files)
+        assert (tmp_path / cubins[0]).read_bytes()[:4] == b"\x7fELF"
+        assert ".target sm_75" in (tmp_path / ptxs[0]).read_text()
+    # the name a CUDA launch looks up (the module's default block size) for a module without
+    # generic kernels, whose contents do not depend on what ran before
+    from warp._src import context
+    import kernels.nms  # noqa: F401
+    warp()
+    assert f"{context.user_modules['kernels.nms'].get_module_identifier()}.sm90.cubin" in files
+
+
+def test_precompile_refuses_architectures_the_toolkit_cannot_build(capsys):
+    from tun3d.precompile import main
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--cuda-arch", "70"])
+    assert exit_info.value.code == 2
+    assert "sm_75 and newer" in capsys.readouterr().err
