@@ -31,7 +31,7 @@ from ..runtime import launch
 
 TILE_ROWS = 64        # centres per block
 BLOCK_THREADS = 128   # threads per block on CUDA (CPU runs a block on one thread)
-MAX_CHANNELS = 128    # the block's tiles (rows x C_in, C_in x C_out, rows x C_out) stay in shared memory
+MAX_CHANNELS = 128    # the block's tiles (rows x C_in, C_in x cols, rows x cols) stay in shared memory
 TILE_COLS = 64        # output channels per block (C_out a multiple of it splits; else one block takes all)
 BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before its atomic add
 
