@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 __all__ = [
-    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules",
+    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "supported_cuda_archs", "writable_dir",
     "check_tensor", "check_same_device", "check_positive", "small_matrix",
 ]
 
@@ -28,7 +28,8 @@ _warp_module = None
 _cuda_stream_cache: dict = {}
 
 
-def _writable(path: str) -> bool:
+def writable_dir(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is (or can be made) a folder this process can write into."""
     try:
         os.makedirs(path, exist_ok=True)
         probe = os.path.join(path, ".write-probe")
@@ -53,7 +54,7 @@ def warp():
         if not cache:
             default = wp.config.kernel_cache_dir or os.path.join(
                 os.path.expanduser("~"), ".cache", "warp")
-            if not _writable(default):
+            if not writable_dir(default):
                 default = os.path.join(tempfile.gettempdir(), f"warp-cache-{os.getuid()}")
             cache = default
         wp.config.kernel_cache_dir = cache
@@ -162,6 +163,13 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
                         stream=_stream_for(device), block_dim=block_dim)
 
 
+def supported_cuda_archs() -> list[int]:
+    """The CUDA architectures (compute capability x 10) Warp's bundled NVRTC compiles for."""
+    warp()
+    from warp._src import context as _wp_context
+    return sorted(_wp_context.runtime.nvrtc_supported_archs)
+
+
 def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathLike | None = None,
                            progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """Compile every Warp module loaded so far for each CUDA architecture (e.g. 90 for H100 /
@@ -177,10 +185,15 @@ def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathL
     wp = warp()
     from warp._src import context as _wp_context
 
+    cuda_archs = [int(a) for a in cuda_archs]
+    unsupported = sorted(set(cuda_archs) - set(supported_cuda_archs()))
+    if unsupported:
+        raise ValueError(f"Warp's NVRTC cannot compile for sm_{unsupported[0]}; it takes "
+                         f"{', '.join(map(str, supported_cuda_archs()))}")
     modules = [m for m in _wp_context.user_modules.values()
                if any(not k.is_generic or k.overloads for k in m.kernels.values())]
     ptx_arch = wp.config.ptx_target_arch or _wp_context.runtime.default_ptx_arch
-    targets = sorted({(int(a), False) for a in cuda_archs} | {(min(int(a), ptx_arch), True) for a in cuda_archs})
+    targets = sorted({(a, False) for a in cuda_archs} | {(min(a, ptx_arch), True) for a in cuda_archs})
     written = []
     for done, module in enumerate(modules, 1):
         with warnings.catch_warnings():  # generic kernels never launched are skipped, as they should be

@@ -32,9 +32,22 @@ def test_precompile_writes_cubin_and_ptx_of_the_pipelines_modules(tmp_path):
     assert f"{context.user_modules['kernels.nms'].get_module_identifier()}.sm90.cubin" in files
 
 
-def test_precompile_refuses_architectures_the_toolkit_cannot_build(capsys):
+@pytest.mark.parametrize("argv, message", [
+    (["--cuda-arch", "70"], "--cuda-arch 70: Warp's NVRTC compiles for 75, "),
+    (["--cuda-arch", "999"], "--cuda-arch 999: "),
+    (["--cuda-arch", "90", "--out", "{file}/sub"], "not a writable folder"),
+])
+def test_precompile_refuses_what_it_cannot_do_before_running(argv, message, tmp_path, capsys):
     from tun3d.precompile import main
+    (tmp_path / "file").write_text("")
     with pytest.raises(SystemExit) as exit_info:
-        main(["--cuda-arch", "70"])
+        main([a.format(file=tmp_path / "file") for a in argv])
     assert exit_info.value.code == 2
-    assert "sm_75 and newer" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
+
+
+def test_compile_loaded_modules_refuses_unsupported_architectures():
+    from kernels.runtime import compile_loaded_modules, supported_cuda_archs
+    assert 90 in supported_cuda_archs() and 70 not in supported_cuda_archs()
+    with pytest.raises(ValueError, match="sm_70"):
+        compile_loaded_modules([90, 70])

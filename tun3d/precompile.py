@@ -22,7 +22,7 @@ import time
 import torch
 from tqdm import tqdm
 
-from kernels.runtime import compile_loaded_modules, warp
+from kernels.runtime import compile_loaded_modules, supported_cuda_archs, warp, writable_dir
 from tun3d.model import TUN3D
 from tun3d.model.configs import CONFIG_NAMES
 
@@ -52,8 +52,12 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="write the files flat into DIR instead of Warp's kernel cache")
     args = parser.parse_args(argv)
-    if any(a < 75 for a in args.cuda_arch):
-        parser.error(f"--cuda-arch {min(args.cuda_arch)}: Warp's CUDA 13 toolkit compiles for sm_75 and newer")
+    supported = supported_cuda_archs()
+    for arch in args.cuda_arch:
+        if arch not in supported:
+            parser.error(f"--cuda-arch {arch}: Warp's NVRTC compiles for {', '.join(map(str, supported))}")
+    if args.out is not None and not writable_dir(args.out):
+        parser.error(f"--out {args.out}: not a writable folder")
 
     start = time.perf_counter()
     print(f"running the {args.config} pipeline once on the CPU ...", flush=True)
