@@ -226,6 +226,16 @@ def test_predict_inputs(scene, device, request):
     assert a["walls"].shape[1:] == (4, 3) and a["class_names"] == SCANNET_CLASSES
     assert bool((a["scores"][:-1] >= a["scores"][1:]).all())
     assert model.training  # predict restores the mode
+    # an eval model with one submodule left in training mode still predicts in eval mode: its
+    # BatchNorm statistics stay as they are and the predictions are the eval model's
+    model.eval()
+    model.backbone.train()
+    stats = [t.clone() for t in model.backbone.state_dict().values()]
+    c = model.predict(pts)
+    assert all(torch.equal(t, u) for t, u in zip(stats, model.backbone.state_dict().values()))
+    for k in ("boxes", "scores", "labels", "walls", "wall_scores"):
+        torch.testing.assert_close(c[k], model.predict(pts)[k])
+    model.train()
     with pytest.raises(ValueError, match=r"\[N,6\]"):
         model.predict(pts[:, :3])
     with pytest.raises(ValueError, match="empty"):

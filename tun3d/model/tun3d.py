@@ -214,7 +214,10 @@ class TUN3D(nn.Module):
         """Predictions for every scene of a batch (list of scene dicts, ``tun3d.data.collate``
         output or ``Batch``), in eval mode. Returns one dict per scene, see :meth:`predict`."""
         was_training = self.training
-        self.eval()
+        # a mode switch sets every submodule (1.5 ms of host time for scannet's): only when needed
+        switch = any(m.training for m in self.modules())
+        if switch:
+            self.eval()
         try:
             batch = self._batch(batch)
             det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
@@ -231,7 +234,8 @@ class TUN3D(nn.Module):
                             "wall_scores": wall_scores, "class_names": spec.classes})
             return out
         finally:
-            self.train(was_training)
+            if switch:
+                self.train(was_training)
 
     def predict(self, points, dataset: str | None = None) -> dict:
         """Detect objects and walls in one point cloud.
