@@ -104,9 +104,18 @@ def _array_params(kernel) -> list:
     return params
 
 
+def _warp_types():
+    """Warp's internal types module (``array_t``, the low-level array descriptor)."""
+    warp()
+    from warp._src import types
+    return types
+
+
 def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
     """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
-    than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors."""
+    than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors.
+    Built directly (data pointer, shape, byte strides, no gradient): the parameter is a scalar
+    array of the tensor's dtype, the one case ``wp.from_torch`` would handle here."""
     wp = warp()
     name = "" if param is None else f" '{param[0]}'"
     if tensor.device.type != device.type or (device.index is not None
@@ -120,7 +129,11 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
         expected = "not an array" if param is None else f"{param[2]}D {param[1].__name__}"
         raise TypeError(f"kernel {kernel.key}: argument{name} is {expected}, got a {tensor.dim()}D "
                         f"{tensor.dtype} tensor")
-    return wp.from_torch(tensor.detach(), requires_grad=False, return_ctype=True)
+    itemsize = tensor.element_size()
+    desc = _warp_types().array_t(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
+                            tuple(st * itemsize for st in tensor.stride()))
+    desc._ref = tensor  # keeps the storage alive while the launch holds the descriptor
+    return desc
 
 
 def _stream_for(device: torch.device):
