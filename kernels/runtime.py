@@ -10,6 +10,7 @@ Rules (see DESIGN.md):
 """
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 import warnings
@@ -104,11 +105,12 @@ def _array_params(kernel) -> list:
     return params
 
 
-def _warp_types():
-    """Warp's internal types module (``array_t``, the low-level array descriptor)."""
+@functools.cache
+def _array_t():
+    """Warp's low-level array descriptor type (internal to Warp; what ``wp.from_torch`` builds)."""
     warp()
-    from warp._src import types
-    return types
+    from warp._src.types import array_t
+    return array_t
 
 
 def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
@@ -116,22 +118,22 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
     than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors.
     Built directly (data pointer, shape, byte strides, no gradient): the parameter is a scalar
     array of the tensor's dtype, the one case ``wp.from_torch`` would handle here."""
-    wp = warp()
-    name = "" if param is None else f" '{param[0]}'"
     if tensor.device.type != device.type or (device.index is not None
                                              and tensor.device.index != device.index):
+        name = "" if param is None else f" '{param[0]}'"
         raise ValueError(f"kernel {kernel.key}: argument{name} is on {tensor.device}, the launch on "
                          f"{device}")
     dtype = _warp_dtypes.get(tensor.dtype)
     if dtype is None:
-        dtype = _warp_dtypes[tensor.dtype] = wp.dtype_from_torch(tensor.dtype)
+        dtype = _warp_dtypes[tensor.dtype] = warp().dtype_from_torch(tensor.dtype)
     if param is None or param[1] is not dtype or param[2] != tensor.dim():
+        name = "" if param is None else f" '{param[0]}'"
         expected = "not an array" if param is None else f"{param[2]}D {param[1].__name__}"
         raise TypeError(f"kernel {kernel.key}: argument{name} is {expected}, got a {tensor.dim()}D "
                         f"{tensor.dtype} tensor")
     itemsize = tensor.element_size()
-    desc = _warp_types().array_t(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
-                            tuple(st * itemsize for st in tensor.stride()))
+    desc = _array_t()(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
+                      tuple(st * itemsize for st in tensor.stride()))
     desc._ref = tensor  # keeps the storage alive while the launch holds the descriptor
     return desc
 
