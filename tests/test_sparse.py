@@ -389,11 +389,13 @@ def test_low_precision_and_autocast(device, path, dtype):
     assert low.feats.dtype == dtype
     with torch.autocast(device.type, dtype=dtype):
         auto = conv(x)
-    assert auto.feats.dtype == dtype
+        with torch.no_grad():  # no autograd Function on this path: autocast is turned off directly
+            auto_inference = conv(x)
+    assert auto.feats.dtype == dtype and auto_inference.feats.dtype == dtype
     # a few eps of the dtype (bf16 7.8e-3, fp16 9.8e-4): the scatter adds up to 27 terms in it
     tol = 2e-2 if dtype == torch.bfloat16 else 5e-3
     scale = ref.abs().max()
-    for out in (low, auto):
+    for out in (low, auto, auto_inference):
         assert (out.feats.float() - ref).abs().max() <= tol * scale
     auto.feats.float().sum().backward()
     assert conv.kernel.grad.dtype == torch.float32 and torch.isfinite(conv.kernel.grad).all()

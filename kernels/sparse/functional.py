@@ -14,6 +14,8 @@ autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from ..runtime import check_tensor
@@ -245,15 +247,28 @@ _LAYOUT_FUNCTIONS = {
 }
 
 
+def _autocast_off(device_type: str):
+    """A context with autocast off on ``device_type`` (a no-op context where it is off already:
+    entering ``torch.autocast`` costs ~20 us of host time)."""
+    if torch.is_autocast_enabled(device_type):
+        return torch.autocast(device_type, enabled=False)
+    return contextlib.nullcontext()
+
+
+def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str):
+    """(output [N_out, C_out], the weight in feats' dtype) of one conv, autocast off inside."""
+    with _autocast_off(feats.device.type):
+        w = weight.to(feats.dtype)
+        return _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map), w
+
+
 class _SparseConvFunction(torch.autograd.Function):
     """feats [N_in, C_in], weight [K, C_in, C_out] -> [N_out, C_out] through one kernel map, in
     ``layout`` (see :func:`_layout`)."""
 
     @staticmethod
     def forward(ctx, feats, weight, kernel_map, layout):
-        with torch.autocast(feats.device.type, enabled=False):
-            w = weight.to(feats.dtype)
-            out = _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map)
+        out, w = _conv_forward(feats, weight, kernel_map, layout)
         ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
         ctx.save_for_backward(feats, w)
         return out
@@ -264,7 +279,7 @@ class _SparseConvFunction(torch.autograd.Function):
         _, input_grad, weight_grad = _LAYOUT_FUNCTIONS[ctx.layout]
         grad_out = grad_out.to(feats.dtype).contiguous()
         grad_feats = grad_w = None
-        with torch.autocast(grad_out.device.type, enabled=False):
+        with _autocast_off(grad_out.device.type):
             if ctx.needs_input_grad[0]:
                 grad_feats = input_grad(grad_out, w, ctx.kernel_map)
             if ctx.needs_input_grad[1]:
@@ -303,7 +318,10 @@ def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
     feats = x.feats.to(_compute_dtype(x.feats))
     needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
     layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
-    out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
+    if needs_grad:
+        out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
+    else:  # no graph to record: skip autograd's Function machinery (host time)
+        out = _conv_forward(feats, weight, kernel_map, layout)[0]
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)
     return SparseTensor._derived(out, x.manager, out_key)

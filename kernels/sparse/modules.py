@@ -112,7 +112,7 @@ class BatchNorm(nn.Module):
         self.bn = nn.BatchNorm1d(num_features, eps, momentum, affine, track_running_stats)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace(self.bn(x.feats))
+        return x._with_feats(self.bn(x.feats))
 
 
 class ReLU(nn.Module):
@@ -121,4 +121,4 @@ class ReLU(nn.Module):
         self.inplace = inplace
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
+        return x._with_feats(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
