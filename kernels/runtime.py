@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 __all__ = [
-    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "supported_cuda_archs", "writable_dir",
+    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "supported_cuda_archs", "check_cuda_archs",
+    "writable_dir",
     "check_tensor", "check_same_device", "check_positive", "small_matrix",
 ]
 
@@ -185,6 +186,17 @@ def supported_cuda_archs() -> list[int]:
     return sorted(_wp_context.runtime.nvrtc_supported_archs)
 
 
+def check_cuda_archs(cuda_archs: Iterable[int]) -> list[int]:
+    """The architectures as ints; ValueError naming the first one Warp's NVRTC cannot build."""
+    cuda_archs = [int(a) for a in cuda_archs]
+    supported = supported_cuda_archs()
+    for arch in cuda_archs:
+        if arch not in supported:
+            raise ValueError(f"Warp's NVRTC cannot compile for sm_{arch}; it takes "
+                             f"{', '.join(map(str, supported))}")
+    return cuda_archs
+
+
 def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathLike | None = None,
                            progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """Compile every Warp module loaded so far for each CUDA architecture (e.g. 90 for H100 /
@@ -200,11 +212,7 @@ def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathL
     wp = warp()
     from warp._src import context as _wp_context
 
-    cuda_archs = [int(a) for a in cuda_archs]
-    unsupported = sorted(set(cuda_archs) - set(supported_cuda_archs()))
-    if unsupported:
-        raise ValueError(f"Warp's NVRTC cannot compile for sm_{unsupported[0]}; it takes "
-                         f"{', '.join(map(str, supported_cuda_archs()))}")
+    cuda_archs = check_cuda_archs(cuda_archs)
     modules = [m for m in _wp_context.user_modules.values()
                if any(not k.is_generic or k.overloads for k in m.kernels.values())]
     ptx_arch = wp.config.ptx_target_arch or _wp_context.runtime.default_ptx_arch

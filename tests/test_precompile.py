@@ -33,8 +33,8 @@ def test_precompile_writes_cubin_and_ptx_of_the_pipelines_modules(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--cuda-arch", "70"], "--cuda-arch 70: Warp's NVRTC compiles for 75, "),
-    (["--cuda-arch", "999"], "--cuda-arch 999: "),
+    (["--cuda-arch", "70"], "--cuda-arch: Warp's NVRTC cannot compile for sm_70; it takes 75, "),
+    (["--cuda-arch", "90", "999"], "--cuda-arch: Warp's NVRTC cannot compile for sm_999"),
     (["--cuda-arch", "90", "--out", "{file}/sub"], "not a writable folder"),
 ])
 def test_precompile_refuses_what_it_cannot_do_before_running(argv, message, tmp_path, capsys):

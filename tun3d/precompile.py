@@ -22,7 +22,7 @@ import time
 import torch
 from tqdm import tqdm
 
-from kernels.runtime import compile_loaded_modules, supported_cuda_archs, warp, writable_dir
+from kernels.runtime import check_cuda_archs, compile_loaded_modules, warp, writable_dir
 from tun3d.model import TUN3D
 from tun3d.model.configs import CONFIG_NAMES
 
@@ -52,10 +52,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="write the files flat into DIR instead of Warp's kernel cache")
     args = parser.parse_args(argv)
-    supported = supported_cuda_archs()
-    for arch in args.cuda_arch:
-        if arch not in supported:
-            parser.error(f"--cuda-arch {arch}: Warp's NVRTC compiles for {', '.join(map(str, supported))}")
+    try:  # before the run, not after it
+        check_cuda_archs(args.cuda_arch)
+    except ValueError as error:
+        parser.error(f"--cuda-arch: {error}")
     if args.out is not None and not writable_dir(args.out):
         parser.error(f"--out {args.out}: not a writable folder")
 

@@ -205,7 +205,7 @@ def _tile_conv(src: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap, forwar
     n_dst = kernel_map.n_out if forward else kernel_map.n_in
     onto_centres = kernel_map.centre_is_out == forward
     run = tile_conv.gather_conv if onto_centres else tile_conv.scatter_conv
-    return run(src, w.contiguous(), kernel_map.tile, n_dst)
+    return run(src, w, kernel_map.tile, n_dst)  # (the kernels' launch makes w contiguous)
 
 
 # ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
