@@ -18,3 +18,18 @@ def test_print_profile_names_the_call_and_its_ops(capsys):
     out = capsys.readouterr().out
     assert "torch profiler, 3 x doubling sum:" in out
     assert "aten::mul" in out and "aten::sum" in out
+
+
+def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
+    """bench.host_overhead: both steps run, ours and the way before, with a ratio (no timing
+    assertion: speed is read from its printout)."""
+    import kernels.sparse.functional as spf
+    from bench.host_overhead import main
+    padded, gather = spf.PADDED_MAX_ELEMENTS, spf.GATHER_MIN_FILL
+    try:
+        main(["--device", "cpu", "--calls", "2", "--repeats", "1", "--config", "synthetic_small"])
+    finally:  # the bench sets the layout limits for its device
+        spf.PADDED_MAX_ELEMENTS, spf.GATHER_MIN_FILL = padded, gather
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "x |" in line]
+    assert [r.split(" | ")[0] for r in rows] == ["| conv block (129 voxels, padded layout)",
+                                                 "| mode check (synthetic_small, 122 modules)"]

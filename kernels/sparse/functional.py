@@ -249,7 +249,7 @@ _LAYOUT_FUNCTIONS = {
 
 def _autocast_off(device_type: str):
     """A context with autocast off on ``device_type`` (a no-op context where it is off already:
-    entering ``torch.autocast`` costs ~20 us of host time)."""
+    entering ``torch.autocast`` costs host time on every conv)."""
     if torch.is_autocast_enabled(device_type):
         return torch.autocast(device_type, enabled=False)
     return contextlib.nullcontext()

@@ -273,7 +273,8 @@ class SparseTensor:
 
     def _with_feats(self, feats: torch.Tensor) -> "SparseTensor":
         """:meth:`replace` without its checks, for feats computed row by row from self's (the
-        modules' BatchNorm and ReLU, a same-set add): ~17 us less host time per call."""
+        modules' BatchNorm and ReLU, a same-set add), where they are host time on the inference
+        path (``bench.host_overhead``)."""
         return SparseTensor._derived(feats, self.manager, self.coord_key, self.inverse)
 
     def to(self, device) -> "SparseTensor":
