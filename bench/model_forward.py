@@ -69,6 +69,9 @@ def main(argv=None):
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also profile N predicts with the torch profiler: the ops with the most "
                              "device (else CPU) time, and the launch and copy calls per predict")
+    parser.add_argument("--host-profile", type=int, default=0, metavar="N",
+                        help="also run N predicts under cProfile: the Python functions with the most "
+                             "own and cumulative host time, and the layout each conv ran in")
     parser.add_argument("--syncs", action="store_true",
                         help="CUDA: list the lines of one predict that make the host wait for the "
                              "device (torch's sync debug mode), with their counts")
@@ -109,8 +112,51 @@ def main(argv=None):
     if args.profile:
         with torch.no_grad():
             print_profile(lambda: model.predict_batch([scene]), device, args.profile, "predict")
+    if args.host_profile:
+        _host_profile(model, scene, device, args.host_profile)
     if args.syncs and device.type == "cuda":
         _syncs(model, scene, device)
+
+
+def _host_profile(model, scene, device, n, top=25):
+    """cProfile ``n`` predicts (after the timed ones): per predict, the functions with the most own
+    and cumulative time (ms), and how many convs ran in each layout. On CUDA the host time of a
+    function includes its waits for the device."""
+    import collections
+    import cProfile
+    import pstats
+    from kernels.sparse import functional
+    layouts = collections.Counter()
+    choose = functional._layout
+
+    def counted(*args, **kwargs):
+        layout = choose(*args, **kwargs)
+        layouts[layout] += 1
+        return layout
+
+    functional._layout = counted
+    profiler = cProfile.Profile()
+    try:
+        with torch.no_grad():
+            _sync(device)
+            t = time.perf_counter()
+            profiler.enable()
+            for _ in range(n):
+                model.predict_batch([scene])
+            _sync(device)
+            profiler.disable()
+            wall = (time.perf_counter() - t) / n
+    finally:
+        functional._layout = choose
+    stats = pstats.Stats(profiler).stats  # (file, line, name) -> (calls, ncalls, tottime, cumtime, _)
+    print(f"host profile, {n} predicts under cProfile: {1e3 * wall:.1f} ms a predict; convs per "
+          "predict by layout: " + ", ".join(f"{k} {v / n:g}" for k, v in layouts.most_common()))
+    for title, column in (("own", 2), ("cumulative", 3)):
+        print(f"{'calls':>8} {title + ' ms':>14}  function (per predict)")
+        rows = sorted(stats.items(), key=lambda kv: -kv[1][column])[:top]
+        for (file, line, name), row in rows:
+            where = name if file == "~" else f"{file.split('site-packages/')[-1].split('main/')[-1]}:{line} {name}"
+            print(f"{row[1] / n:8.0f} {1e3 * row[column] / n:14.2f}  {where}")
 
 
 def _syncs(model, scene, device):
