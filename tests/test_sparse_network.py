@@ -85,3 +85,69 @@ def test_tiny_tr3d_levels_union_and_cache(device):
         again = net(x)[3]
     assert manager.misses == misses  # every map, downsampled set and union came from the cache
     assert again.coord_key == head.coord_key
+
+
+def _random_norm(channels, gen):
+    norm = sp.BatchNorm(channels)
+    with torch.no_grad():
+        norm.bn.weight.copy_(torch.rand(channels, generator=gen) + 0.5)
+        norm.bn.bias.copy_(torch.randn(channels, generator=gen))
+        norm.bn.running_mean.copy_(torch.randn(channels, generator=gen))
+        norm.bn.running_var.copy_(torch.rand(channels, generator=gen) * 2 + 0.1)
+    return norm
+
+
+def test_conv_norm_folds_batchnorm_in_inference(device):
+    """In eval mode without autograd, conv_norm runs one conv with the BatchNorm folded into its
+    kernel and bias (the norm's module is not called) and equals norm(conv(x)); it refolds after
+    the statistics change in place; in training mode or with autograd on it is norm(conv(x))."""
+    gen = torch.Generator().manual_seed(1)
+    coords = torch.unique(torch.cat([torch.zeros(800, 1, dtype=torch.long),
+                                     torch.randint(0, 24, (800, 3), generator=gen)], 1), dim=0)
+    x = sp.SparseTensor(torch.randn(len(coords), 6, generator=gen).to(device),
+                        coords.to(torch.int32).to(device))
+    convs = [sp.Conv3d(6, 5, 3), sp.Conv3d(6, 5, 3, stride=2, bias=True), sp.Conv3d(6, 5, 1),
+             sp.ConvTranspose3d(6, 5, 3, 1, generative=True)]
+    for conv in convs:
+        norm = _random_norm(5, gen)
+        if conv.bias is not None:
+            torch.nn.init.normal_(conv.bias)
+        conv, norm = conv.to(device), norm.to(device).eval()
+        calls = []
+        norm.bn.register_forward_hook(lambda *_: calls.append(1))
+        with torch.no_grad():
+            folded = sp.conv_norm(conv, norm, x)
+            assert not calls  # the norm's own pass did not run
+            reference = norm(conv(x))
+            assert folded.coord_key == reference.coord_key
+            torch.testing.assert_close(folded.feats, reference.feats, rtol=1e-5, atol=1e-5)
+            norm.bn.running_var.mul_(4.0)  # in place: the cached fold must be rebuilt
+            torch.testing.assert_close(sp.conv_norm(conv, norm, x).feats, norm(conv(x)).feats,
+                                       rtol=1e-5, atol=1e-5)
+        calls.clear()
+        out = sp.conv_norm(conv, norm, x)  # eval with autograd: the norm runs, gradients reach it
+        out.feats.sum().backward()
+        assert calls and norm.bn.weight.grad is not None and conv.kernel.grad is not None
+        norm.train()
+        before = norm.bn.running_mean.clone()
+        with torch.no_grad():
+            sp.conv_norm(conv, norm, x)
+        assert not torch.equal(before, norm.bn.running_mean)  # training mode: batch statistics
+
+
+def test_conv_norm_module_state_dict_and_fold(device):
+    """ConvNorm keeps the nn.Sequential(conv, BatchNorm, ReLU) state dict, and its inference
+    output equals that Sequential's."""
+    gen = torch.Generator().manual_seed(2)
+    torch.manual_seed(2)
+    plain = nn.Sequential(sp.Conv3d(4, 8, 3), _random_norm(8, gen), sp.ReLU())
+    block = sp.ConvNorm(sp.Conv3d(4, 8, 3))
+    assert list(block.state_dict()) == list(plain.state_dict())
+    block.load_state_dict(plain.state_dict())
+    plain, block = plain.to(device).eval(), block.to(device).eval()
+    coords = torch.unique(torch.cat([torch.zeros(500, 1, dtype=torch.long),
+                                     torch.randint(0, 16, (500, 3), generator=gen)], 1), dim=0)
+    x = sp.SparseTensor(torch.randn(len(coords), 4, generator=gen).to(device),
+                        coords.to(torch.int32).to(device))
+    with torch.no_grad():
+        torch.testing.assert_close(block(x).feats, plain(x).feats, rtol=1e-5, atol=1e-5)

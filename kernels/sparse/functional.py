@@ -124,8 +124,9 @@ def _gather_mm_scatter(dst: torch.Tensor, src: torch.Tensor, weight: torch.Tenso
         dst.index_add_(0, dst_idx[a:b], buf)
 
 
-def _pairs_forward(feats, w, kernel_map: KernelMap, transpose: bool) -> torch.Tensor:
-    """Forward (``transpose=False``: in -> out with W) or input gradient (out -> in with W^T)."""
+def _pairs_forward(feats, w, kernel_map: KernelMap, transpose: bool, bias=None) -> torch.Tensor:
+    """Forward (``transpose=False``: in -> out with W) or input gradient (out -> in with W^T),
+    plus ``bias`` [1, C_dst] if given."""
     in_idx, out_idx, counts = kernel_map.pairs
     if transpose:
         n_dst, c_dst, src_idx, dst_idx = kernel_map.n_in, w.shape[1], out_idx, in_idx
@@ -133,9 +134,12 @@ def _pairs_forward(feats, w, kernel_map: KernelMap, transpose: bool) -> torch.Te
         n_dst, c_dst, src_idx, dst_idx = kernel_map.n_out, w.shape[2], in_idx, out_idx
     if kernel_map.identity is not None:
         centre = w[kernel_map.identity]
-        dst = feats @ (centre.t() if transpose else centre)
-    else:
+        centre = centre.t() if transpose else centre
+        dst = feats @ centre if bias is None else torch.addmm(bias, feats, centre)
+    elif bias is None:
         dst = feats.new_zeros(n_dst, c_dst)
+    else:
+        dst = bias.expand(n_dst, c_dst).contiguous()
     _gather_mm_scatter(dst, feats, w, src_idx, dst_idx, counts, transpose)
     return dst
 
@@ -170,13 +174,14 @@ def _padded_scatter(vals: torch.Tensor, idx: torch.Tensor, n_dst: int) -> torch.
     return out[:n_dst]
 
 
-def _padded_forward(feats, w, kernel_map: KernelMap) -> torch.Tensor:
+def _padded_forward(feats, w, kernel_map: KernelMap, bias=None) -> torch.Tensor:
     k, c_in, c_out = w.shape
     idx = kernel_map.padded
     if kernel_map.centre_is_out:
-        return _padded_gather(feats, idx) @ w.reshape(k * c_in, c_out)
-    return _padded_scatter(feats @ w.permute(1, 0, 2).reshape(c_in, k * c_out), idx,
-                           kernel_map.n_out)
+        gathered, w2 = _padded_gather(feats, idx), w.reshape(k * c_in, c_out)
+        return gathered @ w2 if bias is None else torch.addmm(bias, gathered, w2)
+    return _add_bias(_padded_scatter(feats @ w.permute(1, 0, 2).reshape(c_in, k * c_out), idx,
+                                     kernel_map.n_out), bias)
 
 
 def _padded_input_grad(grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
@@ -210,9 +215,10 @@ def _tile_conv(src: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap, forwar
 
 # ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
 
-def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    """``out[o] = sum_k feats[table[o, k]] @ w[k]`` over blocks of output rows: each block's
-    partners gathered into one reused buffer [rows, K*C_in], then one GEMM into its rows."""
+def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
+               bias=None) -> torch.Tensor:
+    """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``) over blocks of output rows: each
+    block's partners gathered into one reused buffer [rows, K*C_in], then one GEMM into its rows."""
     table = kernel_map.out_table
     n, k = table.shape
     c = feats.shape[1]
@@ -225,7 +231,10 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> t
         b = min(n, a + rows)
         block = buf[: (b - a) * k]
         torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
-        torch.mm(block.view(b - a, k * c), w2, out=out[a:b])
+        if bias is None:
+            torch.mm(block.view(b - a, k * c), w2, out=out[a:b])
+        else:
+            torch.addmm(bias, block.view(b - a, k * c), w2, out=out[a:b])
     return out
 
 
@@ -233,15 +242,19 @@ def _tile_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor
     return tile_conv.weight_grad(feats, grad_out, kernel_map.tile, kernel_map.centre_is_out)
 
 
-# per layout: forward (feats, w, map), input gradient (grad_out, w, map) and weight gradient
-# (feats, grad_out, w, map); the gather layout runs only where no gradient is needed
+def _add_bias(out: torch.Tensor, bias) -> torch.Tensor:
+    return out if bias is None else out.add_(bias)
+
+
+# per layout: forward (feats, w, map, bias or None), input gradient (grad_out, w, map) and weight
+# gradient (feats, grad_out, w, map); the gather layout runs only where no gradient is needed
 _LAYOUT_FUNCTIONS = {
-    "pairs": (lambda feats, w, m: _pairs_forward(feats, w, m, transpose=False),
+    "pairs": (lambda feats, w, m, bias: _pairs_forward(feats, w, m, False, bias),
               lambda grad_out, w, m: _pairs_forward(grad_out, w, m, transpose=True),
               _pairs_weight_grad),
     "padded": (_padded_forward, _padded_input_grad, _padded_weight_grad),
     "gather": (_gather_mm, None, None),
-    "tile": (lambda feats, w, m: _tile_conv(feats, w, m, forward=True),
+    "tile": (lambda feats, w, m, bias: _add_bias(_tile_conv(feats, w, m, forward=True), bias),
              lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
              _tile_weight_grad),
 }
@@ -255,11 +268,14 @@ def _autocast_off(device_type: str):
     return contextlib.nullcontext()
 
 
-def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str):
-    """(output [N_out, C_out], the weight in feats' dtype) of one conv, autocast off inside."""
+def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str, bias=None):
+    """(output [N_out, C_out] (+ ``bias`` [1, C_out], in the GEMM where the layout allows), the
+    weight in feats' dtype) of one conv, autocast off inside."""
     with _autocast_off(feats.device.type):
         w = weight.to(feats.dtype)
-        return _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map), w
+        if bias is not None:
+            bias = bias.reshape(1, -1).to(feats.dtype)
+        return _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map, bias), w
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -268,7 +284,7 @@ class _SparseConvFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, feats, weight, kernel_map, layout):
-        out, w = _conv_forward(feats, weight, kernel_map, layout)
+        out, w = _conv_forward(feats, weight, kernel_map, layout)  # (the bias is added outside)
         ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
         ctx.save_for_backward(feats, w)
         return out
@@ -318,10 +334,10 @@ def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
     feats = x.feats.to(_compute_dtype(x.feats))
     needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
     layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
-    if needs_grad:
-        out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
-    else:  # no graph to record: skip autograd's Function machinery (host time)
-        out = _conv_forward(feats, weight, kernel_map, layout)[0]
+    if not needs_grad:  # no graph to record: skip autograd's Function machinery (host time)
+        out = _conv_forward(feats, weight, kernel_map, layout, bias)[0]
+        return SparseTensor._derived(out, x.manager, out_key)
+    out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)
     return SparseTensor._derived(out, x.manager, out_key)

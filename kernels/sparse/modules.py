@@ -12,7 +12,7 @@ from . import functional as F
 from .tensor import SparseTensor
 
 __all__ = ["Conv3d", "Conv2d", "ConvTranspose3d", "ConvTranspose2d", "MaxPool3d", "MaxPool2d",
-           "BatchNorm", "ReLU"]
+           "BatchNorm", "ReLU", "ConvNorm", "conv_norm"]
 
 
 class _ConvBase(nn.Module):
@@ -38,6 +38,14 @@ class _ConvBase(nn.Module):
         if self.bias is not None:
             nn.init.zeros_(self.bias)
 
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return self.run(x, self.kernel, self.bias)
+
+    def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
+            *args) -> SparseTensor:
+        """This conv's geometry with the given kernel [k^D, C_in, C_out] and bias [1, C_out]."""
+        raise NotImplementedError
+
     @property
     def weight(self) -> nn.Parameter:
         """Alias of ``kernel`` ([k^D, C_in, C_out])."""
@@ -51,8 +59,8 @@ class _ConvBase(nn.Module):
 class Conv3d(_ConvBase):
     """Sparse conv: stride 1 submanifold, stride s > 1 onto ``floor(c/(s*ts))*(s*ts)``."""
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return F.conv(x, self.kernel, self.kernel_size, self.stride, self.bias)
+    def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None) -> SparseTensor:
+        return F.conv(x, kernel, self.kernel_size, self.stride, bias)
 
 
 class Conv2d(Conv3d):
@@ -74,8 +82,12 @@ class ConvTranspose3d(_ConvBase):
         self.generative = bool(generative)
 
     def forward(self, x: SparseTensor, target: SparseTensor | None = None) -> SparseTensor:
-        return F.conv_transpose(x, self.kernel, self.kernel_size, self.stride, self.bias,
-                                self.generative, target)
+        return self.run(x, self.kernel, self.bias, target)
+
+    def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
+            target: SparseTensor | None = None) -> SparseTensor:
+        return F.conv_transpose(x, kernel, self.kernel_size, self.stride, bias, self.generative,
+                                target)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", generative={self.generative}"
@@ -114,6 +126,31 @@ class BatchNorm(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         return x._with_feats(self.bn(x.feats))
 
+    def folded(self, conv: _ConvBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(kernel, bias)`` of one conv equal to ``self(conv(x))`` in inference: the
+        normalisation's scale ``gamma / sqrt(var + eps)`` multiplied into ``conv``'s kernel and its
+        shift into a bias [1, C_out] (fp32, like the parameters). None where the normalisation is
+        not a fixed affine map of the conv's output or a gradient may be recorded (training mode,
+        no running statistics, autograd on). Kept until a tensor involved changes (in place, e.g.
+        an optimizer step or ``load_state_dict``, or by ``to()``)."""
+        bn = self.bn
+        if bn.training or bn.running_var is None or torch.is_grad_enabled():
+            return None
+        tensors = (conv.kernel, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+        key = tuple((t.data_ptr(), t._version) if t is not None else None for t in tensors)
+        cached = self.__dict__.get("_folded")
+        if cached is None or cached[0] != key:
+            scale = bn.running_var.add(bn.eps).rsqrt()
+            if bn.weight is not None:
+                scale = scale * bn.weight
+            shift = -bn.running_mean if conv.bias is None else conv.bias.reshape(-1) - bn.running_mean
+            shift = shift * scale
+            if bn.bias is not None:
+                shift = shift + bn.bias
+            cached = key, (conv.kernel * scale, shift.reshape(1, -1))
+            self.__dict__["_folded"] = cached
+        return cached[1]
+
 
 class ReLU(nn.Module):
     def __init__(self, inplace: bool = False):
@@ -122,3 +159,24 @@ class ReLU(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         return x._with_feats(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
+
+
+def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args) -> SparseTensor:
+    """``norm(conv(x, *args))``; in inference one conv with the normalisation folded in
+    (:meth:`BatchNorm.folded`): no normalisation pass, its host time and launch saved."""
+    folded = norm.folded(conv)
+    if folded is None:
+        return norm(conv(x, *args))
+    return conv.run(x, *folded, *args)
+
+
+class ConvNorm(nn.Sequential):
+    """conv, BatchNorm, ReLU (children ``0``, ``1``, ``2``, as the ``nn.Sequential`` it
+    replaces: same state dict); inference runs the folded conv (:func:`conv_norm`)."""
+
+    def __init__(self, conv: _ConvBase):
+        super().__init__(conv, BatchNorm(conv.out_channels), ReLU())
+
+    def forward(self, x: SparseTensor, *args) -> SparseTensor:
+        conv, norm, relu = self
+        return relu(conv_norm(conv, norm, x, *args))

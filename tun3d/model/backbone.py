@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from kernels.sparse import BatchNorm, Conv3d, MaxPool3d, ReLU, SparseTensor
+from kernels.sparse import BatchNorm, Conv3d, MaxPool3d, ReLU, SparseTensor, conv_norm
 
 __all__ = ["BasicBlock", "MinkResNet", "init_convs_and_norms"]
 
@@ -35,9 +35,9 @@ class BasicBlock(nn.Module):
             self.downsample = nn.Sequential(Conv3d(in_channels, channels, 1, stride), BatchNorm(channels))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.relu(self.norm1(self.conv1(x)))
-        out = self.norm2(self.conv2(out))
-        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(conv_norm(self.conv1, self.norm1, x))
+        out = conv_norm(self.conv2, self.norm2, out)
+        identity = x if self.downsample is None else conv_norm(*self.downsample, x)
         return self.relu(out + identity)
 
 
@@ -71,7 +71,7 @@ class MinkResNet(nn.Module):
 
     def forward(self, x: SparseTensor) -> list:
         """x: input voxels (stride 1) -> the 4 stage outputs."""
-        x = self.maxpool(self.relu(self.norm1(self.conv1(x))))
+        x = self.maxpool(self.relu(conv_norm(self.conv1, self.norm1, x)))
         outs = []
         for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
             x = layer(x)

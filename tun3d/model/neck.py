@@ -5,15 +5,11 @@ import math
 
 from torch import nn
 
-from kernels.sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU
+from kernels.sparse import Conv3d, ConvNorm, ConvTranspose3d
 
 from .backbone import init_convs_and_norms
 
 __all__ = ["TR3DNeck"]
-
-
-def _block(conv):
-    return nn.Sequential(conv, BatchNorm(conv.out_channels), ReLU())
 
 
 class TR3DNeck(nn.Module):
@@ -33,12 +29,12 @@ class TR3DNeck(nn.Module):
     def __init__(self, in_channels=(128, 128, 128), out_channels: int = 128):
         super().__init__()
         c2, c3, c4 = in_channels
-        self.up_block_2 = _block(ConvTranspose3d(c4, c3, 3, 2, generative=True))
-        self.up_block_1 = _block(ConvTranspose3d(c3, c2, 3, 2, generative=True))
-        self.lateral_block_1 = _block(Conv3d(c3, c3, 3))
-        self.lateral_block_0 = _block(Conv3d(c2, c2, 3))
-        self.out_block_1 = _block(Conv3d(c3, out_channels, 3))
-        self.out_block_0 = _block(Conv3d(c2, out_channels, 3))
+        self.up_block_2 = ConvNorm(ConvTranspose3d(c4, c3, 3, 2, generative=True))
+        self.up_block_1 = ConvNorm(ConvTranspose3d(c3, c2, 3, 2, generative=True))
+        self.lateral_block_1 = ConvNorm(Conv3d(c3, c3, 3))
+        self.lateral_block_0 = ConvNorm(Conv3d(c2, c2, 3))
+        self.out_block_1 = ConvNorm(Conv3d(c3, out_channels, 3))
+        self.out_block_0 = ConvNorm(Conv3d(c2, out_channels, 3))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
