@@ -75,27 +75,27 @@ class KernelMap:
 
     @property
     def padded(self) -> torch.Tensor:
-        """int64 [M, K]: ``nbr`` transposed with -1 replaced by the partner count (the index of a
+        """int32 [M, K]: ``nbr`` transposed with -1 replaced by the partner count (the index of a
         padding row appended to the partner side)."""
         if self._padded is None:
             n_partner = self.n_in if self.centre_is_out else self.n_out
-            nbr = self.nbr.t().long()
+            nbr = self.nbr.t()
             self._padded = torch.where(nbr < 0, n_partner, nbr).contiguous()
         return self._padded
 
     @property
     def out_table(self) -> torch.Tensor:
-        """int64 [n_out, K]: for each output ``o`` and offset k the input ``i`` with ``(i, o)`` a
+        """int32 [n_out, K]: for each output ``o`` and offset k the input ``i`` with ``(i, o)`` a
         pair of offset k, or ``n_in`` where there is none (a translation gives each output at
         most one partner per offset). For a conv it is :attr:`padded`; for a transposed conv
         (centres = inputs) the inversion of ``nbr``, built on first use."""
         if self.centre_is_out:
             return self.padded
         if self._out_table is None:
-            table = torch.full((self.n_out * self.volume,), self.n_in, dtype=torch.int64,
+            table = torch.full((self.n_out * self.volume,), self.n_in, dtype=torch.int32,
                                device=self.device)
             k, m = (self.nbr >= 0).nonzero(as_tuple=True)
-            table[self.nbr[k, m].long() * self.volume + k] = m
+            table[self.nbr[k, m].long() * self.volume + k] = m.int()
             self._out_table = table.view(self.n_out, self.volume)
         return self._out_table
 
