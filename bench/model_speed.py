@@ -17,6 +17,7 @@ import torch
 from bench.timing import median_p90, print_profile, times_ms
 from kernels.sparse import SparseTensor
 from kernels.sparse import functional as sparse_functional
+from kernels.sparse import modules as sparse_modules
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
 from tun3d.model.batch import collate
@@ -58,15 +59,20 @@ def main():
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
                         "time, launches and copies per call")
+    p.add_argument("--no-fold", action="store_true",
+                   help="run our inference BatchNorms apart from their convs "
+                        "(kernels.sparse.modules.FOLD_BATCHNORM = False)")
     args = p.parse_args()
     device = torch.device(args.device)
+    sparse_modules.FOLD_BATCHNORM = not args.no_fold
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
-          f"tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}")
+          f"tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
+          f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]

@@ -135,7 +135,7 @@ def test_conv_norm_folds_batchnorm_in_inference(device):
         assert not torch.equal(before, norm.bn.running_mean)  # training mode: batch statistics
 
 
-def test_conv_norm_module_state_dict_and_fold(device):
+def test_conv_norm_module_state_dict_and_fold(device, monkeypatch):
     """ConvNorm keeps the nn.Sequential(conv, BatchNorm, ReLU) state dict, and its inference
     output equals that Sequential's."""
     gen = torch.Generator().manual_seed(2)
@@ -151,3 +151,7 @@ def test_conv_norm_module_state_dict_and_fold(device):
                         coords.to(torch.int32).to(device))
     with torch.no_grad():
         torch.testing.assert_close(block(x).feats, plain(x).feats, rtol=1e-5, atol=1e-5)
+        assert block[1].folded(block[0]) is not None
+        monkeypatch.setattr(sp.modules, "FOLD_BATCHNORM", False)
+        assert block[1].folded(block[0]) is None  # the switch bench.model_speed --no-fold sets
+        torch.testing.assert_close(block(x).feats, plain(x).feats, rtol=0, atol=0)

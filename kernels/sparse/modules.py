@@ -15,6 +15,11 @@ __all__ = ["Conv3d", "Conv2d", "ConvTranspose3d", "ConvTranspose2d", "MaxPool3d"
            "BatchNorm", "ReLU", "ConvNorm", "conv_norm"]
 
 
+# Inference folds a BatchNorm into the conv before it (:func:`conv_norm`); False runs them apart
+# (``bench.model_speed --no-fold`` measures the difference).
+FOLD_BATCHNORM = True
+
+
 class _ConvBase(nn.Module):
     dimension = 3
 
@@ -134,7 +139,7 @@ class BatchNorm(nn.Module):
         no running statistics, autograd on). Kept until a tensor involved changes (in place, e.g.
         an optimizer step or ``load_state_dict``, or by ``to()``)."""
         bn = self.bn
-        if bn.training or bn.running_var is None or torch.is_grad_enabled():
+        if bn.training or bn.running_var is None or torch.is_grad_enabled() or not FOLD_BATCHNORM:
             return None
         tensors = (conv.kernel, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
         key = tuple((t.data_ptr(), t._version) if t is not None else None for t in tensors)
