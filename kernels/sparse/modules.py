@@ -139,10 +139,15 @@ class BatchNorm(nn.Module):
         no running statistics, autograd on). Kept until a tensor involved changes (in place, e.g.
         an optimizer step or ``load_state_dict``, or by ``to()``)."""
         bn = self.bn
-        if bn.training or bn.running_var is None or torch.is_grad_enabled() or not FOLD_BATCHNORM:
+        if bn.training or torch.is_grad_enabled() or not FOLD_BATCHNORM:
             return None
-        tensors = (conv.kernel, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-        key = tuple((t.data_ptr(), t._version) if t is not None else None for t in tensors)
+        # the modules' dicts read directly: nn.Module attribute look-ups are host time here
+        params, norm_params, stats = conv._parameters, bn._parameters, bn._buffers
+        if stats.get("running_var") is None:
+            return None
+        key = [(t.data_ptr(), t._version) for t in (
+            params["kernel"], params.get("bias"), norm_params.get("weight"),
+            norm_params.get("bias"), stats["running_mean"], stats["running_var"]) if t is not None]
         cached = self.__dict__.get("_folded")
         if cached is None or cached[0] != key:
             scale = bn.running_var.add(bn.eps).rsqrt()
