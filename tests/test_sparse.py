@@ -172,7 +172,7 @@ def test_transposed_conv_target_and_errors(device):
 
 @pytest.mark.parametrize("kernel_size,stride", [(2, 2), (3, 2), (3, 1), (1, 2)])
 @pytest.mark.parametrize("tensor_stride", [1, 2])
-def test_max_pool_matches_dense(device, kernel_size, stride, tensor_stride):
+def test_max_pool_matches_dense(device, path, kernel_size, stride, tensor_stride):
     feats, coords = random_sparse(device, 3, tensor_stride, seed=5)
     y = sp.MaxPool3d(kernel_size, stride)(sp.SparseTensor(feats, coords, tensor_stride))
     step = stride * tensor_stride

@@ -404,12 +404,27 @@ def max_pool(x: SparseTensor, kernel_size: int, stride: int = 1) -> SparseTensor
     else:
         out_key = manager.downsample(key, stride)
         kernel_map = manager.strided_map(key, out_key, kernel_size)
-    in_idx, out_idx = kernel_map.all_pairs()
-    channels = x.feats.shape[1]
-    out = x.feats.new_zeros(kernel_map.n_out, channels).scatter_reduce(
-        0, out_idx.unsqueeze(1).expand(-1, channels), x.feats.index_select(0, in_idx), "amax",
-        include_self=False)
+    feats, channels = x.feats, x.feats.shape[1]
+    needs_grad = torch.is_grad_enabled() and feats.requires_grad
+    if _layout(kernel_map, channels, channels, feats.dtype, needs_grad) == "padded":
+        out = _padded_max(feats, kernel_map)
+    else:
+        in_idx, out_idx = kernel_map.all_pairs()
+        out = feats.new_zeros(kernel_map.n_out, channels).scatter_reduce(
+            0, out_idx.unsqueeze(1).expand(-1, channels), feats.index_select(0, in_idx), "amax",
+            include_self=False)
     return SparseTensor._derived(out, manager, out_key)
+
+
+def _padded_max(feats: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """Max over each output's window on the padded table (misses read a -inf row; an empty
+    window gives 0): one gather, no pair lists (whose counts wait for the device)."""
+    idx = kernel_map.padded
+    src = torch.cat([feats, feats.new_full((1, feats.shape[1]), -torch.inf)])
+    out = src.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1], -1).amax(1)
+    if kernel_map.volume == 1:  # a 1x1 window may hold no voxel
+        out = torch.where(idx < kernel_map.n_in, out, 0.0)
+    return out
 
 
 def kernel_from_dense(weight: torch.Tensor, transposed: bool = False) -> torch.Tensor:
