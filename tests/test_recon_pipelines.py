@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from tun3d.recon import pipelines as P
 from tun3d.recon.align import align_poses
@@ -149,6 +150,7 @@ def oracle(monkeypatch):
 
 def test_posed_points_oracle(oracle):
     poses, _, images = oracle
+    torch.manual_seed(0)
     model = DUSt3R.small()
     pts = P.posed_points(images, poses, model, size=48, niter=50, device="cpu")
     assert pts.dtype == np.float32 and pts.shape[1] == 6
@@ -166,8 +168,12 @@ def test_posed_points_oracle(oracle):
     ref = np.zeros((inv.max() + 1, 6))
     np.add.at(ref, inv.ravel(), raw)
     ref /= np.bincount(inv.ravel())[:, None]
-    order = lambda a: a[np.lexsort(np.floor(a[:, :3] / 0.02).T)]  # noqa: E731
-    np.testing.assert_allclose(order(pts), order(ref), rtol=1e-5, atol=1e-4)
+    # row order: each reference voxel's nearest output point (a mean can sit on its voxel's
+    # boundary within rounding, so sorting both by floor(mean / 0.02) can misalign them)
+    assert len(pts) == len(ref)
+    match = cKDTree(pts[:, :3]).query(ref[:, :3])[1]
+    assert len(np.unique(match)) == len(ref)
+    np.testing.assert_allclose(pts[match], ref, rtol=1e-5, atol=1e-4)
 
 
 def test_unposed_auto_oracle(oracle):
