@@ -59,6 +59,9 @@ def main():
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
                         "time, launches and copies per call")
+    p.add_argument("--gather-min-fill", type=float, default=None, metavar="F",
+                   help="run our training convs whose kernel maps fill at least F of their output "
+                        "table on the gather layout (functional.GATHER_MIN_FILL's training entry)")
     p.add_argument("--no-fold", action="store_true",
                    help="run our inference BatchNorms apart from their convs "
                         "(kernels.sparse.modules.FOLD_BATCHNORM = False)")
@@ -67,11 +70,15 @@ def main():
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
+    if args.gather_min_fill is not None:
+        inference_fill = sparse_functional.GATHER_MIN_FILL.get(device.type, (None, None))[1]
+        sparse_functional.GATHER_MIN_FILL[device.type] = (args.gather_min_fill, inference_fill)
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
-          f"tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
+          f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
+          f"(training, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
           f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]

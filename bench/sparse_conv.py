@@ -8,7 +8,7 @@ Columns: kernel-map build (fresh manager: hash table + lookups + the path's layo
 forward+backward given the cached map, fp32, fp16 and (CPU) bf16, for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
-GEMM each, inference only (its fwd+bwd column is the pair path's backward); "tile": one Warp tile
+GEMM each, and in the backward the mirrored forward and one weight-gradient GEMM each; "tile": one Warp tile
 kernel per direction and one for the weight gradient, ``kernels.sparse.tile_conv``; the library
 picks by ``functional.PADDED_MAX_ELEMENTS``, ``functional.GATHER_MIN_FILL`` and ``functional.TILE_MIN_FILL``). Peers measured in the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
@@ -74,7 +74,7 @@ def bench_one(coords, channels, device, dtype, path, repeats):
     limit = _PADDED_CAP if path == "padded" else 0
     fill = 0.0 if path == "gather" else None
     spf.PADDED_MAX_ELEMENTS = {"cpu": (limit, limit), "cuda": (limit, limit)}
-    spf.GATHER_MIN_FILL = {"cpu": fill, "cuda": fill}
+    spf.GATHER_MIN_FILL = {"cpu": (fill, fill), "cuda": (fill, fill)}
     tile_fill = 0.0 if path == "tile" else None
     spf.TILE_MIN_FILL = {"cpu": tile_fill, "cuda": tile_fill}
     coords = coords.to(device)

@@ -18,13 +18,13 @@ B, G = 2, 6  # batch items, dense grid cells per axis
 @pytest.fixture(params=["pairs", "padded", "gather"])
 def path(request, monkeypatch):
     """Runs a conv test with each feature layout (pair lists / padded neighbour table / blocks
-    gathered through the output side's table: inference only, so the forward tests run their
-    convs under no_grad and gradchecks run the pair path's backward)."""
+    gathered through the output side's table, whose input gradient is its mirrored forward on
+    submanifold maps and the pair path's elsewhere), for inference and gradients alike."""
     limit = 1 << 62 if request.param == "padded" else 0
     fill = 0.0 if request.param == "gather" else None
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": (limit, limit), "cuda": (limit, limit)})
-    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": fill, "cuda": fill})
-    monkeypatch.setattr(spf, "_GATHER_BLOCK_ELEMENTS", 100)  # several blocks even on tiny grids
+    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": (fill, fill), "cuda": (fill, fill)})
+    monkeypatch.setattr(spf, "_GATHER_BLOCK_ELEMENTS", {"cpu": 100, "cuda": 100})  # several blocks on tiny grids
     return request.param
 
 
@@ -383,7 +383,7 @@ def test_low_precision_and_autocast(device, path, dtype):
     feats, coords = random_sparse(device, 16, seed=16, dtype=torch.float32)
     x = sp.SparseTensor(feats, coords)
     conv = sp.Conv3d(16, 8, 3, stride=2).to(device)
-    with torch.no_grad():  # (the gather layout runs without gradients only)
+    with torch.no_grad():
         ref = conv(x).feats
         low = conv(x.replace(feats.to(dtype)))
     assert low.feats.dtype == dtype

@@ -42,14 +42,19 @@ _BLOCK_ELEMENTS = {"cuda": 1 << 24, "cpu": 1 << 20}
 PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 
 
-# Gather layout (per device type; None: never), for inference only: used when the pairs fill at
-# least this fraction of the output table (pairs / (K * outputs)), i.e. when at most 1 - fill of
-# its GEMM FLOPs multiply padding zeros. On CPU it then beats the pair path (no scatter, one GEMM
-# over K*C per block: the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads);
-# at fill ~0.5 the pair path wins. CUDA keeps the pairs / padded choice. Convs that need a
-# gradient keep the pair path, so training computes bit for bit what it did (the overfit test's
-# 200 steps at lr 1e-2 turn last-bit differences into a different wall solution).
-GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
+# Gather layout (per device type: (convs that need a gradient, inference convs); None: never):
+# used when the pairs fill at least this fraction of the output table (pairs / (K * outputs)),
+# i.e. when at most 1 - fill of its GEMM FLOPs multiply padding zeros. On CPU inference it then
+# beats the pair path (no scatter, one GEMM over K*C per block: the neck's level-0 3x3x3 convs,
+# fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair path wins. Its backward runs
+# the same blocks: the weight gradient one GEMM per block, the input gradient of a submanifold
+# conv the forward with the kernel mirrored (other maps: the pair path's). It moves about
+# 2 / fill times the gathered rows' bytes against ~4x on the pair path, with no atomics, so it
+# should pay from fill ~0.5 on a GPU: not measured yet, so training stays on pairs / padded
+# (``bench.model_speed --gather-min-fill F`` tries it). CPU training keeps the pair path, so it
+# computes bit for bit what it did (the overfit test's 200 steps at lr 1e-2 turn last-bit
+# differences into a different wall solution).
+GATHER_MIN_FILL = {"cpu": (None, 0.8), "cuda": (None, None)}
 
 # Tile layout (per device type; None: never): one implicit-GEMM Warp kernel per conv direction and
 # one for the weight gradient (:mod:`kernels.sparse.tile_conv`), used when the pairs fill at least
@@ -62,15 +67,14 @@ GATHER_MIN_FILL = {"cpu": 0.8, "cuda": None}
 # slower. ``bench.sparse_conv --paths tile`` and ``bench.model_speed --tile-min-fill F`` measure it.
 TILE_MIN_FILL = {"cuda": None, "cpu": None}
 
-# elements (rows x K x C_in) of one gathered block of the gather layout: a few MiB, so the block
-# stays in cache between its gather and its GEMM
-_GATHER_BLOCK_ELEMENTS = 1 << 19
+# elements (rows x K x C_in) of one gathered block of the gather layout, per device type: on CPU a
+# few MiB, so the block stays in cache between its gather and its GEMM; on CUDA few launches
+_GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 25}
 
 
 def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
             needs_grad: bool) -> str:
-    """"pairs", "padded", "gather" or "tile" for one conv through ``kernel_map``; "gather" only
-    when no gradient is needed."""
+    """"pairs", "padded", "gather" or "tile" for one conv through ``kernel_map``."""
     if kernel_map.nbr is None:
         return "pairs"  # the identity map: one plain GEMM
     device_type = kernel_map.device.type
@@ -79,8 +83,8 @@ def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
         if kernel_map.tile_fill >= tile_fill:
             return "tile"
     channels = max(c_in, c_out)
-    fill = GATHER_MIN_FILL.get(device_type)
-    if fill is not None and not needs_grad and kernel_map.n_out and kernel_map.n_in:
+    fill = GATHER_MIN_FILL.get(device_type, (None, None))[0 if needs_grad else 1]
+    if fill is not None and kernel_map.n_out and kernel_map.n_in:
         if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
             return "gather"
     limit = PADDED_MAX_ELEMENTS.get(device_type, (0, 0))[0 if needs_grad else 1]
@@ -215,27 +219,51 @@ def _tile_conv(src: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap, forwar
 
 # ---- gather layout (``KernelMap.out_table``: [n_out, K] partners, misses -> a zero row)
 
+def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
+    """Blocks of ``table`` (int32 [n, K], misses -> ``len(src)``): yields ``(a, b, gathered)``
+    with gathered [b - a, K*C] the partners of rows a..b-1 in one reused buffer."""
+    n, k = table.shape
+    c = src.shape[1]
+    src = torch.cat([src, src.new_zeros(1, c)])
+    rows = max(1, _GATHER_BLOCK_ELEMENTS.get(src.device.type, 1 << 19) // (k * c))
+    buf = src.new_empty(min(rows, n) * k, c)
+    for a in range(0, n, rows):
+        b = min(n, a + rows)
+        block = buf[: (b - a) * k]
+        torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
+        yield a, b, block.view(b - a, k * c)
+
+
 def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
                bias=None) -> torch.Tensor:
     """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``) over blocks of output rows: each
     block's partners gathered into one reused buffer [rows, K*C_in], then one GEMM into its rows."""
     table = kernel_map.out_table
-    n, k = table.shape
-    c = feats.shape[1]
-    src = torch.cat([feats, feats.new_zeros(1, c)])
-    w2 = w.reshape(k * c, w.shape[2])
-    out = feats.new_empty(n, w.shape[2])
-    rows = max(1, _GATHER_BLOCK_ELEMENTS // (k * c))
-    buf = feats.new_empty(min(rows, n) * k, c)
-    for a in range(0, n, rows):
-        b = min(n, a + rows)
-        block = buf[: (b - a) * k]
-        torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
+    w2 = w.reshape(-1, w.shape[2])
+    out = feats.new_empty(table.shape[0], w.shape[2])
+    for a, b, gathered in _gather_blocks(feats, table):
         if bias is None:
-            torch.mm(block.view(b - a, k * c), w2, out=out[a:b])
+            torch.mm(gathered, w2, out=out[a:b])
         else:
-            torch.addmm(bias, block.view(b - a, k * c), w2, out=out[a:b])
+            torch.addmm(bias, gathered, w2, out=out[a:b])
     return out
+
+
+def _gather_input_grad(grad_out: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """A submanifold map is its own transpose with offset k mirrored to K-1-k (``i = o + off_k``
+    iff ``o = i + off_{K-1-k}``): the forward with the kernel mirrored and transposed. Other maps
+    run the pair path's input gradient."""
+    if not kernel_map.mirrored:
+        return _pairs_forward(grad_out, w, kernel_map, transpose=True)
+    return _gather_mm(grad_out, w.flip(0).transpose(1, 2), kernel_map)
+
+
+def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
+    """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out]."""
+    grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2])
+    for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
+        grad_w.addmm_(gathered.t(), grad_out[a:b])
+    return grad_w.view(w.shape)
 
 
 def _tile_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
@@ -247,13 +275,13 @@ def _add_bias(out: torch.Tensor, bias) -> torch.Tensor:
 
 
 # per layout: forward (feats, w, map, bias or None), input gradient (grad_out, w, map) and weight
-# gradient (feats, grad_out, w, map); the gather layout runs only where no gradient is needed
+# gradient (feats, grad_out, w, map)
 _LAYOUT_FUNCTIONS = {
     "pairs": (lambda feats, w, m, bias: _pairs_forward(feats, w, m, False, bias),
               lambda grad_out, w, m: _pairs_forward(grad_out, w, m, transpose=True),
               _pairs_weight_grad),
     "padded": (_padded_forward, _padded_input_grad, _padded_weight_grad),
-    "gather": (_gather_mm, None, None),
+    "gather": (_gather_mm, _gather_input_grad, _gather_weight_grad),
     "tile": (lambda feats, w, m, bias: _add_bias(_tile_conv(feats, w, m, forward=True), bias),
              lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
              _tile_weight_grad),

@@ -49,6 +49,13 @@ class KernelMap:
         return self.n_out if self.centre_is_out else self.n_in
 
     @property
+    def mirrored(self) -> bool:
+        """Whether offset ``K-1-k`` is offset k negated with the identity in the middle (a
+        submanifold map of an odd kernel): then the map is its own transpose, k <-> K-1-k."""
+        return (self.nbr is not None and self.centre_is_out and self.n_in == self.n_out
+                and self.volume % 2 == 1 and self.identity == self.volume // 2)
+
+    @property
     def n_pairs(self) -> int:
         """Number of (input, output, offset) pairs, the identity offset's included."""
         if self._n_pairs is None:
