@@ -411,6 +411,7 @@ def test_empty_single_and_huge_coordinates(device, path):
     out = conv(empty)
     assert out.feats.shape == (0, 3) and out.batch_size == 0
     assert sp.ConvTranspose3d(3, 2, 3, 2, generative=True).double().to(device)(out).feats.shape == (0, 2)
+    assert sp.max_pool(empty, 2, 2).feats.shape == (0, 2)
     one = torch.tensor([[0, 65534, -65536, 7]], dtype=torch.int32, device=device)
     f = torch.randn(1, 2, dtype=torch.float64, device=device)
     y = conv(sp.SparseTensor(f, one))

@@ -451,7 +451,8 @@ def _padded_max(feats: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     window gives 0): one gather, no pair lists (whose counts wait for the device)."""
     idx = kernel_map.padded
     src = torch.cat([feats, feats.new_full((1, feats.shape[1]), -torch.inf)])
-    out = src.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1], -1).amax(1)
+    gathered = src.index_select(0, idx.reshape(-1))
+    out = gathered.view(idx.shape[0], idx.shape[1], src.shape[1]).amax(1)
     if kernel_map.volume == 1:  # a 1x1 window may hold no voxel
         out = torch.where(idx < kernel_map.n_in, out, 0.0)
     return out
