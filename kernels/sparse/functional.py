@@ -166,9 +166,9 @@ def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tenso
 
 # ---- padded path (``KernelMap.padded``: [M, K] partner indices, misses -> a zero row)
 
-def _padded_gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (zeros for misses)."""
-    src = torch.cat([src, src.new_zeros(1, src.shape[1])])
+def _padded_gather(src: torch.Tensor, idx: torch.Tensor, miss: float = 0.0) -> torch.Tensor:
+    """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (``miss`` for misses)."""
+    src = torch.cat([src, src.new_full((1, src.shape[1]), miss)])
     return src.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1] * src.shape[1])
 
 
@@ -450,9 +450,8 @@ def _padded_max(feats: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     """Max over each output's window on the padded table (misses read a -inf row; an empty
     window gives 0): one gather, no pair lists (whose counts wait for the device)."""
     idx = kernel_map.padded
-    src = torch.cat([feats, feats.new_full((1, feats.shape[1]), -torch.inf)])
-    gathered = src.index_select(0, idx.reshape(-1))
-    out = gathered.view(idx.shape[0], idx.shape[1], src.shape[1]).amax(1)
+    gathered = _padded_gather(feats, idx, miss=-torch.inf)
+    out = gathered.view(idx.shape[0], idx.shape[1], feats.shape[1]).amax(1)
     if kernel_map.volume == 1:  # a 1x1 window may hold no voxel
         out = torch.where(idx < kernel_map.n_in, out, 0.0)
     return out

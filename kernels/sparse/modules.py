@@ -143,21 +143,22 @@ class BatchNorm(nn.Module):
             return None
         # the modules' dicts read directly: nn.Module attribute look-ups are host time here
         params, norm_params, stats = conv._parameters, bn._parameters, bn._buffers
-        if stats.get("running_var") is None:
+        kernel, bias, mean, var = (params["kernel"], params.get("bias"), stats.get("running_mean"),
+                                   stats.get("running_var"))
+        if var is None:
             return None
-        key = [(t.data_ptr(), t._version) for t in (
-            params["kernel"], params.get("bias"), norm_params.get("weight"),
-            norm_params.get("bias"), stats["running_mean"], stats["running_var"]) if t is not None]
+        gamma, beta = norm_params.get("weight"), norm_params.get("bias")
+        key = [(t.data_ptr(), t._version) for t in (kernel, bias, gamma, beta, mean, var)
+               if t is not None]
         cached = self.__dict__.get("_folded")
         if cached is None or cached[0] != key:
-            scale = bn.running_var.add(bn.eps).rsqrt()
-            if bn.weight is not None:
-                scale = scale * bn.weight
-            shift = -bn.running_mean if conv.bias is None else conv.bias.reshape(-1) - bn.running_mean
-            shift = shift * scale
-            if bn.bias is not None:
-                shift = shift + bn.bias
-            cached = key, (conv.kernel * scale, shift.reshape(1, -1))
+            scale = var.add(bn.eps).rsqrt()
+            if gamma is not None:
+                scale = scale * gamma
+            shift = (-mean if bias is None else bias.reshape(-1) - mean) * scale
+            if beta is not None:
+                shift = shift + beta
+            cached = key, (kernel * scale, shift.reshape(1, -1))
             self.__dict__["_folded"] = cached
         return cached[1]
 
