@@ -2,6 +2,7 @@
 stages with stride-2 1x1 downsample convs, a generative transposed neck with union-add, 1x1
 heads and a BEV projection. Checks the coordinate sets level by level against python sets, the
 union, gradients reaching every parameter, and that a second forward builds no kernel map."""
+import pytest
 import torch
 from torch import nn
 
@@ -133,6 +134,8 @@ def test_conv_norm_folds_batchnorm_in_inference(device):
         with torch.no_grad():
             sp.conv_norm(conv, norm, x)
         assert not torch.equal(before, norm.bn.running_mean)  # training mode: batch statistics
+    with pytest.raises(TypeError, match="BatchNorm"):
+        sp.conv_norm(convs[0], torch.nn.BatchNorm1d(5), x)
 
 
 def test_conv_norm_module_state_dict_and_fold(device, monkeypatch):

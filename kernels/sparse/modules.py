@@ -175,6 +175,9 @@ class ReLU(nn.Module):
 def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args) -> SparseTensor:
     """``norm(conv(x, *args))``; in inference one conv with the normalisation folded in
     (:meth:`BatchNorm.folded`): no normalisation pass, its host time and launch saved."""
+    if not isinstance(conv, _ConvBase) or not isinstance(norm, BatchNorm):
+        raise TypeError(f"conv_norm takes a sparse conv and a kernels.sparse.BatchNorm, got "
+                        f"{type(conv).__name__} and {type(norm).__name__}")
     folded = norm.folded(conv)
     if folded is None:
         return norm(conv(x, *args))
