@@ -27,37 +27,48 @@ def _overlap(lo_a: float, hi_a: float, lo_b: float, hi_b: float) -> float:
 
 
 @wp.func
-def _word_span(i: int, word: int, group_end: int) -> wp.vec2i:
-    """[first, last): the candidates whose suppression by candidate i is bit ``j - 64 word`` of
-    mask word ``word`` (later candidates of i's group only)."""
-    return wp.vec2i(wp.max(word * 64, i + 1), wp.min(word * 64 + 64, group_end))
+def _box_suppresses(rows: wp.array2d(dtype=wp.float32), i: int, j: int, iou_threshold: float) -> bool:
+    """Box IoU of rows i and j (lo (3), hi (3), volume; see :func:`_box_extent`) > threshold."""
+    inter = _overlap(rows[i, 0], rows[i, 3], rows[j, 0], rows[j, 3])
+    inter *= _overlap(rows[i, 1], rows[i, 4], rows[j, 1], rows[j, 4])
+    inter *= _overlap(rows[i, 2], rows[i, 5], rows[j, 2], rows[j, 5])
+    union = rows[i, 6] + rows[j, 6] - inter
+    iou = float(0.0)
+    if union > 0.0:
+        iou = inter / union
+    return iou > iou_threshold
+
+
+@wp.func
+def _wall_suppresses(rows: wp.array2d(dtype=wp.float32), i: int, j: int, radius2: float) -> bool:
+    """All four corners of quads i and j (rows of 4 x (x, y, z)) within sqrt(radius2) of each
+    other."""
+    for c in range(4):
+        dx = rows[i, 3 * c] - rows[j, 3 * c]
+        dy = rows[i, 3 * c + 1] - rows[j, 3 * c + 1]
+        dz = rows[i, 3 * c + 2] - rows[j, 3 * c + 2]
+        if dx * dx + dy * dy + dz * dz > radius2:
+            return False
+    return True
 
 
 @wp.kernel
-def _box_suppression_mask(extent: wp.array2d(dtype=wp.float32), iou_threshold: float,
-                          first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
-                          mask: wp.array2d(dtype=wp.int64)):
-    """extent [n, 7]: lo (3), hi (3), volume of each box (see :func:`_box_extent`)."""
+def _suppression_mask(rows: wp.array2d(dtype=wp.float32), walls: int, threshold: float,
+                      first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
+                      mask: wp.array2d(dtype=wp.int64)):
+    """Bit ``j - 64 word`` of ``mask[i, w]`` (word = first_word[i] + w): candidate i suppresses
+    candidate j (a later one of its group). rows: box extents [n, 7] with threshold the IoU
+    threshold (``walls`` 0), or wall quads [n, 12] with threshold the squared radius (``walls`` 1)."""
     i, w = wp.tid()
     word = first_word[i] + w
-    span = _word_span(i, word, group_end[i])
     bits = wp.int64(0)
-    lo_x = extent[i, 0]
-    lo_y = extent[i, 1]
-    lo_z = extent[i, 2]
-    hi_x = extent[i, 3]
-    hi_y = extent[i, 4]
-    hi_z = extent[i, 5]
-    vol = extent[i, 6]
-    for j in range(span[0], span[1]):
-        inter = _overlap(lo_x, hi_x, extent[j, 0], extent[j, 3])
-        inter *= _overlap(lo_y, hi_y, extent[j, 1], extent[j, 4])
-        inter *= _overlap(lo_z, hi_z, extent[j, 2], extent[j, 5])
-        union = vol + extent[j, 6] - inter
-        iou = float(0.0)
-        if union > 0.0:
-            iou = inter / union
-        if iou > iou_threshold:
+    for j in range(wp.max(word * 64, i + 1), wp.min(word * 64 + 64, group_end[i])):
+        hit = bool(False)
+        if walls == 1:
+            hit = _wall_suppresses(rows, i, j, threshold)
+        else:
+            hit = _box_suppresses(rows, i, j, threshold)
+        if hit:
             bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
     mask[i, w] = bits
 
@@ -72,28 +83,6 @@ def _box_extent(boxes: torch.Tensor, use_z: bool) -> torch.Tensor:
         lo[:, 2], hi[:, 2] = 0.0, 1.0
     axes = 3 if use_z else 2
     return torch.cat([lo, hi, boxes[:, 3:3 + axes].prod(dim=1, keepdim=True)], 1).contiguous()
-
-
-@wp.kernel
-def _wall_suppression_mask(quads: wp.array3d(dtype=wp.float32), radius: float,
-                           first_word: wp.array(dtype=wp.int32), group_end: wp.array(dtype=wp.int32),
-                           mask: wp.array2d(dtype=wp.int64)):
-    i, w = wp.tid()
-    word = first_word[i] + w
-    span = _word_span(i, word, group_end[i])
-    bits = wp.int64(0)
-    r2 = radius * radius
-    for j in range(span[0], span[1]):
-        close = int(1)
-        for c in range(4):
-            dx = quads[i, c, 0] - quads[j, c, 0]
-            dy = quads[i, c, 1] - quads[j, c, 1]
-            dz = quads[i, c, 2] - quads[j, c, 2]
-            if dx * dx + dy * dy + dz * dz > r2:
-                close = 0
-        if close == 1:
-            bits = bits | (wp.int64(1) << wp.int64(j - word * 64))
-    mask[i, w] = bits
 
 
 @wp.kernel
@@ -130,10 +119,10 @@ def _score_order(scores: torch.Tensor, groups: torch.Tensor | None):
     return order, torch.searchsorted(sorted_groups, sorted_groups, right=True, out_int32=True)
 
 
-def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, mask_kernel,
-            inputs: list, device: torch.device) -> torch.Tensor:
-    """Run a suppression-mask kernel on the candidates in ``order`` (``inputs`` permuted to it,
-    see :func:`_score_order`), then the serial greedy walk. Returns the kept indices by
+def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, rows: torch.Tensor,
+            walls: bool, threshold: float, device: torch.device) -> torch.Tensor:
+    """Run the suppression-mask kernel on the candidates in ``order`` (``rows`` permuted to it,
+    see :func:`_score_order` and :func:`_suppression_mask`), then the serial greedy walk. Returns the kept indices by
     descending score (ties: lower index first).
 
     Mask row i holds the 64-bit words from the one holding candidate i (``first_word``) on. On
@@ -145,7 +134,8 @@ def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, 
     if device.type == "cpu":
         row_words = int(((group_end + 63) // 64 - first_word).max())
     mask = torch.empty(n, row_words, dtype=torch.int64, device=device)
-    launch(mask_kernel, (n, row_words), inputs + [first_word, group_end, mask], device)
+    launch(_suppression_mask, (n, row_words), [rows, int(walls), threshold, first_word, group_end, mask],
+           device)
     removed = torch.zeros((n + 63) // 64, dtype=torch.int64, device=device)
     flags = torch.zeros(n, dtype=torch.int32, device=device)
     launch(_greedy_walk, n, [mask, first_word, group_end, removed, flags], device)
@@ -188,8 +178,7 @@ def nms_boxes(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | 
         return torch.empty(0, dtype=torch.int64, device=device)
     order, group_end = _score_order(scores, labels)
     extent = _box_extent(boxes.index_select(0, order), mode == "3d")
-    return _greedy(scores, order, group_end, _box_suppression_mask, [extent, iou_threshold],
-                   device)
+    return _greedy(scores, order, group_end, extent, False, iou_threshold, device)
 
 
 def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch.Tensor:
@@ -211,9 +200,8 @@ def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch
     if quads.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=device)
     order, group_end = _score_order(scores, None)
-    sorted_quads = quads.index_select(0, order).float().contiguous()
-    return _greedy(scores, order, group_end, _wall_suppression_mask, [sorted_quads, radius],
-                   device)
+    rows = quads.index_select(0, order).reshape(-1, 12).float().contiguous()
+    return _greedy(scores, order, group_end, rows, True, radius * radius, device)
 
 
 def box_iou(a: torch.Tensor, b: torch.Tensor, mode: str = "3d") -> torch.Tensor:
