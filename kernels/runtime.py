@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import os
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -118,7 +119,8 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
     """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
     than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors.
     Built directly (data pointer, shape, byte strides, no gradient): the parameter is a scalar
-    array of the tensor's dtype, the one case ``wp.from_torch`` would handle here."""
+    array of the tensor's dtype, the one case ``wp.from_torch`` would handle here. It holds no
+    reference to the tensor: the caller keeps the tensor alive while a launch uses it."""
     if tensor.device.type != device.type or (device.index is not None
                                              and tensor.device.index != device.index):
         name = "" if param is None else f" '{param[0]}'"
@@ -133,10 +135,8 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
         raise TypeError(f"kernel {kernel.key}: argument{name} is {expected}, got a {tensor.dim()}D "
                         f"{tensor.dtype} tensor")
     itemsize = tensor.element_size()
-    desc = _array_t()(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
+    return _array_t()(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
                       tuple(st * itemsize for st in tensor.stride()))
-    desc._ref = tensor  # keeps the storage alive while the launch holds the descriptor
-    return desc
 
 
 def _stream_for(device: torch.device):
@@ -152,6 +152,11 @@ def _stream_for(device: torch.device):
     return stream
 
 
+# per thread: (kernel, device, block_dim) -> the recorded ``wp.Launch`` that later launches of
+# the kernel replay with new arguments and dimensions (skips wp.launch's argument packing)
+_recorded = threading.local()
+
+
 def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
            block_dim: int | None = None) -> None:
     """Launch a Warp kernel on torch's current stream of ``device``.
@@ -160,23 +165,52 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
     the parameter's dtype and ndim: checked), Warp arrays and scalars. Tensors go to non-generic
     kernels as Warp's low-level array descriptors, to generic ones as ``wp.array`` views. With
     ``block_dim``, a tiled launch: ``dim`` blocks of ``block_dim`` threads (one thread on CPU).
+    A non-generic kernel's first launch on a device is recorded (``record_cmd``) and later ones
+    replay it with their own arguments and dimensions.
     """
     wp = warp()
     device = torch.device(device)
     params = _array_params(kernel)
     if len(inputs) != len(params):
         raise TypeError(f"kernel {kernel.key} takes {len(params)} arguments, got {len(inputs)}")
+    stream = _stream_for(device)
     if kernel.is_generic:  # Warp picks the overload from wp.array arguments (and checks them)
         args = [wp.from_torch(a.detach(), requires_grad=False) if isinstance(a, torch.Tensor) else a
                 for a in inputs]
+        _launch_now(kernel, dim, args, device, stream, block_dim, record=False)
+        return
+    dims = [dim] if isinstance(dim, int) else list(dim)
+    if 0 in dims:
+        return  # nothing to run (wp.launch returns without a launch, or a command, here)
+    args = [_descriptor(kernel, param, a, device) if isinstance(a, torch.Tensor) else a
+            for param, a in zip(params, inputs)]
+    cache = getattr(_recorded, "launches", None)
+    if cache is None:
+        cache = _recorded.launches = {}
+    key = (kernel, device, block_dim)
+    cmd = cache.get(key)
+    if cmd is None:
+        cmd = cache[key] = _launch_now(kernel, dim, args, device, stream, block_dim, record=True)
+        cmd.fwd_args = None  # kept by Warp for its CPU graph capture only; would pin the arguments
     else:
-        args = [_descriptor(kernel, param, a, device) if isinstance(a, torch.Tensor) else a
-                for param, a in zip(params, inputs)]
+        cmd.set_dim(dims if block_dim is None else dims + [cmd.block_dim])
+        for i, (given, a) in enumerate(zip(inputs, args)):
+            if isinstance(given, torch.Tensor):  # a descriptor, checked above
+                cmd.set_param_at_index_from_ctype(i, a)
+            else:  # Warp arrays, scalars, vectors: Warp converts and checks them
+                cmd.set_param_at_index(i, a)
+    cmd.launch(stream)
+
+
+def _launch_now(kernel, dim, args, device, stream, block_dim, record: bool):
+    """``wp.launch`` (``wp.launch_tiled`` with ``block_dim``); with ``record``, the recorded
+    ``wp.Launch`` instead of a launch."""
+    wp = warp()
     if block_dim is None:
-        wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=_stream_for(device))
-    else:
-        wp.launch_tiled(kernel, dim=dim, inputs=args, device=warp_device(device),
-                        stream=_stream_for(device), block_dim=block_dim)
+        return wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=stream,
+                         record_cmd=record)
+    return wp.launch_tiled(kernel, dim=dim, inputs=args, device=warp_device(device), stream=stream,
+                           block_dim=block_dim, record_cmd=record)
 
 
 def supported_cuda_archs() -> list[int]:

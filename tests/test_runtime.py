@@ -88,3 +88,43 @@ def test_launch_checks_tensor_dtype_and_ndim_against_the_kernel():
         with pytest.raises(ValueError, match="argument 'kept' is on cpu, the launch on cuda"):
             runtime.launch(_greedy_walk, n, [t.cuda() for t in (mask, first_word, group_end, removed)]
                            + [kept], "cuda")
+
+
+def _walk(n: int, suppress: list[tuple[int, int]], device) -> torch.Tensor:
+    """kept flags of the NMS greedy walk over n candidates where each (i, j) in ``suppress`` has
+    candidate i suppress candidate j (one mask word per row: n <= 64)."""
+    from kernels.nms import _greedy_walk
+    mask = torch.zeros(n, 1, dtype=torch.int64)
+    for i, j in suppress:
+        mask[i, 0] |= 1 << j
+    kept = torch.zeros(n, dtype=torch.int32, device=device)
+    runtime.launch(_greedy_walk, n, [mask.to(device), torch.zeros(n, dtype=torch.int32, device=device),
+                                     torch.full((n,), n, dtype=torch.int32, device=device),
+                                     torch.zeros(1, dtype=torch.int64, device=device), kept], device)
+    return kept.cpu()
+
+
+def test_launch_replays_the_recorded_command_with_new_arguments(device):
+    """Later launches of a kernel replay its first (recorded) launch with their own tensors,
+    dimensions and scalars, also from another thread; a launch of no threads does nothing."""
+    import threading
+
+    from kernels.nms import _box_extent, _suppression_mask
+    assert _walk(4, [], device).tolist() == [1, 1, 1, 1]
+    assert _walk(6, [(0, 1), (2, 5)], device).tolist() == [1, 0, 1, 1, 1, 0]
+    assert _walk(0, [], device).tolist() == []
+    assert _walk(3, [(1, 2)], device).tolist() == [1, 1, 0]
+    results = []
+    thread = threading.Thread(target=lambda: results.append(_walk(5, [(0, 4)], device).tolist()))
+    thread.start()
+    thread.join()
+    assert results == [[1, 1, 1, 1, 0]]
+    # scalars: the same two boxes (IoU 1/3) under an IoU threshold of 0.5, then 0.2
+    boxes = torch.tensor([[0.0, 0, 0, 2, 1, 1], [1.0, 0, 0, 2, 1, 1]], device=device)
+    extent = _box_extent(boxes, use_z=True)
+    ends = torch.full((2,), 2, dtype=torch.int32, device=device)
+    first_word = torch.zeros(2, dtype=torch.int32, device=device)
+    for threshold, bits in ((0.5, [0, 0]), (0.2, [2, 0])):
+        mask = torch.zeros(2, 1, dtype=torch.int64, device=device)
+        runtime.launch(_suppression_mask, (2, 1), [extent, 0, threshold, first_word, ends, mask], device)
+        assert mask[:, 0].tolist() == bits, threshold
