@@ -104,7 +104,7 @@ def main(argv=None):
     print("kernel maps, pairs / (K x centres) | pairs / tile rows:", ", ".join(
         f"{name[0]} stride {manager.stride(name[1])} K{m.volume}: "
         f"{m.n_pairs / (m.volume * m.n_centres):.2f} | {m.tile_fill:.2f}"
-        for name, m in manager.kernel_maps().items() if m.n_centres and m.nbr is not None))
+        for name, m in manager.kernel_maps().items() if m.n_centres and m.padded is not None))
     print(f"{'stage':<12}{'median ms':>12}")
     for name in rows[0]:
         print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")

@@ -91,7 +91,7 @@ def bench_one(coords, channels, device, dtype, path, repeats):
         return kernel_map.padded if path == "padded" else kernel_map.out_table
 
     build()
-    pairs = int((sp.SparseTensor(feats, coords).manager.submanifold_map(0, 3).nbr >= 0).sum())
+    pairs = sp.SparseTensor(feats, coords).manager.submanifold_map(0, 3).n_pairs
     x = sp.SparseTensor(feats, coords)
     x.manager.submanifold_map(x.coord_key, 3)
     leaf = feats.clone().requires_grad_(True)

@@ -89,6 +89,32 @@ def test_submanifold_conv_matches_dense(device, path, dim, kernel_size, tensor_s
                                rtol=1e-12, atol=1e-12)
 
 
+def test_relu_flag_equals_relu_of_the_output(device, path):
+    """``relu=True`` (fused into the GEMM where the layout allows) gives relu(conv(x)), with and
+    without bias, for submanifold, strided, generative and transposed convs; with autograd too."""
+    feats, coords = random_sparse(device, 3, 2, seed=5)
+    gen = torch.Generator().manual_seed(5)
+    x = sp.SparseTensor(feats, coords, 2)
+    down = spf.conv(x, torch.randn(8, 3, 4, generator=gen, dtype=torch.float64).to(device), 2, 2)
+    cases = [(spf.conv, x, 27, 3, 4, dict(kernel_size=3)),
+             (spf.conv, x, 8, 3, 5, dict(kernel_size=2, stride=2)),
+             (spf.conv_transpose, down, 27, 4, 3, dict(kernel_size=3, stride=2, generative=True)),
+             (spf.conv_transpose, down, 8, 4, 3, dict(kernel_size=2, stride=2))]
+    for op, src, volume, c_in, c_out, geometry in cases:
+        weight = torch.randn(volume, c_in, c_out, generator=gen, dtype=torch.float64).to(device)
+        for bias in (None, torch.randn(1, c_out, generator=gen, dtype=torch.float64).to(device)):
+            with torch.no_grad():
+                ref = torch.relu(op(src, weight, bias=bias, **geometry).feats)
+                got = op(src, weight, bias=bias, relu=True, **geometry).feats
+            assert bool((ref == 0).any()) and bool((ref > 0).any())
+            torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+            leaf = weight.clone().requires_grad_(True)
+            op(src, leaf, bias=bias, relu=True, **geometry).feats.sum().backward()
+            leaf_ref = weight.clone().requires_grad_(True)
+            torch.relu(op(src, leaf_ref, bias=bias, **geometry).feats).sum().backward()
+            torch.testing.assert_close(leaf.grad, leaf_ref.grad, rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("dim", [3, 2])
 @pytest.mark.parametrize("kernel_size", [1, 2, 3])
 @pytest.mark.parametrize("tensor_stride", [1, 2])
@@ -465,8 +491,22 @@ def test_strided_map_from_inputs_equals_lookup_per_output(device, kernel_size, s
                               tensor_stride)
     got = sp.kmap.strided_map_from_inputs(coords, parent, down, lambda: sp.hashing.HashTable(down),
                                           kernel_size, tensor_stride, step)
-    assert torch.equal(got.nbr, ref.nbr)
+    assert torch.equal(got.padded, ref.padded)
     assert (got.n_in, got.n_out, got.centre_is_out) == (ref.n_in, ref.n_out, ref.centre_is_out)
+
+
+@pytest.mark.parametrize("dim", [3, 2])
+def test_hash_lookup_matches_a_dict(device, dim):
+    # [M, K]: row m, column k holds the row of centres[m] + offsets[k], the miss value where absent
+    _, coords = random_sparse(device, 1, 1, dim, occupancy=0.4, seed=21)
+    rows = {tuple(c): i for i, c in enumerate(coords.tolist())}
+    offsets = sp.kernel_offsets(3, dim, 1, device)
+    centres = coords[:7]
+    for miss in (-1, len(coords)):
+        got = sp.hashing.HashTable(coords).lookup(centres, offsets, miss=miss)
+        ref = [[rows.get((c[0], *(a + b for a, b in zip(c[1:], o))), miss) for o in offsets.tolist()]
+               for c in centres.tolist()]
+        assert got.dtype == torch.int32 and got.tolist() == ref
 
 
 @pytest.mark.parametrize("kernel_size", [3, 5])
@@ -478,5 +518,5 @@ def test_submanifold_map_half_lookup_equals_full(device, kernel_size, dim):
     coords[:, 1:] -= 6
     table = sp.hashing.HashTable(coords)
     got = sp.kmap.submanifold_map(coords, table, kernel_size, 2)
-    ref = table.lookup(coords, sp.kernel_offsets(kernel_size, dim, 2, device))
-    assert torch.equal(got.nbr, ref)
+    ref = table.lookup(coords, sp.kernel_offsets(kernel_size, dim, 2, device), miss=len(coords))
+    assert torch.equal(got.padded, ref)

@@ -17,6 +17,7 @@ autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import torch
 
@@ -77,7 +78,7 @@ _GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 25}
 def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
             needs_grad: bool) -> str:
     """"pairs", "padded", "gather" or "tile" for one conv through ``kernel_map``."""
-    if kernel_map.nbr is None:
+    if kernel_map.padded is None:
         return "pairs"  # the identity map: one plain GEMM
     device_type = kernel_map.device.type
     tile_fill = TILE_MIN_FILL.get(device_type)
@@ -164,11 +165,39 @@ def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tenso
     return grad_w
 
 
+# ---- one GEMM with bias and ReLU
+
+def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch.Tensor:
+    """``a @ b`` (+ ``bias`` [1, C]) (then ReLU when ``relu``), into ``out`` if given. With a
+    bias the ReLU runs in the GEMM's epilogue where the backend has one (cuBLASLt on CUDA)."""
+    if bias is None:
+        result = torch.mm(a, b, out=out)
+        return result.relu_() if relu else result
+    if relu:
+        return torch._addmm_activation(bias.reshape(-1), a, b, out=out)
+    return torch.addmm(bias, a, b, out=out)
+
+
+def _relu_if(out: torch.Tensor, relu: bool) -> torch.Tensor:
+    return out.relu_() if relu else out
+
+
 # ---- padded path (``KernelMap.padded``: [M, K] partner indices, misses -> a zero row)
+
+@functools.lru_cache(maxsize=64)
+def _fill_row(channels: int, dtype: torch.dtype, device: torch.device, value: float) -> torch.Tensor:
+    """A [1, channels] row of ``value``, made once (read only): one launch less per gather."""
+    return torch.full((1, channels), value, dtype=dtype, device=device)
+
+
+def _with_fill_row(src: torch.Tensor, value: float = 0.0) -> torch.Tensor:
+    """src [n, C] with a row of ``value`` appended: [n + 1, C], the row that misses index."""
+    return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, value)])
+
 
 def _padded_gather(src: torch.Tensor, idx: torch.Tensor, miss: float = 0.0) -> torch.Tensor:
     """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (``miss`` for misses)."""
-    src = torch.cat([src, src.new_full((1, src.shape[1]), miss)])
+    src = _with_fill_row(src, miss)
     return src.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1] * src.shape[1])
 
 
@@ -180,14 +209,13 @@ def _padded_scatter(vals: torch.Tensor, idx: torch.Tensor, n_dst: int) -> torch.
     return out[:n_dst]
 
 
-def _padded_forward(feats, w, kernel_map: KernelMap, bias=None) -> torch.Tensor:
+def _padded_forward(feats, w, kernel_map: KernelMap, bias=None, relu: bool = False) -> torch.Tensor:
     k, c_in, c_out = w.shape
     idx = kernel_map.padded
     if kernel_map.centre_is_out:
-        gathered, w2 = _padded_gather(feats, idx), w.reshape(k * c_in, c_out)
-        return gathered @ w2 if bias is None else torch.addmm(bias, gathered, w2)
-    return _add_bias(_padded_scatter(feats @ w.permute(1, 0, 2).reshape(c_in, k * c_out), idx,
-                                     kernel_map.n_out), bias)
+        return _gemm(_padded_gather(feats, idx), w.reshape(k * c_in, c_out), bias, relu)
+    return _relu_if(_add_bias(_padded_scatter(feats @ w.permute(1, 0, 2).reshape(c_in, k * c_out),
+                                              idx, kernel_map.n_out), bias), relu)
 
 
 def _padded_input_grad(grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
@@ -226,7 +254,7 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
     with gathered [b - a, K*C] the partners of rows a..b-1 in one reused buffer."""
     n, k = table.shape
     c = src.shape[1]
-    src = torch.cat([src, src.new_zeros(1, c)])
+    src = _with_fill_row(src)
     rows = max(1, _GATHER_BLOCK_ELEMENTS.get(src.device.type, 1 << 19) // (k * c))
     buf = src.new_empty(min(rows, n) * k, c)
     for a in range(0, n, rows):
@@ -237,17 +265,15 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
 
 
 def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
-               bias=None) -> torch.Tensor:
-    """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``) over blocks of output rows: each
-    block's partners gathered into one reused buffer [rows, K*C_in], then one GEMM into its rows."""
+               bias=None, relu: bool = False) -> torch.Tensor:
+    """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``, then ReLU if ``relu``) over
+    blocks of output rows: each block's partners gathered into one reused buffer
+    [rows, K*C_in], then one GEMM into its rows."""
     table = kernel_map.out_table
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, table):
-        if bias is None:
-            torch.mm(gathered, w2, out=out[a:b])
-        else:
-            torch.addmm(bias, gathered, w2, out=out[a:b])
+        _gemm(gathered, w2, bias, relu, out=out[a:b])
     return out
 
 
@@ -276,15 +302,16 @@ def _add_bias(out: torch.Tensor, bias) -> torch.Tensor:
     return out if bias is None else out.add_(bias)
 
 
-# per layout: forward (feats, w, map, bias or None), input gradient (grad_out, w, map) and weight
-# gradient (feats, grad_out, w, map)
+# per layout: forward (feats, w, map, bias or None, relu), input gradient (grad_out, w, map) and
+# weight gradient (feats, grad_out, w, map)
 _LAYOUT_FUNCTIONS = {
-    "pairs": (lambda feats, w, m, bias: _pairs_forward(feats, w, m, False, bias),
+    "pairs": (lambda feats, w, m, bias, relu: _relu_if(_pairs_forward(feats, w, m, False, bias), relu),
               lambda grad_out, w, m: _pairs_forward(grad_out, w, m, transpose=True),
               _pairs_weight_grad),
     "padded": (_padded_forward, _padded_input_grad, _padded_weight_grad),
     "gather": (_gather_mm, _gather_input_grad, _gather_weight_grad),
-    "tile": (lambda feats, w, m, bias: _add_bias(_tile_conv(feats, w, m, forward=True), bias),
+    "tile": (lambda feats, w, m, bias, relu: _relu_if(
+        _add_bias(_tile_conv(feats, w, m, forward=True), bias), relu),
              lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
              _tile_weight_grad),
 }
@@ -298,14 +325,14 @@ def _autocast_off(device_type: str):
     return contextlib.nullcontext()
 
 
-def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str, bias=None):
-    """(output [N_out, C_out] (+ ``bias`` [1, C_out], in the GEMM where the layout allows), the
-    weight in feats' dtype) of one conv, autocast off inside."""
+def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str, bias=None, relu: bool = False):
+    """(output [N_out, C_out] (+ ``bias`` [1, C_out], then ReLU if ``relu``: in the GEMM where
+    the layout allows), the weight in feats' dtype) of one conv, autocast off inside."""
     with _autocast_off(feats.device.type):
         w = weight.to(feats.dtype)
         if bias is not None:
             bias = bias.reshape(1, -1).to(feats.dtype)
-        return _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map, bias), w
+        return _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map, bias, relu), w
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -314,7 +341,7 @@ class _SparseConvFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, feats, weight, kernel_map, layout):
-        out, w = _conv_forward(feats, weight, kernel_map, layout)  # (the bias is added outside)
+        out, w = _conv_forward(feats, weight, kernel_map, layout)  # (bias and ReLU run outside)
         ctx.kernel_map, ctx.layout, ctx.weight_dtype = kernel_map, layout, weight.dtype
         ctx.save_for_backward(feats, w)
         return out
@@ -360,43 +387,44 @@ def _check_geometry(kernel_size: int, stride: int) -> None:
 
 
 def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
-           out_key: int) -> SparseTensor:
+           out_key: int, relu: bool) -> SparseTensor:
     feats = x.feats.to(_compute_dtype(x.feats))
     needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
     layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
     if not needs_grad:  # no graph to record: skip autograd's Function machinery (host time)
-        out = _conv_forward(feats, weight, kernel_map, layout, bias)[0]
+        out = _conv_forward(feats, weight, kernel_map, layout, bias, relu)[0]
         return SparseTensor._derived(out, x.manager, out_key)
     out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
     if bias is not None:
         out = out + bias.reshape(1, -1).to(out.dtype)
-    return SparseTensor._derived(out, x.manager, out_key)
+    return SparseTensor._derived(torch.relu(out) if relu else out, x.manager, out_key)
 
 
 def conv(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stride: int = 1,
-         bias: torch.Tensor | None = None) -> SparseTensor:
+         bias: torch.Tensor | None = None, relu: bool = False) -> SparseTensor:
     """Sparse conv (cross-correlation). stride 1: submanifold (output coords = input coords);
     stride s > 1: output coords ``floor(c / (s*ts)) * (s*ts)`` at tensor stride ``s*ts``.
-    Kernel offsets are scaled by the input tensor stride ``ts``. weight: [k^D, C_in, C_out]."""
+    Kernel offsets are scaled by the input tensor stride ``ts``. weight: [k^D, C_in, C_out].
+    ``relu``: a ReLU on the output (in inference fused into the GEMM where the layout allows)."""
     _check_geometry(kernel_size, stride)
     _check_weight(x, weight, kernel_size)
     manager, key = x.manager, x.coord_key
     if stride == 1:
-        return _apply(x, weight, bias, manager.submanifold_map(key, kernel_size), key)
+        return _apply(x, weight, bias, manager.submanifold_map(key, kernel_size), key, relu)
     out_key = manager.downsample(key, stride)
-    return _apply(x, weight, bias, manager.strided_map(key, out_key, kernel_size), out_key)
+    return _apply(x, weight, bias, manager.strided_map(key, out_key, kernel_size), out_key, relu)
 
 
 def conv_transpose(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stride: int = 1,
                    bias: torch.Tensor | None = None, generative: bool = False,
-                   target: SparseTensor | None = None) -> SparseTensor:
+                   target: SparseTensor | None = None, relu: bool = False) -> SparseTensor:
     """Sparse transposed conv to tensor stride ``ts / stride`` (``out[c + offset] += in[c] @ W``,
     offsets scaled by the output stride; the adjoint of :func:`conv` with the same geometry).
 
     generative=True: every offset of every input voxel becomes an output voxel (MinkowskiEngine's
     generative transposed conv), output sorted by (batch, x, y, z). Otherwise the output coords are
     ``target``'s, or the manager's default set at the output stride (the input's own
-    downsampling chain); stride 1 keeps the input coords.
+    downsampling chain); stride 1 keeps the input coords. ``relu`` as in :func:`conv`.
     """
     _check_geometry(kernel_size, stride)
     _check_weight(x, weight, kernel_size)
@@ -407,7 +435,7 @@ def conv_transpose(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stri
         if target is not None:
             raise ValueError("target is only used when generative=False")
         out_key, kernel_map = manager.generative(key, kernel_size, stride)
-        return _apply(x, weight, bias, kernel_map, out_key)
+        return _apply(x, weight, bias, kernel_map, out_key, relu)
     out_stride = x.stride // stride
     if target is not None:
         if not isinstance(target, SparseTensor) or target.manager is not manager \
@@ -419,7 +447,8 @@ def conv_transpose(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stri
         out_key = key
     else:
         out_key = manager.default_key(x.dimension, out_stride)
-    return _apply(x, weight, bias, manager.transposed_map(key, out_key, kernel_size), out_key)
+    return _apply(x, weight, bias, manager.transposed_map(key, out_key, kernel_size), out_key,
+                  relu)
 
 
 def max_pool(x: SparseTensor, kernel_size: int, stride: int = 1) -> SparseTensor:

@@ -61,9 +61,9 @@ def _insert(coords: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
 
 @wp.kernel
 def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.int32),
-            keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32),
+            keys: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.int32), miss: wp.int32,
             out: wp.array2d(dtype=wp.int32)):
-    k, m = wp.tid()
+    m, k = wp.tid()
     mask = wp.int64(keys.shape[0] - 1)
     dy = wp.int32(0)
     dz = wp.int32(0)
@@ -73,7 +73,7 @@ def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.in
         dz = offsets[k, 2]
     key = _pack(centres, m, offsets[k, 0], dy, dz)
     s = hash_slot(key, mask)
-    result = wp.int32(-1)
+    result = miss
     while key != wp.int64(-2):
         cur = keys[wp.int32(s)]
         if cur == key:
@@ -82,7 +82,7 @@ def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.in
         if cur == wp.int64(-1):
             break
         s = (s + wp.int64(1)) & mask
-    out[k, m] = result
+    out[m, k] = result
 
 
 @wp.kernel
@@ -157,16 +157,16 @@ class HashTable:
             raise ValueError(f"coords contain {duplicates} duplicate rows; voxelize (merge "
                              "duplicates) first")
 
-    def lookup(self, centres: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        """Row index of ``centres[m] + offsets[k]`` for every pair, -1 where absent.
+    def lookup(self, centres: torch.Tensor, offsets: torch.Tensor, miss: int = -1) -> torch.Tensor:
+        """Row index of ``centres[m] + offsets[k]`` for every pair, ``miss`` where absent.
 
-        centres: int32 [M, 1+D]; offsets: int32 [K, D] (spatial only). Returns int32 [K, M].
+        centres: int32 [M, 1+D]; offsets: int32 [K, D] (spatial only). Returns int32 [M, K].
         """
         if centres.shape[1] != self.ncols:
             raise ValueError(f"centres have {centres.shape[1]} columns, the table {self.ncols}")
-        out = torch.empty(offsets.shape[0], centres.shape[0], dtype=torch.int32,
+        out = torch.empty(centres.shape[0], offsets.shape[0], dtype=torch.int32,
                           device=centres.device)
         if out.numel():
-            launch(_lookup, (offsets.shape[0], centres.shape[0]),
-                   [centres, offsets, self.keys, self.vals, out], centres.device)
+            launch(_lookup, (centres.shape[0], offsets.shape[0]),
+                   [centres, offsets, self.keys, self.vals, int(miss), out], centres.device)
         return out

@@ -18,27 +18,28 @@ from .tile_conv import TILE_ROWS, TileTable
 
 
 class KernelMap:
-    """The voxel pairs of one sparse conv, from a neighbour table.
+    """The voxel pairs of one sparse conv, from a table of partners.
 
-    ``nbr`` (int32 [K, M], or None for the 1x1 identity map): for each kernel offset ``k`` and
-    centre ``m`` the partner voxel, or -1. The centres are the output voxels when
+    ``padded`` (int32 [M, K], or None for the 1x1 identity map): for each centre ``m`` and kernel
+    offset ``k`` the partner voxel, or :attr:`n_partner` (the index of a padding row appended to
+    the partner side) where there is none. The centres are the output voxels when
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Layouts derived on first use and kept: :attr:`pairs`, :attr:`padded`, :attr:`out_table` and
+    Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`nbr` and
     :attr:`tile`.
     """
 
-    def __init__(self, nbr: torch.Tensor | None, centre_is_out: bool, identity: int | None,
+    def __init__(self, padded: torch.Tensor | None, centre_is_out: bool, identity: int | None,
                  n_in: int, n_out: int, device):
-        self.nbr = nbr
+        self.padded = padded
         self.centre_is_out = centre_is_out
         self.identity = identity
         self.n_in, self.n_out = n_in, n_out
-        self.volume = 1 if nbr is None else nbr.shape[0]
+        self.volume = 1 if padded is None else padded.shape[1]
         self.device = torch.device(device)
         self._pairs = None
-        self._padded = None
+        self._nbr = None
         self._out_table = None
         self._tile = None
         self._tile_fill = None
@@ -49,17 +50,24 @@ class KernelMap:
         return self.n_out if self.centre_is_out else self.n_in
 
     @property
+    def n_partner(self) -> int:
+        """Voxels on the partner side (inputs for a conv, outputs for a transposed conv): the
+        index :attr:`padded` holds for a miss."""
+        return self.n_in if self.centre_is_out else self.n_out
+
+    @property
     def mirrored(self) -> bool:
         """Whether offset ``K-1-k`` is offset k negated with the identity in the middle (a
         submanifold map of an odd kernel): then the map is its own transpose, k <-> K-1-k."""
-        return (self.nbr is not None and self.centre_is_out and self.n_in == self.n_out
+        return (self.padded is not None and self.centre_is_out and self.n_in == self.n_out
                 and self.volume % 2 == 1 and self.identity == self.volume // 2)
 
     @property
     def n_pairs(self) -> int:
         """Number of (input, output, offset) pairs, the identity offset's included."""
         if self._n_pairs is None:
-            self._n_pairs = self.n_in if self.nbr is None else int((self.nbr >= 0).sum())
+            self._n_pairs = (self.n_in if self.padded is None
+                             else int((self.padded < self.n_partner).sum()))
         return self._n_pairs
 
     @property
@@ -67,42 +75,39 @@ class KernelMap:
         """``(in_idx, out_idx, counts)``: int64 [P] pairs grouped by offset (offset 0's, then 1's,
         ...; the identity offset's left out) and the pairs per offset (python ints, length K)."""
         if self._pairs is None:
-            if self.nbr is None:
+            if self.padded is None:
                 empty = torch.empty(0, dtype=torch.int64, device=self.device)
                 self._pairs = (empty, empty, (0,))
             else:
-                valid = self.nbr >= 0
+                valid = self.padded.t() < self.n_partner  # [K, M]
                 if self.identity is not None:
                     valid[self.identity] = False
                 k, m = valid.nonzero(as_tuple=True)  # sorted by offset, then centre
-                partner = self.nbr[k, m].long()
+                partner = self.padded[m, k].long()
                 counts = tuple(torch.bincount(k, minlength=self.volume).tolist())
                 self._pairs = (partner, m, counts) if self.centre_is_out else (m, partner, counts)
         return self._pairs
 
     @property
-    def padded(self) -> torch.Tensor:
-        """int32 [M, K]: ``nbr`` transposed with -1 replaced by the partner count (the index of a
-        padding row appended to the partner side)."""
-        if self._padded is None:
-            n_partner = self.n_in if self.centre_is_out else self.n_out
-            nbr = self.nbr.t()
-            self._padded = torch.where(nbr < 0, n_partner, nbr).contiguous()
-        return self._padded
+    def nbr(self) -> torch.Tensor:
+        """int32 [K, M]: :attr:`padded` transposed, misses as -1 (the tile layout's table)."""
+        if self._nbr is None:
+            self._nbr = torch.where(self.padded < self.n_partner, self.padded, -1).t().contiguous()
+        return self._nbr
 
     @property
     def out_table(self) -> torch.Tensor:
         """int32 [n_out, K]: for each output ``o`` and offset k the input ``i`` with ``(i, o)`` a
         pair of offset k, or ``n_in`` where there is none (a translation gives each output at
         most one partner per offset). For a conv it is :attr:`padded`; for a transposed conv
-        (centres = inputs) the inversion of ``nbr``, built on first use."""
+        (centres = inputs) the inversion of it, built on first use."""
         if self.centre_is_out:
             return self.padded
         if self._out_table is None:
             table = torch.full((self.n_out * self.volume,), self.n_in, dtype=torch.int32,
                                device=self.device)
-            k, m = (self.nbr >= 0).nonzero(as_tuple=True)
-            table[self.nbr[k, m].long() * self.volume + k] = m.int()
+            m, k = (self.padded < self.n_partner).nonzero(as_tuple=True)
+            table[self.padded[m, k].long() * self.volume + k] = m.int()
             self._out_table = table.view(self.n_out, self.volume)
         return self._out_table
 
@@ -186,21 +191,24 @@ def submanifold_map(coords: torch.Tensor, table: HashTable, kernel_size: int,
     offsets = kernel_offsets(kernel_size, dim, scale, coords.device)
     centre = _zero_offset(kernel_size, dim)
     if coords.device.type != "cpu" or kernel_size % 2 == 0:
-        return KernelMap(table.lookup(coords, offsets), True, centre, n, n, coords.device)
-    nbr = torch.full((offsets.shape[0], n), -1, dtype=torch.int32, device=coords.device)
-    nbr[:centre] = table.lookup(coords, offsets[:centre])
-    nbr[centre] = torch.arange(n, dtype=torch.int32, device=coords.device)
-    j, m = (nbr[:centre] >= 0).nonzero(as_tuple=True)
-    nbr[offsets.shape[0] - 1 - j, nbr[j, m].long()] = m.to(torch.int32)
-    return KernelMap(nbr, True, centre, n, n, coords.device)
+        return KernelMap(table.lookup(coords, offsets, miss=n), True, centre, n, n, coords.device)
+    volume = offsets.shape[0]
+    padded = torch.empty(n, volume, dtype=torch.int32, device=coords.device)
+    padded[:, :centre] = table.lookup(coords, offsets[:centre], miss=n)
+    padded[:, centre] = torch.arange(n, dtype=torch.int32, device=coords.device)
+    padded[:, centre + 1:] = n
+    m, j = (padded[:, :centre] < n).nonzero(as_tuple=True)
+    padded[padded[m, j].long(), volume - 1 - j] = m.to(torch.int32)
+    return KernelMap(padded, True, centre, n, n, coords.device)
 
 
 def strided_map(in_table: HashTable, n_in: int, out_coords: torch.Tensor, kernel_size: int,
                 scale: int) -> KernelMap:
     """Conv onto ``out_coords`` reading ``in[out + offset * scale]`` (strided conv, max pool)."""
     dim = out_coords.shape[1] - 1
-    nbr = in_table.lookup(out_coords, kernel_offsets(kernel_size, dim, scale, out_coords.device))
-    return KernelMap(nbr, True, None, n_in, out_coords.shape[0], out_coords.device)
+    padded = in_table.lookup(out_coords, kernel_offsets(kernel_size, dim, scale, out_coords.device),
+                             miss=n_in)
+    return KernelMap(padded, True, None, n_in, out_coords.shape[0], out_coords.device)
 
 
 def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
@@ -227,7 +235,8 @@ def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
     by_code = torch.argsort(code, stable=True)
     ends = torch.cumsum(torch.bincount(code, minlength=stride ** dim), 0).tolist()
     offsets = kernel_offsets(kernel_size, dim, 1, "cpu").tolist()
-    nbr = torch.full((len(offsets), out_coords.shape[0]), -1, dtype=torch.int32, device=device)
+    n_in = in_coords.shape[0]
+    padded = torch.full((out_coords.shape[0], len(offsets)), n_in, dtype=torch.int32, device=device)
     zero = torch.zeros(1, dim, dtype=torch.int32, device=device)
     for j, off in enumerate(offsets):
         r = [o % stride for o in off]
@@ -239,20 +248,21 @@ def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
         else:
             query = parent_coords.index_select(0, rows)
             query[:, 1:] += torch.tensor(delta, dtype=torch.int32, device=device) * step
-            out = out_table().lookup(query, zero)[0].long()
+            out = out_table().lookup(query, zero)[:, 0].long()
             found = out >= 0
             rows, out = rows[found], out[found]
-        nbr[j, out] = rows.to(torch.int32)
-    return KernelMap(nbr, True, None, in_coords.shape[0], out_coords.shape[0], device)
+        padded[out, j] = rows.to(torch.int32)
+    return KernelMap(padded, True, None, n_in, out_coords.shape[0], device)
 
 
 def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, kernel_size: int,
                    scale: int, same_set: bool) -> KernelMap:
     """Transposed conv onto a known set: ``out[in + offset * scale] += in @ W``."""
     dim = in_coords.shape[1] - 1
-    nbr = out_table.lookup(in_coords, kernel_offsets(kernel_size, dim, scale, in_coords.device))
+    padded = out_table.lookup(in_coords, kernel_offsets(kernel_size, dim, scale, in_coords.device),
+                              miss=n_out)
     identity = _zero_offset(kernel_size, dim) if same_set else None
-    return KernelMap(nbr, False, identity, in_coords.shape[0], n_out, in_coords.device)
+    return KernelMap(padded, False, identity, in_coords.shape[0], n_out, in_coords.device)
 
 
 def downsample_coords(coords: torch.Tensor, step: int,
@@ -283,8 +293,8 @@ def generative_map(in_coords: torch.Tensor, kernel_size: int,
     cand[:, :, 1:] += offsets.unsqueeze(1)
     keys, inverse = torch.unique(pack(cand.reshape(-1, ncols)), return_inverse=True)
     out_coords = unpack(keys, ncols)
-    nbr = inverse.view(k, n).to(torch.int32)
-    return out_coords, KernelMap(nbr, False, None, n, out_coords.shape[0], in_coords.device)
+    padded = inverse.view(k, n).to(torch.int32).t().contiguous()
+    return out_coords, KernelMap(padded, False, None, n, out_coords.shape[0], in_coords.device)
 
 
 def union_index(a_table: HashTable, n_a: int, b_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -293,7 +303,7 @@ def union_index(a_table: HashTable, n_a: int, b_coords: torch.Tensor) -> tuple[t
     Returns ``(new_rows int64 [B_new] (indices into B), b_to_out int64 [B])``.
     """
     zero = torch.zeros(1, b_coords.shape[1] - 1, dtype=torch.int32, device=b_coords.device)
-    hit = a_table.lookup(b_coords, zero)[0].long()
+    hit = a_table.lookup(b_coords, zero)[:, 0].long()
     missing = hit < 0
     new_rows = missing.nonzero(as_tuple=True)[0]
     b_to_out = torch.where(missing, n_a + torch.cumsum(missing, 0) - 1, hit)

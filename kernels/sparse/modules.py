@@ -47,8 +47,9 @@ class _ConvBase(nn.Module):
         return self.run(x, self.kernel, self.bias)
 
     def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
-            *args) -> SparseTensor:
-        """This conv's geometry with the given kernel [k^D, C_in, C_out] and bias [1, C_out]."""
+            *args, relu: bool = False) -> SparseTensor:
+        """This conv's geometry with the given kernel [k^D, C_in, C_out] and bias [1, C_out]
+        (then a ReLU if ``relu``)."""
         raise NotImplementedError
 
     @property
@@ -64,8 +65,9 @@ class _ConvBase(nn.Module):
 class Conv3d(_ConvBase):
     """Sparse conv: stride 1 submanifold, stride s > 1 onto ``floor(c/(s*ts))*(s*ts)``."""
 
-    def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None) -> SparseTensor:
-        return F.conv(x, kernel, self.kernel_size, self.stride, bias)
+    def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
+            relu: bool = False) -> SparseTensor:
+        return F.conv(x, kernel, self.kernel_size, self.stride, bias, relu)
 
 
 class Conv2d(Conv3d):
@@ -90,9 +92,9 @@ class ConvTranspose3d(_ConvBase):
         return self.run(x, self.kernel, self.bias, target)
 
     def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
-            target: SparseTensor | None = None) -> SparseTensor:
+            target: SparseTensor | None = None, relu: bool = False) -> SparseTensor:
         return F.conv_transpose(x, kernel, self.kernel_size, self.stride, bias, self.generative,
-                                target)
+                                target, relu)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", generative={self.generative}"
@@ -172,25 +174,29 @@ class ReLU(nn.Module):
         return x._with_feats(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
 
 
-def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args) -> SparseTensor:
-    """``norm(conv(x, *args))``; in inference one conv with the normalisation folded in
-    (:meth:`BatchNorm.folded`): no normalisation pass, its host time and launch saved."""
+def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args,
+              relu: bool = False) -> SparseTensor:
+    """``norm(conv(x, *args))``, then a ReLU if ``relu``; in inference one conv with the
+    normalisation folded in (:meth:`BatchNorm.folded`) and the ReLU in its GEMM where the layout
+    allows: no normalisation pass or ReLU pass, their host time and launches saved."""
     if not isinstance(conv, _ConvBase) or not isinstance(norm, BatchNorm):
         raise TypeError(f"conv_norm takes a sparse conv and a kernels.sparse.BatchNorm, got "
                         f"{type(conv).__name__} and {type(norm).__name__}")
     folded = norm.folded(conv)
     if folded is None:
-        return norm(conv(x, *args))
-    return conv.run(x, *folded, *args)
+        out = norm(conv(x, *args))
+        return out._with_feats(torch.relu(out.feats)) if relu else out
+    return conv.run(x, *folded, *args, relu=relu)
 
 
 class ConvNorm(nn.Sequential):
-    """conv, BatchNorm, ReLU (children ``0``, ``1``, ``2``, as the ``nn.Sequential`` it
-    replaces: same state dict); inference runs the folded conv (:func:`conv_norm`)."""
+    """conv, BatchNorm, then ReLU (children ``0``, ``1`` as in the ``nn.Sequential(conv,
+    BatchNorm, ReLU)`` it replaces: same state dict); inference runs the folded conv with the
+    ReLU in its GEMM (:func:`conv_norm`)."""
 
     def __init__(self, conv: _ConvBase):
-        super().__init__(conv, BatchNorm(conv.out_channels), ReLU())
+        super().__init__(conv, BatchNorm(conv.out_channels))
 
     def forward(self, x: SparseTensor, *args) -> SparseTensor:
-        conv, norm, relu = self
-        return relu(conv_norm(conv, norm, x, *args))
+        conv, norm = self
+        return conv_norm(conv, norm, x, *args, relu=True)

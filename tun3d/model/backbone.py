@@ -35,7 +35,7 @@ class BasicBlock(nn.Module):
             self.downsample = nn.Sequential(Conv3d(in_channels, channels, 1, stride), BatchNorm(channels))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.relu(conv_norm(self.conv1, self.norm1, x))
+        out = conv_norm(self.conv1, self.norm1, x, relu=True)
         out = conv_norm(self.conv2, self.norm2, out)
         identity = x if self.downsample is None else conv_norm(*self.downsample, x)
         return self.relu(out + identity)
@@ -54,7 +54,6 @@ class MinkResNet(nn.Module):
         stem = planes[0]
         self.conv1 = Conv3d(in_channels, stem, 3, stride=2)
         self.norm1 = BatchNorm(stem)
-        self.relu = ReLU()
         self.maxpool = MaxPool3d(2, 2)
         layers, channels = [], stem
         for n_blocks, width in zip(blocks, planes):
@@ -71,7 +70,7 @@ class MinkResNet(nn.Module):
 
     def forward(self, x: SparseTensor) -> list:
         """x: input voxels (stride 1) -> the 4 stage outputs."""
-        x = self.maxpool(self.relu(conv_norm(self.conv1, self.norm1, x)))
+        x = self.maxpool(conv_norm(self.conv1, self.norm1, x, relu=True))
         outs = []
         for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
             x = layer(x)
