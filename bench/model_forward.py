@@ -72,6 +72,9 @@ def main(argv=None):
     parser.add_argument("--host-profile", type=int, default=0, metavar="N",
                         help="also run N predicts under cProfile: the Python functions with the most "
                              "own and cumulative host time, and the layout each conv ran in")
+    parser.add_argument("--ops", action="store_true",
+                        help="count the torch ops one predict dispatches (views left out; on CUDA "
+                             "nearly each is a kernel launch), by op and by the repo line calling it")
     parser.add_argument("--syncs", action="store_true",
                         help="CUDA: list the lines of one predict that make the host wait for the "
                              "device (torch's sync debug mode), with their counts")
@@ -114,6 +117,8 @@ def main(argv=None):
             print_profile(lambda: model.predict_batch([scene]), device, args.profile, "predict")
     if args.host_profile:
         _host_profile(model, scene, device, args.host_profile)
+    if args.ops:
+        _op_counts(model, scene)
     if args.syncs and device.type == "cuda":
         _syncs(model, scene, device)
 
@@ -157,6 +162,42 @@ def _host_profile(model, scene, device, n, top=25):
         for (file, line, name), row in rows:
             where = name if file == "~" else f"{file.split('site-packages/')[-1].split('main/')[-1]}:{line} {name}"
             print(f"{row[1] / n:8.0f} {1e3 * row[column] / n:14.2f}  {where}")
+
+
+# ops that only make a view of their input (no kernel on any device)
+_VIEW_OPS = {"view", "_unsafe_view", "slice", "select", "t", "transpose", "permute", "unsqueeze",
+             "squeeze", "reshape", "expand", "as_strided", "alias", "detach", "lift_fresh", "unbind",
+             "split_with_sizes", "narrow"}
+
+
+def _op_counts(model, scene, top=25):
+    """Count the non-view torch ops of one predict, by op and by the innermost line of this repo
+    that called them (Warp launches are not torch ops and are not counted)."""
+    import collections
+    import os
+    import traceback
+    from torch.utils._python_dispatch import TorchDispatchMode
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep
+    by_op, by_line = collections.Counter(), collections.Counter()
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.overloadpacket.__name__
+            if name not in _VIEW_OPS:
+                by_op[name] += 1
+                caller = next((f for f in reversed(traceback.extract_stack()[:-1])
+                               if f.filename.startswith(root) and not f.filename.endswith(
+                                   "model_forward.py")), None)
+                by_line["?" if caller is None else
+                        f"{caller.filename[len(root):]}:{caller.lineno}"] += 1
+            return func(*args, **(kwargs or {}))
+
+    with torch.no_grad(), Count():
+        model.predict_batch([scene])
+    print(f"torch ops in one predict (views left out): {sum(by_op.values())}; by op: "
+          + ", ".join(f"{k} {v}" for k, v in by_op.most_common(top)))
+    for line, count in by_line.most_common(top):
+        print(f"{count:5d}  {line}")
 
 
 def _syncs(model, scene, device):
