@@ -495,6 +495,26 @@ def test_strided_map_from_inputs_equals_lookup_per_output(device, kernel_size, s
     assert (got.n_in, got.n_out, got.centre_is_out) == (ref.n_in, ref.n_out, ref.centre_is_out)
 
 
+@pytest.mark.parametrize("step", [1, 2, 3, 6, 8])
+def test_downsample_coords_floors_negative_coordinates(device, step):
+    # floor(c / step) * step on the spatial columns, unique and sorted, with each row's parent
+    gen = torch.Generator().manual_seed(step)
+    coords = torch.cat([torch.randint(0, 2, (300, 1), generator=gen),
+                        torch.randint(-20, 20, (300, 3), generator=gen)], 1).to(torch.int32)
+    coords = torch.unique(coords, dim=0)
+    floored = coords.clone()
+    floored[:, 1:] = torch.div(coords[:, 1:], step, rounding_mode="floor") * step
+    ref, ref_parent = torch.unique(floored, dim=0, return_inverse=True)
+    down, parent = sp.kmap.downsample_coords(coords.to(device), step)
+    assert torch.equal(down.cpu(), ref) and torch.equal(parent.cpu(), ref_parent)
+    edge = torch.tensor([[0, sp.hashing.COORD_MIN, 0, 0]], dtype=torch.int32, device=device)
+    if step & (step - 1):  # flooring the lowest coordinate by a non-power of two leaves the range
+        with pytest.raises(ValueError, match=f"floored to multiples of {step}"):
+            sp.kmap.downsample_coords(edge, step)
+    else:
+        assert torch.equal(sp.kmap.downsample_coords(edge, step)[0], edge)
+
+
 @pytest.mark.parametrize("dim", [3, 2])
 def test_hash_lookup_matches_a_dict(device, dim):
     # [M, K]: row m, column k holds the row of centres[m] + offsets[k], the miss value where absent

@@ -26,15 +26,31 @@ _EMPTY = -1
 @wp.func
 def _pack(coords: wp.array2d(dtype=wp.int32), row: wp.int32, dx: wp.int32, dy: wp.int32,
           dz: wp.int32) -> wp.int64:
-    off = wp.int64(65536)
-    b = wp.int64(coords[row, 0])
-    x = wp.int64(coords[row, 1] + dx) + off
-    y = off
-    z = off
+    y = wp.int32(0)
+    z = wp.int32(0)
     if coords.shape[1] > 2:
-        y = wp.int64(coords[row, 2] + dy) + off
+        y = coords[row, 2] + dy
     if coords.shape[1] > 3:
-        z = wp.int64(coords[row, 3] + dz) + off
+        z = coords[row, 3] + dz
+    return _key(coords[row, 0], coords[row, 1] + dx, y, z)
+
+
+@wp.func
+def _floor_to(v: wp.int32, step: wp.int32) -> wp.int32:
+    """``floor(v / step) * step`` (integer division truncates towards zero)."""
+    q = v / step
+    if q * step > v:
+        q = q - 1
+    return q * step
+
+
+@wp.func
+def _key(batch: wp.int32, cx: wp.int32, cy: wp.int32, cz: wp.int32) -> wp.int64:
+    off = wp.int64(65536)
+    b = wp.int64(batch)
+    x = wp.int64(cx) + off
+    y = wp.int64(cy) + off
+    z = wp.int64(cz) + off
     limit = wp.int64(131071)
     if x < wp.int64(0) or x > limit or y < wp.int64(0) or y > limit or z < wp.int64(0) or z > limit:
         return wp.int64(-2)  # outside the key layout: matches nothing
@@ -86,9 +102,15 @@ def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.in
 
 
 @wp.kernel
-def _pack_rows(coords: wp.array2d(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
+def _pack_rows(coords: wp.array2d(dtype=wp.int32), step: wp.int32, out: wp.array(dtype=wp.int64)):
     i = wp.tid()
-    out[i] = _pack(coords, i, 0, 0, 0)
+    y = wp.int32(0)
+    z = wp.int32(0)
+    if coords.shape[1] > 2:
+        y = _floor_to(coords[i, 2], step)
+    if coords.shape[1] > 3:
+        z = _floor_to(coords[i, 3], step)
+    out[i] = _key(coords[i, 0], _floor_to(coords[i, 1], step), y, z)
 
 
 @wp.kernel
@@ -117,11 +139,13 @@ def check_coordinate_range(coords: torch.Tensor, margin: int = 0) -> None:
                          f"{COORD_MAX - margin}], got [{min(lo[1:])}, {max(hi[1:])}]")
 
 
-def pack(coords: torch.Tensor) -> torch.Tensor:
-    """int32 [N, 1+D] coordinate rows -> int64 [N] keys (same order)."""
+def pack(coords: torch.Tensor, step: int = 1) -> torch.Tensor:
+    """int32 [N, 1+D] coordinate rows -> int64 [N] keys (same order) of the rows with their
+    spatial columns floored to multiples of ``step`` (``floor(c / step) * step``); a row that
+    leaves the key layout so packs to -2."""
     out = torch.empty(coords.shape[0], dtype=torch.int64, device=coords.device)
     if coords.shape[0]:
-        launch(_pack_rows, coords.shape[0], [coords, out], coords.device)
+        launch(_pack_rows, coords.shape[0], [coords, int(step), out], coords.device)
     return out
 
 

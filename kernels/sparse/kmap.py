@@ -13,7 +13,7 @@ import functools
 
 import torch
 
-from .hashing import HashTable, check_coordinate_range, pack, unpack
+from .hashing import COORD_MAX, COORD_MIN, HashTable, check_coordinate_range, pack, unpack
 from .tile_conv import TILE_ROWS, TileTable
 
 
@@ -269,13 +269,12 @@ def downsample_coords(coords: torch.Tensor, step: int,
                       with_parent: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Unique ``floor(c / step) * step`` of the spatial columns, sorted by (batch, x, y, z), and
     (``with_parent``) each input row's row among them (int64 [N]), else None."""
-    down = coords.clone()
-    down[:, 1:] = torch.div(coords[:, 1:], step, rounding_mode="floor") * step
-    if step & (step - 1):  # flooring by a non-power of two can leave the key range
-        check_coordinate_range(down)
-    if not with_parent:
-        return unpack(torch.unique(pack(down)), coords.shape[1]), None
-    keys, parent = torch.unique(pack(down), return_inverse=True)
+    keys = torch.unique(pack(coords, step), return_inverse=with_parent)
+    keys, parent = keys if with_parent else (keys, None)
+    # flooring by a non-power of two can leave the key range (packed as -2, the smallest key)
+    if step & (step - 1) and keys.numel() and int(keys[0]) < 0:
+        raise ValueError(f"coords floored to multiples of {step} leave the spatial range "
+                         f"[{COORD_MIN}, {COORD_MAX}]")
     return unpack(keys, coords.shape[1]), parent
 
 
