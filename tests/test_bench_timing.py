@@ -32,4 +32,4 @@ def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
         spf.PADDED_MAX_ELEMENTS, spf.GATHER_MIN_FILL = padded, gather
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "x |" in line]
     assert [r.split(" | ")[0] for r in rows] == ["| conv block (129 voxels, padded layout)",
-                                                 "| mode check (synthetic_small, 122 modules)"]
+                                                 "| mode check (synthetic_small, 115 modules)"]
