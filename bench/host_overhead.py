@@ -4,9 +4,9 @@ same process (on a GPU host this time, not the kernels, bounds ``predict``).
     python -m bench.host_overhead [--device cpu|cuda] [--calls 500] [--repeats 5] [--config scannet]
 
 - conv block: one inference Conv3d(8, 8, 3) + BatchNorm + ReLU on 129 voxels through the padded
-  layout (what CUDA runs for small maps): ours (``sp.conv_norm``: the BatchNorm folded into the
-  conv's kernel and bias, added in its GEMM; no autograd Function without a gradient; ReLU derives
-  its tensor unchecked) against ``sp.conv``'s steps through
+  layout (what CUDA runs for small maps): ours (``sp.conv_norm(..., relu=True)``: the BatchNorm
+  folded into the conv's kernel and bias, added in its GEMM with the ReLU in the GEMM's epilogue;
+  no autograd Function without a gradient) against ``sp.conv``'s steps through
   ``_SparseConvFunction.apply`` and ``SparseTensor.replace``, as they ran before (its autocast
   context is now entered only under autocast, so the peer is a little faster than the old code);
 - mode check: what ``predict_batch`` does to an eval model (look for a training submodule)
@@ -32,10 +32,10 @@ def _conv_block_pair(device):
     coords = torch.unique((torch.rand(200, 3, generator=gen) * 6).int(), dim=0)
     coords = torch.cat([torch.zeros(len(coords), 1, dtype=torch.int32), coords], 1).to(device)
     x = sp.SparseTensor(torch.randn(len(coords), 8, generator=gen).to(device), coords)
-    conv, bn, relu = sp.Conv3d(8, 8, 3).to(device).eval(), sp.BatchNorm(8).to(device).eval(), sp.ReLU()
+    conv, bn = sp.Conv3d(8, 8, 3).to(device).eval(), sp.BatchNorm(8).to(device).eval()
 
     def ours():
-        return relu(sp.conv_norm(conv, bn, x))
+        return sp.conv_norm(conv, bn, x, relu=True)
 
     def before():  # sp.conv's steps as they were, through the autograd Function
         spf._check_geometry(3, 1)
