@@ -89,7 +89,9 @@ def _per_scene_losses(model, batch):
     for b, sc in enumerate(batch.scenes):
         spec = model.config.dataset_of(sc)
         det_w, layout_w = spec.det_weight * spec.dataset_weight, spec.layout_weight * spec.dataset_weight
-        loc, lvl, reg, cls = model._scene_det(det, b, spec.name)
+        loc, reg, cls = model._scene_det(det, b, len(batch.scenes), spec.name)
+        lvl = torch.cat([torch.full((int((scene == b).sum()),), level) for level, (_, scene, _, _)
+                         in enumerate(det)])
         boxes, labels = batch.boxes[b], batch.labels[b]
         box_level = torch.tensor(spec.label2level)[labels]
         out = assign_nearest(loc, boxes[:, :3], model.config.center_k, lvl[:, None] == box_level[None, :])
@@ -305,7 +307,7 @@ def _head_candidates(model, batch):
     from tun3d.model.boxes import decode_boxes
     with torch.no_grad():
         det, (wall_loc, _, wall_cls, wall_reg) = model._run(batch)
-    loc, _, reg, cls = model._scene_det(det, 0, model.config.datasets[0].name)
+    loc, reg, cls = model._scene_det(det, 0, len(batch.scenes), model.config.datasets[0].name)
     return (decode_boxes(loc.float(), reg.float()), cls.float().sigmoid(),
             model.wall_param.decode_raw(wall_reg.float(), wall_loc.float()), wall_cls.float().sigmoid()[:, 0])
 
@@ -369,3 +371,21 @@ def test_folded_batchnorm_matches_unfolded(device, monkeypatch):
     assert (folded[1] - apart[1]).abs().max() <= 1e-5
     assert (folded[2] - apart[2]).abs().max() <= 1e-5
     assert (folded[3] - apart[3]).abs().max() <= 1e-5
+
+
+def test_predict_batch_equals_scene_by_scene(device):
+    """A batch of two scenes predicts what each scene predicts alone (the single-scene batch skips
+    the per-scene row selection)."""
+    from tun3d.predict import DEMO_CHECKPOINT
+    if not os.path.isfile(DEMO_CHECKPOINT):
+        pytest.skip("tun3d/weights/synthetic_demo.safetensors is not present")
+    model = tun3d.TUN3D.from_checkpoint(DEMO_CHECKPOINT, map_location=device).eval()
+    scenes = [{"name": f"s{seed}", "points": torch.as_tensor(
+        generate_scene(seed, max_points=20000)["points"], device=device)} for seed in (11, 12)]
+    together = model.predict_batch(scenes)
+    for scene, batched in zip(scenes, together):
+        alone = model.predict_batch([scene])[0]
+        assert len(alone["boxes"]) > 0 and len(alone["walls"]) > 0
+        assert torch.equal(batched["labels"], alone["labels"])
+        for key in ("boxes", "scores", "walls", "wall_scores"):
+            torch.testing.assert_close(batched[key], alone[key], rtol=1e-4, atol=1e-4)

@@ -27,9 +27,13 @@ _LEVEL_STRIDES = (16, 32)  # the head levels in input-voxel units (0.16 m, 0.32 
 _LAYOUT_LEVEL = 1
 
 
-def _rows_of(batch_index: torch.Tensor, b: int) -> torch.Tensor:
-    """int64 [n_b]: the rows of scene ``b`` (one read-back, for the count)."""
-    return (batch_index == b).nonzero().squeeze(1)
+def _scene_rows(batch_index: torch.Tensor, b: int, n_scenes: int):
+    """Selects scene ``b``'s rows of tensors indexed like ``batch_index``: a function of such a
+    tensor. One read-back (for the count), none for a batch of one scene (all rows)."""
+    if n_scenes == 1:
+        return lambda t: t
+    rows = (batch_index == b).nonzero().squeeze(1)
+    return lambda t: t.index_select(0, rows)
 
 
 class TUN3D(nn.Module):
@@ -140,18 +144,17 @@ class TUN3D(nn.Module):
             self._dataset_tables[key] = table.to(device)
         return self._dataset_tables[key]
 
-    def _scene_det(self, det, b, dataset: str):
-        """Scene b's detection outputs over both levels: locations, level ids, reg, cls (the class
-        columns of its ``dataset`` only)."""
-        locs, lvls, regs, clss = [], [], [], []
-        for level_id, (loc, batch, reg, cls) in enumerate(det):
-            rows = _rows_of(batch, b)
-            locs.append(loc.index_select(0, rows))
-            lvls.append(torch.full_like(rows, level_id))
-            regs.append(reg.index_select(0, rows))
+    def _scene_det(self, det, b, n_scenes: int, dataset: str):
+        """Scene b's detection outputs over both levels: locations, reg, cls (the class columns
+        of its ``dataset`` only)."""
+        locs, regs, clss = [], [], []
+        for loc, batch, reg, cls in det:
+            rows = _scene_rows(batch, b, n_scenes)
+            locs.append(rows(loc))
+            regs.append(rows(reg))
             columns = self._dataset_table("columns", dataset, cls.device)
-            clss.append(cls.index_select(0, rows).index_select(1, columns))
-        return torch.cat(locs), torch.cat(lvls), torch.cat(regs), torch.cat(clss)
+            clss.append(rows(cls).index_select(1, columns))
+        return torch.cat(locs), torch.cat(regs), torch.cat(clss)
 
     def forward(self, batch) -> dict:
         """Training losses of a batch (see the class docstring and ``tun3d.model.losses``).
@@ -222,14 +225,14 @@ class TUN3D(nn.Module):
             batch = self._batch(batch)
             det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
             out = []
+            n_scenes = len(batch.scenes)
             for b, scene in enumerate(batch.scenes):
                 spec = self.config.dataset_of(scene)
-                loc, _, reg, cls = self._scene_det(det, b, spec.name)
+                loc, reg, cls = self._scene_det(det, b, n_scenes, spec.name)
                 boxes, scores, labels = postprocess_detections(loc, reg, cls, self.config.test)
-                rows = _rows_of(wall_batch, b)
-                walls, wall_scores = postprocess_walls(
-                    wall_loc.index_select(0, rows), wall_reg.index_select(0, rows),
-                    wall_cls.index_select(0, rows), self.wall_param, self.config.test)
+                rows = _scene_rows(wall_batch, b, n_scenes)
+                walls, wall_scores = postprocess_walls(rows(wall_loc), rows(wall_reg), rows(wall_cls),
+                                                       self.wall_param, self.config.test)
                 out.append({"boxes": boxes, "scores": scores, "labels": labels, "walls": walls,
                             "wall_scores": wall_scores, "class_names": spec.classes})
             return out
