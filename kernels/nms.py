@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from .runtime import check_positive, check_same_device, check_tensor, launch, warp
+from .runtime import check_finite, check_positive, check_same_device, check_tensor, launch, warp
 
 wp = warp()
 
@@ -145,7 +145,7 @@ def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, 
 
 
 def _check_scores(scores, n: int) -> None:
-    check_tensor("scores", scores, ndim=1, floating=True, finite=True)
+    check_tensor("scores", scores, ndim=1, floating=True)
     if scores.shape[0] != n:
         raise ValueError(f"scores has {scores.shape[0]} entries but there are {n} candidates")
 
@@ -164,7 +164,7 @@ def nms_boxes(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | 
     Returns:
         int64 [k] indices of kept boxes, by descending score.
     """
-    check_tensor("boxes", boxes, ndim=2, last_dim=6, floating=True, finite=True)
+    check_tensor("boxes", boxes, ndim=2, last_dim=6, floating=True)
     _check_scores(scores, boxes.shape[0])
     if labels is not None:
         check_tensor("labels", labels, ndim=1, dtypes=(torch.int32, torch.int64))
@@ -174,6 +174,7 @@ def nms_boxes(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | 
         raise ValueError(f"mode must be 'bev' or '3d', got {mode!r}")
     iou_threshold = float(iou_threshold)
     device = check_same_device(boxes=boxes, scores=scores, labels=labels)
+    check_finite(boxes=boxes, scores=scores)
     if boxes.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=device)
     order, group_end = _score_order(scores, labels)
@@ -193,10 +194,11 @@ def nms_walls(quads: torch.Tensor, scores: torch.Tensor, radius: float) -> torch
     Returns:
         int64 [k] indices of kept quads, by descending score.
     """
-    check_tensor("quads", quads, ndim=3, shape_tail=(4, 3), floating=True, finite=True)
+    check_tensor("quads", quads, ndim=3, shape_tail=(4, 3), floating=True)
     _check_scores(scores, quads.shape[0])
     radius = check_positive("radius", radius)
     device = check_same_device(quads=quads, scores=scores)
+    check_finite(quads=quads, scores=scores)
     if quads.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=device)
     order, group_end = _score_order(scores, None)

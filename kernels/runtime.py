@@ -24,7 +24,7 @@ import torch
 __all__ = [
     "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "supported_cuda_archs", "check_cuda_archs",
     "writable_dir",
-    "check_tensor", "check_same_device", "check_positive", "small_matrix",
+    "check_tensor", "check_finite", "check_same_device", "check_positive", "small_matrix",
 ]
 
 _warp_module = None
@@ -288,6 +288,16 @@ def check_tensor(name: str, value, *, ndim: int | None = None, last_dim: int | N
     if finite and value.numel() and not bool(torch.isfinite(value).all()):
         raise ValueError(f"{name} contains NaN or infinite values")
     return value
+
+
+def check_finite(**tensors: torch.Tensor) -> None:
+    """Raise ``ValueError`` naming the first given tensor holding a NaN or an infinity; one host
+    read-back for all of them."""
+    flags = [torch.isfinite(t).all() for t in tensors.values() if t.numel()]
+    if not flags or bool(torch.stack(flags).all()):
+        return
+    name = next(k for k, t in tensors.items() if t.numel() and not bool(torch.isfinite(t).all()))
+    raise ValueError(f"{name} contains NaN or infinite values")
 
 
 def check_same_device(**tensors: torch.Tensor | None) -> torch.device:

@@ -126,6 +126,12 @@ def test_box_iou_gradcheck():
     (lambda: kernels.nms_boxes(torch.zeros(3, 6), torch.zeros(3), torch.zeros(3), 0.5), TypeError, "labels"),
     (lambda: kernels.nms_boxes(torch.zeros(3, 6), torch.zeros(3), None, 0.5, mode="2d"), ValueError, "mode"),
     (lambda: kernels.nms_boxes(torch.full((1, 6), float("nan")), torch.zeros(1), None, 0.5), ValueError, "boxes"),
+    (lambda: kernels.nms_boxes(torch.zeros(2, 6), torch.tensor([0.5, float("inf")]), None, 0.5),
+     ValueError, "scores contains NaN"),
+    (lambda: kernels.nms_walls(torch.zeros(2, 4, 3), torch.tensor([float("nan"), 0.5]), 0.5),
+     ValueError, "scores contains NaN"),
+    (lambda: kernels.nms_walls(torch.full((1, 4, 3), float("inf")), torch.zeros(1), 0.5),
+     ValueError, "quads contains NaN"),
     (lambda: kernels.nms_walls(torch.zeros(3, 4, 2), torch.zeros(3), 0.5), ValueError, "quads"),
     (lambda: kernels.nms_walls(torch.zeros(3, 4, 3), torch.zeros(3), -1.0), ValueError, "radius"),
 ])
