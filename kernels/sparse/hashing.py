@@ -168,7 +168,8 @@ class HashTable:
         capacity = 1 << max(4, (2 * n - 1).bit_length())
         device = coords.device
         self.keys = torch.full((capacity,), _EMPTY, dtype=torch.int64, device=device)
-        self.vals = torch.full((capacity,), -1, dtype=torch.int32, device=device)
+        # a slot's value is read only once its key matched, i.e. after its insert wrote it
+        self.vals = torch.empty(capacity, dtype=torch.int32, device=device)
         self.ncols = coords.shape[1]
         self._duplicates = torch.zeros(1, dtype=torch.int32, device=device)
         if n:
