@@ -19,12 +19,12 @@ feats' device and dtype (autocast-aware), or, opt-in, implicit-GEMM Warp tile ke
 from .functional import conv, conv_transpose, kernel_from_dense, kernel_to_dense, max_pool
 from .kmap import KernelMap, kernel_offsets
 from .modules import (BatchNorm, Conv2d, Conv3d, ConvNorm, ConvTranspose2d, ConvTranspose3d,
-                      MaxPool2d, MaxPool3d, ReLU, conv_norm)
+                      MaxPool2d, MaxPool3d, ReLU, conv_norm, fold_batchnorm)
 from .tensor import CoordinateManager, SparseTensor, cat
 
 __all__ = [
     "SparseTensor", "CoordinateManager", "cat", "KernelMap", "kernel_offsets",
     "conv", "conv_transpose", "max_pool", "kernel_from_dense", "kernel_to_dense",
     "Conv3d", "Conv2d", "ConvTranspose3d", "ConvTranspose2d", "MaxPool3d", "MaxPool2d",
-    "BatchNorm", "ReLU", "ConvNorm", "conv_norm",
+    "BatchNorm", "ReLU", "ConvNorm", "conv_norm", "fold_batchnorm",
 ]

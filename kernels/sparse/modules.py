@@ -12,7 +12,7 @@ from . import functional as F
 from .tensor import SparseTensor
 
 __all__ = ["Conv3d", "Conv2d", "ConvTranspose3d", "ConvTranspose2d", "MaxPool3d", "MaxPool2d",
-           "BatchNorm", "ReLU", "ConvNorm", "conv_norm"]
+           "BatchNorm", "ReLU", "ConvNorm", "conv_norm", "fold_batchnorm"]
 
 
 # Inference folds a BatchNorm into the conv before it (:func:`conv_norm`); False runs them apart
@@ -134,35 +134,41 @@ class BatchNorm(nn.Module):
         return x._with_feats(self.bn(x.feats))
 
     def folded(self, conv: _ConvBase) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """``(kernel, bias)`` of one conv equal to ``self(conv(x))`` in inference: the
-        normalisation's scale ``gamma / sqrt(var + eps)`` multiplied into ``conv``'s kernel and its
-        shift into a bias [1, C_out] (fp32, like the parameters). None where the normalisation is
-        not a fixed affine map of the conv's output or a gradient may be recorded (training mode,
-        no running statistics, autograd on). Kept until a tensor involved changes (in place, e.g.
-        an optimizer step or ``load_state_dict``, or by ``to()``)."""
-        bn = self.bn
-        if bn.training or torch.is_grad_enabled() or not FOLD_BATCHNORM:
-            return None
-        # the modules' dicts read directly: nn.Module attribute look-ups are host time here
-        params, norm_params, stats = conv._parameters, bn._parameters, bn._buffers
-        kernel, bias, mean, var = (params["kernel"], params.get("bias"), stats.get("running_mean"),
-                                   stats.get("running_var"))
-        if var is None:
-            return None
-        gamma, beta = norm_params.get("weight"), norm_params.get("bias")
-        key = [(t.data_ptr(), t._version) for t in (kernel, bias, gamma, beta, mean, var)
-               if t is not None]
-        cached = self.__dict__.get("_folded")
-        if cached is None or cached[0] != key:
-            scale = var.add(bn.eps).rsqrt()
-            if gamma is not None:
-                scale = scale * gamma
-            shift = (-mean if bias is None else bias.reshape(-1) - mean) * scale
-            if beta is not None:
-                shift = shift + beta
-            cached = key, (kernel * scale, shift.reshape(1, -1))
-            self.__dict__["_folded"] = cached
-        return cached[1]
+        """``(kernel, bias [C_out])`` of one conv equal to ``self(conv(x))`` in inference (see
+        :func:`fold_batchnorm`), or None."""
+        params = conv._parameters  # read directly: nn.Module attribute look-ups are host time here
+        return fold_batchnorm(self.bn, params["kernel"], params.get("bias"), self.__dict__)
+
+
+def fold_batchnorm(bn: nn.BatchNorm1d, weight: torch.Tensor, bias: torch.Tensor | None,
+                   cache: dict) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(weight', bias')`` of the linear map ``bn(x @ weight + bias)`` in inference: the
+    normalisation's scale ``gamma / sqrt(var + eps)`` multiplied into ``weight``'s output channels
+    (its last dimension: a sparse kernel [K, C_in, C_out] or a matrix [C_in, C_out]) and its shift
+    into a bias [C_out] (fp32, like the parameters). None where the normalisation is not a fixed
+    affine map or a gradient may be recorded (training mode, no running statistics, autograd on,
+    ``FOLD_BATCHNORM`` off). Kept in ``cache`` (the caller's ``__dict__``) until a tensor involved
+    changes (in place, e.g. an optimizer step or ``load_state_dict``, or by ``to()``)."""
+    if bn.training or torch.is_grad_enabled() or not FOLD_BATCHNORM:
+        return None
+    norm_params, stats = bn._parameters, bn._buffers
+    mean, var = stats.get("running_mean"), stats.get("running_var")
+    if var is None:
+        return None
+    gamma, beta = norm_params.get("weight"), norm_params.get("bias")
+    key = [(t.data_ptr(), t._version) for t in (weight, bias, gamma, beta, mean, var)
+           if t is not None]
+    cached = cache.get("_folded")
+    if cached is None or cached[0] != key:
+        scale = var.add(bn.eps).rsqrt()
+        if gamma is not None:
+            scale = scale * gamma
+        shift = (-mean if bias is None else bias.reshape(-1) - mean) * scale
+        if beta is not None:
+            shift = shift + beta
+        cached = key, (weight * scale, shift)
+        cache["_folded"] = cached
+    return cached[1]
 
 
 class ReLU(nn.Module):

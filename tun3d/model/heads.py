@@ -6,7 +6,7 @@ import math
 import torch
 from torch import nn
 
-from kernels.sparse import SparseTensor
+from kernels.sparse import SparseTensor, fold_batchnorm
 
 __all__ = ["DetectionHead", "LayoutHead", "quantile_levels", "PRIOR_BIAS"]
 
@@ -44,7 +44,8 @@ class DetectionHead(nn.Module):
 
 
 class _PointwiseBlock(nn.Module):
-    """Linear (no bias) - BN - ReLU on feats [M,C]."""
+    """Linear (no bias) - BN - ReLU on feats [M,C]; in inference one GEMM with the BatchNorm folded
+    in and the ReLU in its epilogue (``kernels.sparse.fold_batchnorm``)."""
 
     def __init__(self, channels: int, init_std: float):
         super().__init__()
@@ -53,7 +54,14 @@ class _PointwiseBlock(nn.Module):
         nn.init.normal_(self.conv.weight, std=init_std)
 
     def forward(self, x):
-        return torch.relu(self.norm(self.conv(x)))
+        # folded only where x has the parameters' dtype: under autocast the low-precision GEMM
+        # would also carry the shift (the unfolded path keeps the BatchNorm in fp32)
+        folded = (fold_batchnorm(self.norm, self.conv.weight.t(), None, self.__dict__)
+                  if x.dtype == self.conv.weight.dtype else None)
+        if folded is None:
+            return torch.relu(self.norm(self.conv(x)))
+        weight, bias = folded
+        return torch._addmm_activation(bias, x, weight)
 
 
 class LayoutHead(nn.Module):
