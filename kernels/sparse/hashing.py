@@ -24,15 +24,18 @@ _EMPTY = -1
 
 
 @wp.func
+def _column(coords: wp.array2d(dtype=wp.int32), row: wp.int32, col: wp.int32) -> wp.int32:
+    """coords[row, col], 0 for a spatial column the rows do not have (2D: z; 1D: y, z)."""
+    if coords.shape[1] > col:
+        return coords[row, col]
+    return wp.int32(0)
+
+
+@wp.func
 def _pack(coords: wp.array2d(dtype=wp.int32), row: wp.int32, dx: wp.int32, dy: wp.int32,
           dz: wp.int32) -> wp.int64:
-    y = wp.int32(0)
-    z = wp.int32(0)
-    if coords.shape[1] > 2:
-        y = coords[row, 2] + dy
-    if coords.shape[1] > 3:
-        z = coords[row, 3] + dz
-    return _key(coords[row, 0], coords[row, 1] + dx, y, z)
+    return _key(coords[row, 0], coords[row, 1] + dx, _column(coords, row, 2) + dy,
+                _column(coords, row, 3) + dz)
 
 
 @wp.func
@@ -104,13 +107,8 @@ def _lookup(centres: wp.array2d(dtype=wp.int32), offsets: wp.array2d(dtype=wp.in
 @wp.kernel
 def _pack_rows(coords: wp.array2d(dtype=wp.int32), step: wp.int32, out: wp.array(dtype=wp.int64)):
     i = wp.tid()
-    y = wp.int32(0)
-    z = wp.int32(0)
-    if coords.shape[1] > 2:
-        y = _floor_to(coords[i, 2], step)
-    if coords.shape[1] > 3:
-        z = _floor_to(coords[i, 3], step)
-    out[i] = _key(coords[i, 0], _floor_to(coords[i, 1], step), y, z)
+    out[i] = _key(coords[i, 0], _floor_to(coords[i, 1], step), _floor_to(_column(coords, i, 2), step),
+                  _floor_to(_column(coords, i, 3), step))
 
 
 @wp.kernel
