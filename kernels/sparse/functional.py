@@ -167,19 +167,18 @@ def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tenso
 
 # ---- one GEMM with bias and ReLU
 
+def _relu_if(out: torch.Tensor, relu: bool) -> torch.Tensor:
+    return out.relu_() if relu else out
+
+
 def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch.Tensor:
     """``a @ b`` (+ ``bias`` [1, C]) (then ReLU when ``relu``), into ``out`` if given. With a
     bias the ReLU runs in the GEMM's epilogue where the backend has one (cuBLASLt on CUDA)."""
     if bias is None:
-        result = torch.mm(a, b, out=out)
-        return result.relu_() if relu else result
+        return _relu_if(torch.mm(a, b, out=out), relu)
     if relu:
         return torch._addmm_activation(bias.reshape(-1), a, b, out=out)
     return torch.addmm(bias, a, b, out=out)
-
-
-def _relu_if(out: torch.Tensor, relu: bool) -> torch.Tensor:
-    return out.relu_() if relu else out
 
 
 # ---- padded path (``KernelMap.padded``: [M, K] partner indices, misses -> a zero row)

@@ -48,8 +48,8 @@ class _ConvBase(nn.Module):
 
     def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
             *args, relu: bool = False) -> SparseTensor:
-        """This conv's geometry with the given kernel [k^D, C_in, C_out] and bias [1, C_out]
-        (then a ReLU if ``relu``)."""
+        """This conv's geometry with the given kernel [k^D, C_in, C_out] and bias ([1, C_out] or
+        [C_out]), then a ReLU if ``relu``."""
         raise NotImplementedError
 
     @property
