@@ -78,8 +78,14 @@ def main(argv=None):
     parser.add_argument("--syncs", action="store_true",
                         help="CUDA: list the lines of one predict that make the host wait for the "
                              "device (torch's sync debug mode), with their counts")
+    parser.add_argument("--layouts-of", metavar="DEVICE_TYPE",
+                        help="choose conv layouts and block sizes as on this device type (e.g. "
+                             "`--layouts-of cuda` on a CPU box, with --ops: the convs' share of the "
+                             "ops a CUDA predict dispatches; other device branches stay the CPU's)")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    if args.layouts_of:
+        _choose_layouts_as(args.layouts_of, device.type)
 
     scene = generate_scene(args.seed, max_points=args.points, points_spacing=0.01)
     scene = {k: scene[k] for k in ("name", "points", "classes")}
@@ -121,6 +127,15 @@ def main(argv=None):
         _op_counts(model, scene)
     if args.syncs and device.type == "cuda":
         _syncs(model, scene, device)
+
+
+def _choose_layouts_as(source: str, target: str):
+    """Give device type ``target`` the conv layout settings of device type ``source``."""
+    from kernels.sparse import functional
+    for table in (functional.PADDED_MAX_ELEMENTS, functional.GATHER_MIN_FILL,
+                  functional.TILE_MIN_FILL, functional._BLOCK_ELEMENTS,
+                  functional._GATHER_BLOCK_ELEMENTS):
+        table[target] = table[source]
 
 
 def _host_profile(model, scene, device, n, top=25):
