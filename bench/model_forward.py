@@ -74,18 +74,19 @@ def main(argv=None):
                              "own and cumulative host time, and the layout each conv ran in")
     parser.add_argument("--ops", action="store_true",
                         help="count the torch ops one predict dispatches (views left out; on CUDA "
-                             "nearly each is a kernel launch), by op and by the repo line calling it")
+                             "nearly each is a kernel launch), its Warp launches and its host "
+                             "read-backs, by name and by the repo line calling them")
     parser.add_argument("--syncs", action="store_true",
                         help="CUDA: list the lines of one predict that make the host wait for the "
                              "device (torch's sync debug mode), with their counts")
-    parser.add_argument("--layouts-of", metavar="DEVICE_TYPE",
-                        help="choose conv layouts and block sizes as on this device type (e.g. "
-                             "`--layouts-of cuda` on a CPU box, with --ops: the convs' share of the "
-                             "ops a CUDA predict dispatches; other device branches stay the CPU's)")
+    parser.add_argument("--choices-of", metavar="DEVICE_TYPE",
+                        help="choose conv layouts, block sizes and map builders as on this device "
+                             "type (e.g. `--choices-of cuda --ops` on a CPU box: the ops and host "
+                             "read-backs of the CUDA predict's code path)")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
-    if args.layouts_of:
-        _choose_layouts_as(args.layouts_of, device.type)
+    if args.choices_of:
+        _choose_as(args.choices_of, device.type)
 
     scene = generate_scene(args.seed, max_points=args.points, points_spacing=0.01)
     scene = {k: scene[k] for k in ("name", "points", "classes")}
@@ -129,12 +130,14 @@ def main(argv=None):
         _syncs(model, scene, device)
 
 
-def _choose_layouts_as(source: str, target: str):
-    """Give device type ``target`` the conv layout settings of device type ``source``."""
-    from kernels.sparse import functional
+def _choose_as(source: str, target: str):
+    """Give device type ``target`` the per-device algorithm choices of device type ``source``."""
+    from kernels import nms
+    from kernels.sparse import functional, kmap
     for table in (functional.PADDED_MAX_ELEMENTS, functional.GATHER_MIN_FILL,
                   functional.TILE_MIN_FILL, functional._BLOCK_ELEMENTS,
-                  functional._GATHER_BLOCK_ELEMENTS):
+                  functional._GATHER_BLOCK_ELEMENTS, kmap.HALF_LOOKUP, kmap.STRIDED_FROM_INPUTS,
+                  nms.TRIM_MASK_ROWS):
         table[target] = table[source]
 
 
@@ -185,34 +188,77 @@ _VIEW_OPS = {"view", "_unsafe_view", "slice", "select", "t", "transpose", "permu
              "split_with_sizes", "narrow"}
 
 
+# ops whose output size depends on the data: on CUDA the host waits for the device to learn it
+_SIZE_READING_OPS = {"nonzero", "_unique2", "unique_dim", "unique_consecutive", "masked_select",
+                     "repeat_interleave"}
+# tensor methods that bring values to the host (a wait for the device on CUDA)
+_READ_BACK_METHODS = ("item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__",
+                      "__index__")
+
+
 def _op_counts(model, scene, top=25):
-    """Count the non-view torch ops of one predict, by op and by the innermost line of this repo
-    that called them (Warp launches are not torch ops and are not counted)."""
+    """One predict's non-view torch ops (on CUDA nearly each is a kernel launch), Warp launches
+    and host read-backs (value reads such as ``.tolist()``, ops whose output size depends on the
+    data, boolean-mask indexing; ``.cpu().tolist()`` counts twice), each by name and by the
+    innermost line of this repo calling it (for Warp launches, the line calling ``launch``)."""
     import collections
     import os
     import traceback
+    import warp as wp
     from torch.utils._python_dispatch import TorchDispatchMode
+    from warp._src.context import Launch
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep
-    by_op, by_line = collections.Counter(), collections.Counter()
+    counts = {kind: (collections.Counter(), collections.Counter())
+              for kind in ("torch ops", "Warp launches", "host read-backs")}
+
+    def count(kind, name):
+        by_name, by_line = counts[kind]
+        by_name[name] += 1
+        skip = ("model_forward.py", "runtime.py") if kind == "Warp launches" else ("model_forward.py",)
+        caller = next((f for f in reversed(traceback.extract_stack()[:-2])
+                       if f.filename.startswith(root) and not f.filename.endswith(skip)), None)
+        by_line["?" if caller is None else f"{caller.filename[len(root):]}:{caller.lineno}"] += 1
 
     class Count(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             name = func.overloadpacket.__name__
             if name not in _VIEW_OPS:
-                by_op[name] += 1
-                caller = next((f for f in reversed(traceback.extract_stack()[:-1])
-                               if f.filename.startswith(root) and not f.filename.endswith(
-                                   "model_forward.py")), None)
-                by_line["?" if caller is None else
-                        f"{caller.filename[len(root):]}:{caller.lineno}"] += 1
+                count("torch ops", name)
+            bool_index = name in ("index", "index_put_") and any(
+                isinstance(t, torch.Tensor) and t.dtype == torch.bool for t in args[1] if t is not None)
+            if name in _SIZE_READING_OPS or bool_index:
+                count("host read-backs", name + ("[bool mask]" if bool_index else ""))
             return func(*args, **(kwargs or {}))
 
-    with torch.no_grad(), Count():
-        model.predict_batch([scene])
-    print(f"torch ops in one predict (views left out): {sum(by_op.values())}; by op: "
-          + ", ".join(f"{k} {v}" for k, v in by_op.most_common(top)))
-    for line, count in by_line.most_common(top):
-        print(f"{count:5d}  {line}")
+    def counted(owner, attr, kind, name):
+        original = getattr(owner, attr)
+
+        def wrapper(*args, **kwargs):
+            if kind != "Warp launches" or not kwargs.get("record_cmd"):  # a recorded one launches later
+                count(kind, name)
+            return original(*args, **kwargs)
+        return original, wrapper
+
+    patches = [(torch.Tensor, m, "host read-backs", m) for m in _READ_BACK_METHODS] + [
+        (Launch, "launch", "Warp launches", "replayed"), (wp, "launch", "Warp launches", "wp.launch"),
+        (wp, "launch_tiled", "Warp launches", "wp.launch_tiled")]
+    originals = []
+    try:
+        for owner, attr, kind, name in patches:
+            original, wrapper = counted(owner, attr, kind, name)
+            originals.append((owner, attr, original))
+            setattr(owner, attr, wrapper)
+        with torch.no_grad(), Count():
+            model.predict_batch([scene])
+    finally:
+        for owner, attr, original in originals:
+            setattr(owner, attr, original)
+    for kind, (by_name, by_line) in counts.items():
+        print(f"{kind} in one predict{' (views left out)' if kind == 'torch ops' else ''}: "
+              f"{sum(by_name.values())}; by name: "
+              + ", ".join(f"{k} {v}" for k, v in by_name.most_common(top)))
+        for line, n in by_line.most_common(top):
+            print(f"{n:5d}  {line}")
 
 
 def _syncs(model, scene, device):

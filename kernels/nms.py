@@ -105,6 +105,11 @@ def _greedy_walk(mask: wp.array2d(dtype=wp.int64), first_word: wp.array(dtype=wp
                 wp.atomic_or(removed, w, mask[i, w - first_word[i]])
 
 
+# per device type: whether the suppression mask's rows stop at the widest label group (one host
+# read-back; see _greedy)
+TRIM_MASK_ROWS = {"cpu": True, "cuda": False}
+
+
 def _score_order(scores: torch.Tensor, groups: torch.Tensor | None):
     """Candidate order for the greedy walk: by descending score (ties: lower index first), then
     stably by group when ``groups`` (int [n]) is given. Returns (order int64 [n], group_end int32
@@ -125,13 +130,14 @@ def _greedy(scores: torch.Tensor, order: torch.Tensor, group_end: torch.Tensor, 
     see :func:`_score_order` and :func:`_suppression_mask`), then the serial greedy walk. Returns the kept indices by
     descending score (ties: lower index first).
 
-    Mask row i holds the 64-bit words from the one holding candidate i (``first_word``) on. On
-    CPU it stops at the widest group's end (the threads past a group's end do nothing, but one
-    CPU thread runs them all); on CUDA it keeps all n / 64 words, which costs no host sync."""
+    Mask row i holds the 64-bit words from the one holding candidate i (``first_word``) on. Where
+    :data:`TRIM_MASK_ROWS` (CPU) it stops at the widest group's end (the threads past a group's
+    end do nothing, but one CPU thread runs them all); else (CUDA) it keeps all n / 64 words,
+    which costs no host sync."""
     n = order.shape[0]
     first_word = torch.arange(n, dtype=torch.int32, device=device) // 64
     row_words = (n + 63) // 64
-    if device.type == "cpu":
+    if TRIM_MASK_ROWS.get(device.type, False):
         row_words = int(((group_end + 63) // 64 - first_word).max())
     mask = torch.empty(n, row_words, dtype=torch.int64, device=device)
     launch(_suppression_mask, (n, row_words), [rows, int(walls), threshold, first_word, group_end, mask],

@@ -16,6 +16,13 @@ import torch
 from .hashing import COORD_MAX, COORD_MIN, HashTable, check_coordinate_range, pack, unpack
 from .tile_conv import TILE_ROWS, TileTable
 
+# Map builders per device type. Warp's CPU look-ups run on one thread, so on CPU a submanifold map
+# of an odd kernel looks up only the offsets before the centre (:func:`submanifold_map`) and a
+# strided map onto a set's own downsampling is built from the input side
+# (:func:`strided_map_from_inputs`); CUDA looks up every (offset, centre) pair in one launch.
+HALF_LOOKUP = {"cpu": True, "cuda": False}
+STRIDED_FROM_INPUTS = {"cpu": True, "cuda": False}
+
 
 class KernelMap:
     """The voxel pairs of one sparse conv, from a table of partners.
@@ -180,17 +187,17 @@ def submanifold_map(coords: torch.Tensor, table: HashTable, kernel_size: int,
                     scale: int) -> KernelMap:
     """Stride-1 conv on one coordinate set (output coords = input coords).
 
-    CPU, odd kernels: only the offsets before the centre are looked up. Offset ``K-1-j`` is
-    offset ``j`` negated, so its row is the inverse of row j (``m`` is ``j``'s partner of ``p``
-    iff ``p`` is ``K-1-j``'s partner of ``m``) and the centre row is the identity: half the hash
-    look-ups, which run on one core there. CUDA looks up every offset in one launch."""
+    With :data:`HALF_LOOKUP` (CPU), odd kernels: only the offsets before the centre are looked
+    up. Offset ``K-1-j`` is offset ``j`` negated, so its row is the inverse of row j (``m`` is
+    ``j``'s partner of ``p`` iff ``p`` is ``K-1-j``'s partner of ``m``) and the centre row is the
+    identity: half the hash look-ups. Else every offset is looked up in one launch."""
     dim = coords.shape[1] - 1
     n = coords.shape[0]
     if kernel_size == 1:
         return identity_map(n, coords.device)
     offsets = kernel_offsets(kernel_size, dim, scale, coords.device)
     centre = _zero_offset(kernel_size, dim)
-    if coords.device.type != "cpu" or kernel_size % 2 == 0:
+    if not HALF_LOOKUP.get(coords.device.type, False) or kernel_size % 2 == 0:
         return KernelMap(table.lookup(coords, offsets, miss=n), True, centre, n, n, coords.device)
     volume = offsets.shape[0]
     padded = torch.empty(n, volume, dtype=torch.int32, device=coords.device)

@@ -117,11 +117,11 @@ class CoordinateManager:
         s = self._sets[key]
         step = s.stride * stride
 
-        def build():  # the parents serve strided_map's CPU builder only
-            on_cpu = s.coords.device.type == "cpu"
-            coords, parent = _kmap.downsample_coords(s.coords, step, with_parent=on_cpu)
+        def build():  # the parents serve strided_map's builder from the inputs only
+            from_inputs = _kmap.STRIDED_FROM_INPUTS.get(s.coords.device.type, False)
+            coords, parent = _kmap.downsample_coords(s.coords, step, with_parent=from_inputs)
             out_key = self.register(coords, step)
-            if on_cpu:
+            if from_inputs:
                 self._parents[(key, out_key)] = parent
             return out_key
         return self._cached(("down", key, stride), build)
@@ -131,10 +131,9 @@ class CoordinateManager:
         parent = self._parents.get((key, out_key))
 
         def build():
-            # onto the set's own downsampling on CPU (the only case with recorded parents): built
-            # from the input side (a few hash look-ups per input instead of k^D per output; Warp's
-            # CPU look-ups are one thread). CUDA keeps the one-launch look-up of every
-            # (offset, output) pair.
+            # onto the set's own downsampling where kmap.STRIDED_FROM_INPUTS (the only case with
+            # recorded parents): built from the input side (a few hash look-ups per input instead
+            # of k^D per output); else the one-launch look-up of every (offset, output) pair
             if parent is not None:
                 return _kmap.strided_map_from_inputs(
                     s.coords, parent, out.coords, lambda: self.table(out_key), kernel_size,
