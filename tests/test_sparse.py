@@ -540,3 +540,32 @@ def test_submanifold_map_half_lookup_equals_full(device, kernel_size, dim):
     got = sp.kmap.submanifold_map(coords, table, kernel_size, 2)
     ref = table.lookup(coords, sp.kernel_offsets(kernel_size, dim, 2, device), miss=len(coords))
     assert torch.equal(got.padded, ref)
+
+
+def test_coordinate_bounds_of_derived_sets(device, monkeypatch):
+    # every set derived from a checked input carries host bounds that hold its coordinates, so a
+    # generative conv inside the key range reads nothing back; near the range's edge it still checks
+    feats, coords = random_sparse(device, 2, 1, 3, occupancy=0.3, seed=5, grid=12)
+    coords[:, 1:] -= 6
+    x = sp.SparseTensor(feats, coords)
+    down = sp.Conv3d(2, 2, 3, stride=4).double().to(device)(x)
+    up = sp.ConvTranspose3d(2, 2, 3, stride=2, generative=True).double().to(device)
+
+    def no_read_back(*args, **kwargs):
+        raise AssertionError("read the coordinate range back")
+
+    with monkeypatch.context() as m:
+        m.setattr(sp.kmap, "check_coordinate_range", no_read_back)
+        fine = up(down)
+    half = sp.Conv3d(2, 2, 3, stride=2).double().to(device)(x)
+    assert fine.stride == half.stride == 2
+    (half + fine).to_bev()  # a union, then its BEV columns
+    manager = x.manager
+    for key in range(len(manager._sets)):
+        s = manager._sets[key]
+        assert s.bounds is not None
+        if s.coords.shape[0]:
+            assert s.bounds[0] <= int(s.coords[:, 1:].min()) and int(s.coords[:, 1:].max()) <= s.bounds[1]
+    edge = torch.tensor([[0, sp.hashing.COORD_MAX - 1, 0, 0]], dtype=torch.int32, device=device)
+    with pytest.raises(ValueError, match="spatial coordinates must lie"):
+        up(sp.SparseTensor(feats[:1], edge, stride=2))

@@ -124,17 +124,24 @@ def _unpack_rows(keys: wp.array(dtype=wp.int64), out: wp.array2d(dtype=wp.int32)
         out[i, 3] = wp.int32((key & field) - wp.int64(65536))
 
 
-def check_coordinate_range(coords: torch.Tensor, margin: int = 0) -> None:
-    """Raise ``ValueError`` unless ``coords`` (int32 [N, 1+D]) fits the key layout, with ``margin``
-    voxels spare on each side for kernel offsets."""
-    if coords.shape[0] == 0:
-        return
-    lo, hi = torch.stack([coords.amin(0), coords.amax(0)]).tolist()  # one read-back
+def coordinate_bounds(lo: list, hi: list, margin: int = 0) -> tuple[int, int]:
+    """Spatial ``(lo, hi)`` of coordinate rows from their per-column minima ``lo`` and maxima
+    ``hi`` (python ints, batch column first), after checking that the rows fit the key layout with
+    ``margin`` voxels spare on each side for kernel offsets (``ValueError`` otherwise)."""
     if lo[0] < 0 or hi[0] > BATCH_MAX:
         raise ValueError(f"coords: batch index must lie in [0, {BATCH_MAX}], got [{lo[0]}, {hi[0]}]")
     if min(lo[1:]) < COORD_MIN + margin or max(hi[1:]) > COORD_MAX - margin:
         raise ValueError(f"coords: spatial coordinates must lie in [{COORD_MIN + margin}, "
                          f"{COORD_MAX - margin}], got [{min(lo[1:])}, {max(hi[1:])}]")
+    return min(lo[1:]), max(hi[1:])
+
+
+def check_coordinate_range(coords: torch.Tensor, margin: int = 0) -> tuple[int, int]:
+    """:func:`coordinate_bounds` of ``coords`` (int32 [N, 1+D]; one read-back); (0, 0) for no rows."""
+    if coords.shape[0] == 0:
+        return 0, 0
+    lo, hi = torch.stack([coords.amin(0), coords.amax(0)]).tolist()
+    return coordinate_bounds(lo, hi, margin)
 
 
 def pack(coords: torch.Tensor, step: int = 1) -> torch.Tensor:
@@ -158,8 +165,9 @@ def unpack(keys: torch.Tensor, ncols: int) -> torch.Tensor:
 class HashTable:
     """Hash table of the rows of ``coords`` (int32 [N, 1+D], unique rows): key -> row index.
 
-    Building it does not wait for the device; :meth:`check_unique` reads back whether the rows
-    were unique (a repeated row keeps its first index), for coordinates from outside."""
+    Building it does not wait for the device; ``duplicates`` (int32 [1], on the device) counts the
+    rows whose key was already in the table (a repeated row keeps its first index), which
+    :meth:`check_unique` checks for coordinates from outside."""
 
     def __init__(self, coords: torch.Tensor):
         n = coords.shape[0]
@@ -169,13 +177,15 @@ class HashTable:
         # a slot's value is read only once its key matched, i.e. after its insert wrote it
         self.vals = torch.empty(capacity, dtype=torch.int32, device=device)
         self.ncols = coords.shape[1]
-        self._duplicates = torch.zeros(1, dtype=torch.int32, device=device)
+        self.duplicates = torch.zeros(1, dtype=torch.int32, device=device)
         if n:
-            launch(_insert, n, [coords, self.keys, self.vals, self._duplicates], device)
+            launch(_insert, n, [coords, self.keys, self.vals, self.duplicates], device)
 
-    def check_unique(self) -> None:
-        """Raise ``ValueError`` if the coords held repeated rows (one read-back)."""
-        duplicates = int(self._duplicates.item())
+    def check_unique(self, duplicates: int | None = None) -> None:
+        """Raise ``ValueError`` if the coords held repeated rows; ``duplicates``: the count
+        already read back from :attr:`duplicates` (else one read-back)."""
+        if duplicates is None:
+            duplicates = int(self.duplicates.item())
         if duplicates:
             raise ValueError(f"coords contain {duplicates} duplicate rows; voxelize (merge "
                              "duplicates) first")

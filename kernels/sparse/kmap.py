@@ -285,22 +285,28 @@ def downsample_coords(coords: torch.Tensor, step: int,
     return unpack(keys, coords.shape[1]), parent
 
 
-def generative_map(in_coords: torch.Tensor, kernel_size: int,
-                   scale: int) -> tuple[torch.Tensor, KernelMap]:
+def generative_map(in_coords: torch.Tensor, kernel_size: int, scale: int,
+                   bounds: tuple[int, int] | None = None
+                   ) -> tuple[torch.Tensor, KernelMap, tuple[int, int]]:
     """Generative transposed conv: every ``in + offset * scale`` becomes an output voxel.
 
-    Returns the output coords (int32, sorted by (batch, x, y, z)) and the map.
+    ``bounds``: (lo, hi) with the input's spatial coordinates in [lo, hi] if known on the host;
+    then the range check reads nothing from the device unless the outputs may leave the key range.
+    Returns the output coords (int32, sorted by (batch, x, y, z)), the map and the outputs' bounds.
     """
     n, ncols = in_coords.shape
     offsets = kernel_offsets(kernel_size, ncols - 1, scale, in_coords.device)
-    check_coordinate_range(in_coords, margin=(kernel_size - 1) * scale)
+    margin = (kernel_size - 1) * scale
+    if bounds is None or bounds[0] - margin < COORD_MIN or bounds[1] + margin > COORD_MAX:
+        bounds = check_coordinate_range(in_coords, margin=margin)
     k = offsets.shape[0]
     cand = in_coords.unsqueeze(0).repeat(k, 1, 1)  # [K, N, 1+D], offset-major
     cand[:, :, 1:] += offsets.unsqueeze(1)
     keys, inverse = torch.unique(pack(cand.reshape(-1, ncols)), return_inverse=True)
     out_coords = unpack(keys, ncols)
     padded = inverse.view(k, n).to(torch.int32).t().contiguous()
-    return out_coords, KernelMap(padded, False, None, n, out_coords.shape[0], in_coords.device)
+    return (out_coords, KernelMap(padded, False, None, n, out_coords.shape[0], in_coords.device),
+            (bounds[0] - margin, bounds[1] + margin))
 
 
 def union_index(a_table: HashTable, n_a: int, b_coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,15 +15,19 @@ import torch
 
 from ..runtime import check_same_device, check_tensor
 from . import kmap as _kmap
-from .hashing import HashTable, check_coordinate_range, pack, unpack
+from .hashing import HashTable, coordinate_bounds, pack, unpack
 
 
 class _CoordSet:
-    __slots__ = ("coords", "stride", "table", "batch_size")
+    """One coordinate set. ``bounds``: (lo, hi) python ints with every spatial coordinate of the
+    set in [lo, hi] (not necessarily tight: derived sets widen their source's), or None if
+    unknown; lets a derived set skip the device read of its coordinate range."""
+    __slots__ = ("coords", "stride", "bounds", "table", "batch_size")
 
-    def __init__(self, coords: torch.Tensor, stride: int):
+    def __init__(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None):
         self.coords = coords
         self.stride = stride
+        self.bounds = bounds
         self.table = None
         self.batch_size = None
 
@@ -44,14 +48,17 @@ class CoordinateManager:
         self.misses = 0
 
     # ---- coordinate sets
-    def register(self, coords: torch.Tensor, stride: int) -> int:
-        """Add a coordinate set (int32 [N, 1+D], unique rows); returns its key. The first set
-        registered at a (dimension, stride) is that stride's default (see :meth:`default_key`)."""
+    def register(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None = None,
+                 table: HashTable | None = None) -> int:
+        """Add a coordinate set (int32 [N, 1+D], unique rows; ``bounds``: see :class:`_CoordSet`;
+        ``table``: its hash table if built already); returns its key. The first set registered
+        at a (dimension, stride) is that stride's default (see :meth:`default_key`)."""
         key = self.find(coords, stride)
         if key is not None:
             return key
         key = len(self._sets)
-        self._sets.append(_CoordSet(coords, stride))
+        self._sets.append(_CoordSet(coords, stride, bounds))
+        self._sets[key].table = table
         self._default.setdefault((coords.shape[1] - 1, stride), key)
         return key
 
@@ -120,7 +127,8 @@ class CoordinateManager:
         def build():  # the parents serve strided_map's builder from the inputs only
             from_inputs = _kmap.STRIDED_FROM_INPUTS.get(s.coords.device.type, False)
             coords, parent = _kmap.downsample_coords(s.coords, step, with_parent=from_inputs)
-            out_key = self.register(coords, step)
+            bounds = None if s.bounds is None else (s.bounds[0] // step * step, s.bounds[1])
+            out_key = self.register(coords, step, bounds)
             if from_inputs:
                 self._parents[(key, out_key)] = parent
             return out_key
@@ -153,8 +161,9 @@ class CoordinateManager:
         out_stride = s.stride // stride
 
         def build():
-            coords, kernel_map = _kmap.generative_map(s.coords, kernel_size, out_stride)
-            return self.register(coords, out_stride), kernel_map
+            coords, kernel_map, bounds = _kmap.generative_map(s.coords, kernel_size, out_stride,
+                                                              s.bounds)
+            return self.register(coords, out_stride, bounds), kernel_map
         return self._cached(("generative", key, kernel_size, stride), build)
 
     def union(self, a_key: int, b_key: int) -> tuple[int, torch.Tensor]:
@@ -164,7 +173,9 @@ class CoordinateManager:
             a, b = self._sets[a_key], self._sets[b_key]
             new_rows, b_to_out = _kmap.union_index(self.table(a_key), a.coords.shape[0], b.coords)
             coords = torch.cat([a.coords, b.coords.index_select(0, new_rows)])
-            return self.register(coords, a.stride), b_to_out
+            bounds = (None if a.bounds is None or b.bounds is None else
+                      (min(a.bounds[0], b.bounds[0]), max(a.bounds[1], b.bounds[1])))
+            return self.register(coords, a.stride, bounds), b_to_out
         return self._cached(("union", a_key, b_key), build)
 
     def bev(self, key: int) -> tuple[int, torch.Tensor, torch.Tensor]:
@@ -173,8 +184,25 @@ class CoordinateManager:
             s = self._sets[key]
             keys, inverse, counts = torch.unique(pack(s.coords[:, :3]), return_inverse=True,
                                                  return_counts=True)
-            return self.register(unpack(keys, 3), s.stride), inverse, counts
+            return self.register(unpack(keys, 3), s.stride, s.bounds), inverse, counts
         return self._cached(("bev", key), build)
+
+
+def _checked_bounds(coords: torch.Tensor, stride: int, table: HashTable) -> tuple[int, int]:
+    """Check coordinates from outside in one read-back: in the key range, multiples of
+    ``stride``, unique (``table`` holds them). Returns their spatial bounds (see :class:`_CoordSet`)."""
+    if coords.shape[0] == 0:
+        return 0, 0
+    stats = [coords.amin(0), coords.amax(0), table.duplicates]
+    if stride > 1:
+        stats.append((coords[:, 1:] % stride != 0).any().view(1).to(torch.int32))
+    values = torch.cat(stats).tolist()
+    ncols = coords.shape[1]
+    bounds = coordinate_bounds(values[:ncols], values[ncols:2 * ncols])
+    if stride > 1 and values[-1]:
+        raise ValueError(f"coords must be multiples of the tensor stride {stride}")
+    table.check_unique(values[2 * ncols])
+    return bounds
 
 
 class SparseTensor:
@@ -203,15 +231,11 @@ class SparseTensor:
         if manager is not None and not isinstance(manager, CoordinateManager):
             raise TypeError(f"manager must be a CoordinateManager, got {type(manager).__name__}")
         manager = manager if manager is not None else CoordinateManager()
-        known = manager.find(coords, stride) is not None
-        if not known:
+        key = manager.find(coords, stride)
+        if key is None:
             coords = coords.contiguous()
-            check_coordinate_range(coords)
-            if stride > 1 and coords.shape[0] and bool((coords[:, 1:] % stride != 0).any()):
-                raise ValueError(f"coords must be multiples of the tensor stride {stride}")
-        key = manager.register(coords, stride)
-        if not known:
-            manager.table(key).check_unique()  # the table is reused by the first conv
+            table = HashTable(coords)  # reused by the first conv
+            key = manager.register(coords, stride, _checked_bounds(coords, stride, table), table)
         self._set(feats, manager, key)
 
     def _set(self, feats, manager, key, inverse=None):
