@@ -522,8 +522,10 @@ def test_hash_lookup_matches_a_dict(device, dim):
     rows = {tuple(c): i for i, c in enumerate(coords.tolist())}
     offsets = sp.kernel_offsets(3, dim, 1, device)
     centres = coords[:7]
-    for miss in (-1, len(coords)):
-        got = sp.hashing.HashTable(coords).lookup(centres, offsets, miss=miss)
+    for miss, count_duplicates in ((-1, True), (len(coords), False)):
+        table = sp.hashing.HashTable(coords, count_duplicates=count_duplicates)
+        assert (table.duplicates is None) != count_duplicates
+        got = table.lookup(centres, offsets, miss=miss)
         ref = [[rows.get((c[0], *(a + b for a, b in zip(c[1:], o))), miss) for o in offsets.tolist()]
                for c in centres.tolist()]
         assert got.dtype == torch.int32 and got.tolist() == ref

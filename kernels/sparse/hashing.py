@@ -9,6 +9,8 @@ empty slots hold -1. Every kernel runs on CPU and CUDA.
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
@@ -162,14 +164,22 @@ def unpack(keys: torch.Tensor, ncols: int) -> torch.Tensor:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _unread_counter(device: torch.device) -> torch.Tensor:
+    """An int32 [1] counter the insert kernel may add to and nobody reads (tables without
+    ``count_duplicates``: unique rows never add to it)."""
+    return torch.zeros(1, dtype=torch.int32, device=device)
+
+
 class HashTable:
     """Hash table of the rows of ``coords`` (int32 [N, 1+D], unique rows): key -> row index.
 
-    Building it does not wait for the device; ``duplicates`` (int32 [1], on the device) counts the
-    rows whose key was already in the table (a repeated row keeps its first index), which
-    :meth:`check_unique` checks for coordinates from outside."""
+    Building it does not wait for the device; with ``count_duplicates`` (for coordinates from
+    outside), ``duplicates`` (int32 [1], on the device) counts the rows whose key was already in
+    the table (a repeated row keeps its first index), which :meth:`check_unique` checks; else it
+    is None (rows unique by construction: one launch less)."""
 
-    def __init__(self, coords: torch.Tensor):
+    def __init__(self, coords: torch.Tensor, count_duplicates: bool = True):
         n = coords.shape[0]
         capacity = 1 << max(4, (2 * n - 1).bit_length())
         device = coords.device
@@ -177,13 +187,17 @@ class HashTable:
         # a slot's value is read only once its key matched, i.e. after its insert wrote it
         self.vals = torch.empty(capacity, dtype=torch.int32, device=device)
         self.ncols = coords.shape[1]
-        self.duplicates = torch.zeros(1, dtype=torch.int32, device=device)
+        self.duplicates = (torch.zeros(1, dtype=torch.int32, device=device) if count_duplicates
+                           else None)
         if n:
-            launch(_insert, n, [coords, self.keys, self.vals, self.duplicates], device)
+            counter = self.duplicates if count_duplicates else _unread_counter(device)
+            launch(_insert, n, [coords, self.keys, self.vals, counter], device)
 
     def check_unique(self, duplicates: int | None = None) -> None:
         """Raise ``ValueError`` if the coords held repeated rows; ``duplicates``: the count
         already read back from :attr:`duplicates` (else one read-back)."""
+        if self.duplicates is None:
+            raise RuntimeError("this table was built without count_duplicates")
         if duplicates is None:
             duplicates = int(self.duplicates.item())
         if duplicates:

@@ -79,7 +79,7 @@ class CoordinateManager:
         """Hash table of a set's coordinates (built on first use)."""
         s = self._sets[key]
         if s.table is None:
-            s.table = HashTable(s.coords)
+            s.table = HashTable(s.coords, count_duplicates=False)  # sets from outside come with theirs
         return s.table
 
     def batch_size(self, key: int) -> int:
