@@ -151,18 +151,32 @@ def _pairs_forward(feats, w, kernel_map: KernelMap, transpose: bool, bias=None) 
     return dst
 
 
-def _pairs_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
-    """``grad_W[k] = feats[in_k].T @ grad_out[out_k]`` for every offset k."""
+def _pairs_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool, want_weight: bool):
+    """(input gradient [N_in, C_in] or None, weight gradient [K, C_in, C_out] or None) in one pass
+    over the pair blocks: ``grad_in[in_k] += grad_out[out_k] @ W[k].T`` and ``grad_W[k] =
+    feats[in_k].T @ grad_out[out_k]``, each block's ``grad_out`` rows gathered once for both."""
     in_idx, out_idx, counts = kernel_map.pairs
-    grad_w = torch.zeros_like(w)
-    if kernel_map.identity is not None:
-        torch.mm(feats.t(), grad_out, out=grad_w[kernel_map.identity])
+    grad_in = grad_w = None
+    centre = None if kernel_map.identity is None else w[kernel_map.identity]
+    if want_input:
+        grad_in = (grad_out @ centre.t() if centre is not None
+                   else grad_out.new_zeros(kernel_map.n_in, w.shape[1]))
+    if want_weight:
+        grad_w = torch.zeros_like(w)
+        if centre is not None:
+            torch.mm(feats.t(), grad_out, out=grad_w[kernel_map.identity])
     for a, b, group in _blocks(counts, max(feats.shape[1], grad_out.shape[1]), feats.device):
-        gathered_in = feats.index_select(0, in_idx[a:b])
         gathered_out = grad_out.index_select(0, out_idx[a:b])
-        for k, s, e in group:
-            torch.mm(gathered_in[s:e].t(), gathered_out[s:e], out=grad_w[k])
-    return grad_w
+        if want_input:
+            buf = torch.empty(b - a, w.shape[1], dtype=grad_out.dtype, device=grad_out.device)
+            for k, s, e in group:
+                torch.mm(gathered_out[s:e], w[k].t(), out=buf[s:e])
+            grad_in.index_add_(0, in_idx[a:b], buf)
+        if want_weight:
+            gathered_in = feats.index_select(0, in_idx[a:b])
+            for k, s, e in group:
+                torch.mm(gathered_in[s:e].t(), gathered_out[s:e], out=grad_w[k])
+    return grad_in, grad_w
 
 
 # ---- one GEMM with bias and ReLU
@@ -301,18 +315,26 @@ def _add_bias(out: torch.Tensor, bias) -> torch.Tensor:
     return out if bias is None else out.add_(bias)
 
 
-# per layout: forward (feats, w, map, bias or None, relu), input gradient (grad_out, w, map) and
-# weight gradient (feats, grad_out, w, map)
+def _separate_backward(input_grad, weight_grad):
+    """A layout's backward (see ``_LAYOUT_FUNCTIONS``) from its input-gradient function (grad_out,
+    w, map) and its weight-gradient function (feats, grad_out, w, map)."""
+    def backward(feats, grad_out, w, m, want_input: bool, want_weight: bool):
+        return (input_grad(grad_out, w, m) if want_input else None,
+                weight_grad(feats, grad_out, w, m) if want_weight else None)
+    return backward
+
+
+# per layout: forward (feats, w, map, bias or None, relu) and backward (feats, grad_out, w, map,
+# want_input, want_weight) -> (input gradient or None, weight gradient or None)
 _LAYOUT_FUNCTIONS = {
     "pairs": (lambda feats, w, m, bias, relu: _relu_if(_pairs_forward(feats, w, m, False, bias), relu),
-              lambda grad_out, w, m: _pairs_forward(grad_out, w, m, transpose=True),
-              _pairs_weight_grad),
-    "padded": (_padded_forward, _padded_input_grad, _padded_weight_grad),
-    "gather": (_gather_mm, _gather_input_grad, _gather_weight_grad),
+              _pairs_backward),
+    "padded": (_padded_forward, _separate_backward(_padded_input_grad, _padded_weight_grad)),
+    "gather": (_gather_mm, _separate_backward(_gather_input_grad, _gather_weight_grad)),
     "tile": (lambda feats, w, m, bias, relu: _relu_if(
         _add_bias(_tile_conv(feats, w, m, forward=True), bias), relu),
-             lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
-             _tile_weight_grad),
+             _separate_backward(lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
+                                _tile_weight_grad)),
 }
 
 
@@ -348,14 +370,13 @@ class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         feats, w = ctx.saved_tensors
-        _, input_grad, weight_grad = _LAYOUT_FUNCTIONS[ctx.layout]
+        backward = _LAYOUT_FUNCTIONS[ctx.layout][1]
         grad_out = grad_out.to(feats.dtype).contiguous()
-        grad_feats = grad_w = None
         with _autocast_off(grad_out.device.type):
-            if ctx.needs_input_grad[0]:
-                grad_feats = input_grad(grad_out, w, ctx.kernel_map)
-            if ctx.needs_input_grad[1]:
-                grad_w = weight_grad(feats, grad_out, w, ctx.kernel_map).to(ctx.weight_dtype)
+            grad_feats, grad_w = backward(feats, grad_out, w, ctx.kernel_map,
+                                          ctx.needs_input_grad[0], ctx.needs_input_grad[1])
+        if grad_w is not None:
+            grad_w = grad_w.to(ctx.weight_dtype)
         return grad_feats, grad_w, None, None
 
 
