@@ -10,7 +10,11 @@ same process (on a GPU host this time, not the kernels, bounds ``predict``).
   ``_SparseConvFunction.apply`` and ``SparseTensor.replace``, as they ran before (its autocast
   context is now entered only under autocast, so the peer is a little faster than the old code);
 - mode check: what ``predict_batch`` does to an eval model (look for a training submodule)
-  against switching every module to eval and back (``eval()`` + ``train(False)``).
+  against switching every module to eval and back (``eval()`` + ``train(False)``);
+- GEMM + bias + ReLU, as an inference conv's padded layout ends: ours (``torch._addmm_activation``,
+  the ReLU in cuBLASLt's epilogue on CUDA) against ``addmm`` then ``relu_``, on a small map's
+  shapes (129 x 216 @ 216 x 8: host time) and on a 1 cm room's largest 128-channel level
+  (26,574 x 3456 @ 3456 x 128, CUDA only: device time, since each batch of calls is synchronised).
 
 Reports microseconds per call (best of ``--repeats`` batches of ``--calls``) and the ratio.
 """
@@ -51,6 +55,15 @@ def _conv_block_pair(device):
     return ours, before
 
 
+def _gemm_relu_pair(device, rows: int, inner: int, cols: int):
+    """(ours, before): ``relu(bias + a @ b)`` with the ReLU in the GEMM's epilogue, or after it."""
+    gen = torch.Generator().manual_seed(0)
+    a, b, bias = (torch.randn(shape, generator=gen).to(device)
+                  for shape in ((rows, inner), (inner, cols), (cols,)))
+    return (lambda: torch._addmm_activation(bias, a, b),
+            lambda: torch.addmm(bias, a, b).relu_())
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -66,7 +79,11 @@ def main(argv=None):
     cases = [("conv block (129 voxels, padded layout)", *_conv_block_pair(device)),
              (f"mode check ({args.config}, {n_modules} modules)",
               lambda: any(m.training for m in model.modules()),
-              lambda: (model.eval(), model.train(False)))]
+              lambda: (model.eval(), model.train(False))),
+             ("GEMM + bias + ReLU, 129 x 216 @ 216 x 8", *_gemm_relu_pair(device, 129, 216, 8))]
+    if device.type == "cuda":
+        cases.append(("GEMM + bias + ReLU, 26,574 x 3456 @ 3456 x 128",
+                      *_gemm_relu_pair(device, 26574, 3456, 128)))
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     print(f"host time per call, {name}, best of {args.repeats} x {args.calls} calls")
     print("| step | ours (us) | before (us) | before / ours |\n|---|---|---|---|")
