@@ -120,8 +120,8 @@ def postprocess_walls(locations: torch.Tensor, raw: torch.Tensor, logits: torch.
     if cfg.long_wall > 0:
         length = (quads[:, 1, :2] - quads[:, 0, :2]).norm(dim=1)
         threshold = torch.where(length >= cfg.long_wall, cfg.score_thr_long_wall, threshold)
-    keep = scores > threshold
-    quads, scores = quads[keep].contiguous(), scores[keep].contiguous()
+    keep = (scores > threshold).nonzero().squeeze(1)  # one host wait for both selections
+    quads, scores = quads.index_select(0, keep), scores.index_select(0, keep)
     kept = kernels.nms_walls(quads, scores, cfg.nms_radius)
     merged = merge_suppressed(quads, scores, kept, cfg.nms_radius) if cfg.wall_merge else quads[kept]
     quads, scores = merged, scores[kept]
