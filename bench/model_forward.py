@@ -10,6 +10,7 @@ No peer runs here: the spconv peer (``bench/spconv_peer.py``) needs spconv, stag
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
@@ -85,9 +86,11 @@ def main(argv=None):
                              "read-backs of the CUDA predict's code path)")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
-    if args.choices_of:
-        _choose_as(args.choices_of, device.type)
+    with _choices_as(args.choices_of, device.type):
+        _run(args, device)
 
+
+def _run(args, device):
     scene = generate_scene(args.seed, max_points=args.points, points_spacing=0.01)
     scene = {k: scene[k] for k in ("name", "points", "classes")}
     torch.manual_seed(0)
@@ -130,15 +133,24 @@ def main(argv=None):
         _syncs(model, scene, device)
 
 
-def _choose_as(source: str, target: str):
-    """Give device type ``target`` the per-device algorithm choices of device type ``source``."""
+@contextlib.contextmanager
+def _choices_as(source: str | None, target: str):
+    """Within the context, device type ``target`` makes the per-device algorithm choices of
+    device type ``source`` (None: its own)."""
     from kernels import nms
     from kernels.sparse import functional, kmap
-    for table in (functional.PADDED_MAX_ELEMENTS, functional.GATHER_MIN_FILL,
-                  functional.TILE_MIN_FILL, functional._BLOCK_ELEMENTS,
-                  functional._GATHER_BLOCK_ELEMENTS, kmap.HALF_LOOKUP, kmap.STRIDED_FROM_INPUTS,
-                  nms.TRIM_MASK_ROWS):
-        table[target] = table[source]
+    tables = (functional.PADDED_MAX_ELEMENTS, functional.GATHER_MIN_FILL, functional.TILE_MIN_FILL,
+              functional._BLOCK_ELEMENTS, functional._GATHER_BLOCK_ELEMENTS, kmap.HALF_LOOKUP,
+              kmap.STRIDED_FROM_INPUTS, nms.TRIM_MASK_ROWS)
+    saved = [table.get(target) for table in tables]
+    try:
+        if source is not None:
+            for table in tables:
+                table[target] = table[source]
+        yield
+    finally:
+        for table, value in zip(tables, saved):
+            table[target] = value
 
 
 def _host_profile(model, scene, device, n, top=25):

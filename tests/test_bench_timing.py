@@ -21,8 +21,8 @@ def test_print_profile_names_the_call_and_its_ops(capsys):
 
 
 def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
-    """bench.host_overhead: both steps run, ours and the way before, with a ratio (no timing
-    assertion: speed is read from its printout)."""
+    """bench.host_overhead: every step runs, ours and the way before, with a ratio (no timing
+    assertion: speed is read from its printout; the large GEMM row is CUDA's only)."""
     import kernels.sparse.functional as spf
     from bench.host_overhead import main
     padded, gather = spf.PADDED_MAX_ELEMENTS, spf.GATHER_MIN_FILL
@@ -32,4 +32,29 @@ def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
         spf.PADDED_MAX_ELEMENTS, spf.GATHER_MIN_FILL = padded, gather
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "x |" in line]
     assert [r.split(" | ")[0] for r in rows] == ["| conv block (129 voxels, padded layout)",
-                                                 "| mode check (synthetic_small, 115 modules)"]
+                                                 "| mode check (synthetic_small, 115 modules)",
+                                                 "| GEMM + bias + ReLU, 129 x 216 @ 216 x 8"]
+
+
+def test_model_forward_counts_the_cuda_path_on_cpu(capsys):
+    """bench.model_forward --choices-of cuda --ops: the CUDA layout tables and map builders run on
+    the CPU for one predict, whose torch ops, Warp launches and host read-backs are counted (the
+    CPU's own map builders launch more look-ups); the CPU's choices are back afterwards."""
+    from bench.model_forward import main
+    from kernels.sparse import functional, kmap
+    before = (dict(functional.PADDED_MAX_ELEMENTS), dict(kmap.HALF_LOOKUP))
+
+    def counts(*choices):
+        main(["--config", "synthetic_small", "--points", "3000", "--repeats", "1", *choices, "--ops"])
+        found = {}
+        for line in capsys.readouterr().out.splitlines():
+            for kind in ("torch ops", "Warp launches", "host read-backs"):
+                if line.startswith(f"{kind} in one predict"):
+                    found[kind] = int(line.split(":")[1].split(";")[0])
+        assert set(found) == {"torch ops", "Warp launches", "host read-backs"}
+        return found
+
+    cuda_path, cpu_path = counts("--choices-of", "cuda"), counts()
+    assert (functional.PADDED_MAX_ELEMENTS, kmap.HALF_LOOKUP) == before
+    assert cuda_path["torch ops"] > cuda_path["Warp launches"] > 0 and cuda_path["host read-backs"] > 0
+    assert cpu_path["Warp launches"] > cuda_path["Warp launches"]
