@@ -17,7 +17,6 @@ import time
 import torch
 
 from bench.timing import print_profile
-from kernels.sparse import SparseTensor
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
 from tun3d.model.postprocess import postprocess_detections, postprocess_walls
@@ -41,7 +40,7 @@ def _stages(model, scene, device):
 
     batch = collate([scene], model.config.voxel_size, model.config.color_mean, device=device)
     lap("voxelize")
-    stages = model.backbone(SparseTensor(batch.feats, batch.coords))
+    stages = model.backbone(batch.sparse_tensor())
     lap("backbone")
     levels = model.neck(stages)
     lap("neck")

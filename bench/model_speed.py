@@ -15,7 +15,6 @@ import copy
 import torch
 
 from bench.timing import median_p90, print_profile, times_ms
-from kernels.sparse import SparseTensor
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import modules as sparse_modules
 from tun3d.data.synthetic import generate_scene
@@ -97,7 +96,7 @@ def main():
     rows.append(("predict (voxelize+net+NMS), 1 scene", *timed(predict, device, args.repeats), None))
 
     def ours_forward(batch):
-        x = SparseTensor(batch.feats, batch.coords)
+        x = batch.sparse_tensor()
         levels = model.neck(model.backbone(x))
         return [model.det_head(level) for level in levels]
 

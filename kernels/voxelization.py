@@ -99,7 +99,7 @@ def _cell_keys(cells: torch.Tensor, lo: list[int], hi: list[int]) -> torch.Tenso
 
 def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | None = None,
              batch: torch.Tensor | None = None, reduce: str = "mean",
-             generator: torch.Generator | None = None):
+             generator: torch.Generator | None = None, return_bounds: bool = False):
     """Quantise points into voxels of ``voxel_size`` (metres) and reduce features per voxel.
 
     Args:
@@ -110,10 +110,14 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
         reduce: ``"mean"`` (differentiable w.r.t. features, deterministic), ``"first"`` (the feature of
             the voxel's first point in input order) or ``"random"`` (one random point per voxel, like
             MinkowskiEngine's RANDOM_SUBSAMPLE; ``generator`` makes it reproducible).
+        return_bounds: also return ``(lo, hi)``, python int lists [4]: the smallest and largest
+            value of each coords column (the host read of them voxelize makes anyway; for an empty
+            cloud all zeros), e.g. for ``kernels.sparse.SparseTensor.from_unique``.
 
     Returns:
         coords int32 [M,4] ``(batch, x, y, z)`` in voxel units, ordered by each voxel's first point;
-        feats [M,C] reduced features; inverse int64 [N] voxel index of every point.
+        feats [M,C] reduced features; inverse int64 [N] voxel index of every point
+        (; ``(lo, hi)`` with ``return_bounds``).
     """
     check_tensor("points", points, ndim=2, last_dim=3, floating=True)
     voxel_size = check_positive("voxel_size", voxel_size)
@@ -132,9 +136,9 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
     values = points if features is None else features
 
     if n == 0:
-        return (torch.empty(0, 4, dtype=torch.int32, device=device),
-                values.new_empty(0, values.shape[1]),
-                torch.empty(0, dtype=torch.int64, device=device))
+        empty = (torch.empty(0, 4, dtype=torch.int32, device=device),
+                 values.new_empty(0, values.shape[1]), torch.empty(0, dtype=torch.int64, device=device))
+        return empty + (([0] * 4, [0] * 4),) if return_bounds else empty
 
     batch_col = (torch.zeros(n, 1, dtype=torch.float64, device=device) if batch is None
                  else batch.to(torch.float64)[:, None])
@@ -187,4 +191,6 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
             chosen = torch.empty(n_vox, dtype=torch.int64, device=device)
             chosen[inverse.index_select(0, chosen_points)] = chosen_points
         feats = values.index_select(0, chosen)
+    if return_bounds:
+        return coords, feats, inverse, ([int(v) for v in lo], [int(v) for v in hi])
     return coords, feats, inverse

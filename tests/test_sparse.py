@@ -571,3 +571,24 @@ def test_coordinate_bounds_of_derived_sets(device, monkeypatch):
     edge = torch.tensor([[0, sp.hashing.COORD_MAX - 1, 0, 0]], dtype=torch.int32, device=device)
     with pytest.raises(ValueError, match="spatial coordinates must lie"):
         up(sp.SparseTensor(feats[:1], edge, stride=2))
+
+
+def test_from_unique_trusts_voxelized_rows_and_checks_bounds_on_the_host(device):
+    # voxelize's own bounds make a tensor equal to the checked constructor's, with no read-back;
+    # bounds outside the key range raise as the constructor does
+    gen = torch.Generator().manual_seed(3)
+    pts = (torch.rand(500, 3, generator=gen) * 4 - 2).to(device)
+    from kernels import voxelize
+    coords, feats, _, (lo, hi) = voxelize(pts, 0.1, return_bounds=True)
+    assert lo == coords.amin(0).tolist() and hi == coords.amax(0).tolist()
+    conv = sp.Conv3d(3, 4, 3).double().to(device)
+    a = conv(sp.SparseTensor(feats.double(), coords))
+    b = conv(sp.SparseTensor.from_unique(feats.double(), coords, lo, hi))
+    assert torch.equal(a.coords, b.coords)
+    torch.testing.assert_close(a.feats, b.feats)
+    assert b.manager._sets[0].bounds == (min(lo[1:]), max(hi[1:]))
+    with pytest.raises(ValueError, match="spatial coordinates must lie"):
+        sp.SparseTensor.from_unique(feats, coords, lo, [hi[0], 70000, hi[2], hi[3]])
+    with pytest.raises(ValueError, match="batch"):
+        sp.SparseTensor.from_unique(feats, coords, [-1] + lo[1:], hi)
+    assert voxelize(pts[:0], 0.1, return_bounds=True)[3] == ([0] * 4, [0] * 4)

@@ -238,6 +238,25 @@ class SparseTensor:
             key = manager.register(coords, stride, _checked_bounds(coords, stride, table), table)
         self._set(feats, manager, key)
 
+    @classmethod
+    def from_unique(cls, feats: torch.Tensor, coords: torch.Tensor, lo, hi) -> "SparseTensor":
+        """A tensor (stride 1, new manager) of coordinates known to be unique rows, with ``lo`` /
+        ``hi`` the smallest / largest value of each coords column (python ints, batch column
+        first: what ``kernels.voxelize(..., return_bounds=True)`` returns). They are checked
+        against the key range on the host; nothing is read back from the device."""
+        check_tensor("feats", feats, ndim=2, floating=True)
+        check_tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
+        if coords.shape[1] not in (3, 4) or len(lo) != coords.shape[1] or len(hi) != coords.shape[1]:
+            raise ValueError(f"coords must have 4 or 3 columns and lo / hi one value per column, "
+                             f"got coords {tuple(coords.shape)}, {len(lo)} / {len(hi)} values")
+        if feats.shape[0] != coords.shape[0]:
+            raise ValueError(f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}")
+        check_same_device(feats=feats, coords=coords)
+        manager = CoordinateManager()
+        coords = coords.contiguous()
+        bounds = coordinate_bounds(list(lo), list(hi)) if coords.shape[0] else (0, 0)
+        return cls._derived(feats, manager, manager.register(coords, 1, bounds))
+
     def _set(self, feats, manager, key, inverse=None):
         self.feats = feats
         self.manager = manager

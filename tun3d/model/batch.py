@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import torch
 
 import kernels
+from kernels.sparse import SparseTensor
 from tun3d.data.transforms import orient_walls
 
 __all__ = ["Batch", "collate"]
@@ -19,7 +20,9 @@ class Batch:
     feats: float32 [M,3] voxel colours ``(rgb - color_mean) / 255``;
     points: B float32 [N_b,3] point positions (metres; z-quantiles and the orientation centroid);
     boxes: B float32 [G_b,6]; labels: B int64 [G_b]; walls: B float32 [W_b,4,3];
-    scenes: the B input dicts (for names, dataset and classes).
+    scenes: the B input dicts (for names, dataset and classes);
+    coord_bounds: ``(lo, hi)``, the smallest / largest value of each coords column (python ints,
+    from the voxelization), or None if unknown.
     """
     coords: torch.Tensor
     feats: torch.Tensor
@@ -29,6 +32,7 @@ class Batch:
     walls: list
     scenes: list
     voxel_size: float
+    coord_bounds: tuple | None = None
 
     def __len__(self):
         return len(self.points)
@@ -36,6 +40,13 @@ class Batch:
     @property
     def device(self) -> torch.device:
         return self.coords.device
+
+    def sparse_tensor(self) -> SparseTensor:
+        """The network input (feats at coords); with ``coord_bounds`` its range is checked on the
+        host (the voxelization made the rows unique) instead of in a device read-back."""
+        if self.coord_bounds is None:
+            return SparseTensor(self.feats, self.coords)
+        return SparseTensor.from_unique(self.feats, self.coords, *self.coord_bounds)
 
 
 def _host_tensor(value, dtype, shape_tail):
@@ -104,6 +115,8 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
     rgb = (points_all[:, 3:6] - color_mean) / 255.0
     points = list(xyz.split(sizes))
     batch = torch.cat([torch.full((n,), b, dtype=torch.int64, device=device) for b, n in enumerate(sizes)])
-    coords, feats, _ = kernels.voxelize(xyz, voxel_size, features=rgb, batch=batch,
-                                        reduce=reduce, generator=generator)
-    return Batch(coords, feats, points, boxes, labels, walls, list(scenes), float(voxel_size))
+    coords, feats, _, bounds = kernels.voxelize(xyz, voxel_size, features=rgb, batch=batch,
+                                                reduce=reduce, generator=generator,
+                                                return_bounds=True)
+    return Batch(coords, feats, points, boxes, labels, walls, list(scenes), float(voxel_size),
+                 bounds)

@@ -7,7 +7,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from kernels.sparse import SparseTensor
 
 from .assign import assign_boxes, assign_walls
 from .backbone import MinkResNet
@@ -105,7 +104,7 @@ class TUN3D(nn.Module):
     def _run(self, batch: Batch):
         """Network outputs: per level (locations [N,3] m, batch [N], reg [N,6], cls [N,C]) and the
         layout head's (locations [M,D], batch [M], cls [M,1], reg [M,n])."""
-        x = SparseTensor(batch.feats, batch.coords)
+        x = batch.sparse_tensor()
         levels = self.neck(self.backbone(x))
         for level, stride in zip(levels, _LEVEL_STRIDES):
             if level.stride != stride:
