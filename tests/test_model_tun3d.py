@@ -60,7 +60,7 @@ def test_init_matches_reference():
     assert abs(model.det_head.conv_cls.weight.std().item() - 0.01) < 1e-3
     w = model.backbone.layer3[1].conv1.kernel
     assert abs(w.std().item() - (2 / (27 * 128)) ** 0.5) < 2e-3
-    bound = 1 / (27 * 128) ** 0.5
+    bound = torch.tensor(1 / (27 * 128) ** 0.5, dtype=torch.float32).item()  # the fp32 bound uniform_ draws to
     up = model.neck.up_block_2[0].kernel
     assert up.abs().max().item() <= bound and up.abs().max().item() > 0.9 * bound
     np.testing.assert_allclose(quantile_levels(10).numpy(),

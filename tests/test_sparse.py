@@ -592,3 +592,43 @@ def test_from_unique_trusts_voxelized_rows_and_checks_bounds_on_the_host(device)
     with pytest.raises(ValueError, match="batch"):
         sp.SparseTensor.from_unique(feats, coords, [-1] + lo[1:], hi)
     assert voxelize(pts[:0], 0.1, return_bounds=True)[3] == ([0] * 4, [0] * 4)
+
+
+@pytest.mark.parametrize("dtype,channels", [(torch.float32, 5), (torch.float16, 6), (torch.bfloat16, 4),
+                                            (torch.float16, 3), (torch.float64, 2)])
+def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, channels):
+    # the Warp row gather (CUDA's default, forced here on every device) copies the very bits of
+    # index_select on src with a fill row appended, for zero and -inf fills and into a given
+    # buffer; rows that are not whole 32-bit words (odd fp16, fp64) take the torch way
+    from kernels.sparse import rows
+    monkeypatch.setitem(rows.WARP_GATHER, device.type, True)
+    gen = torch.Generator().manual_seed(channels)
+    src = torch.randn(40, channels, generator=gen).to(device, dtype)
+    index = torch.randint(0, 41, (300,), generator=gen, dtype=torch.int32).to(device)
+    in_place = dtype != torch.float64 and channels * src.element_size() % 4 == 0
+    for fill in (0.0, -torch.inf):
+        source = rows.source(src, fill)
+        assert (source is src) == in_place
+        ref = torch.cat([src, torch.full((1, channels), fill, dtype=dtype, device=device)])[index.long()]
+        assert torch.equal(rows.gather_rows(source, 40, index, fill), ref)
+        out = torch.empty(300, channels, dtype=dtype, device=device)
+        assert rows.gather_rows(source, 40, index, fill, out=out) is out and torch.equal(out, ref)
+
+
+@pytest.mark.parametrize("layout", ["padded", "gather"])
+def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch, layout):
+    # a strided conv, a submanifold conv and a max pool through the padded / gather layouts give
+    # the same outputs whether their gathers run the Warp kernel or index_select
+    from kernels.sparse import rows
+    monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (1 << 30, 1 << 30))
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0, 0.0) if layout == "gather" else (None, None))
+    feats, coords = random_sparse(device, 4, dtype=torch.float32, seed=9)
+    down, sub = sp.Conv3d(4, 6, 3, stride=2).to(device), sp.Conv3d(6, 6, 3).to(device)
+    outs = []
+    for warp_gather in (False, True):
+        monkeypatch.setitem(rows.WARP_GATHER, device.type, warp_gather)
+        with torch.no_grad():
+            y = sub(down(sp.SparseTensor(feats, coords)))
+            outs.append((y.feats, sp.max_pool(y, 2, 2).feats))
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)

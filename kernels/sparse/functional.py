@@ -17,12 +17,11 @@ autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are
 from __future__ import annotations
 
 import contextlib
-import functools
 
 import torch
 
 from ..runtime import check_tensor
-from . import tile_conv
+from . import rows, tile_conv
 from .kmap import KernelMap
 from .tensor import SparseTensor
 
@@ -197,21 +196,10 @@ def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch
 
 # ---- padded path (``KernelMap.padded``: [M, K] partner indices, misses -> a zero row)
 
-@functools.lru_cache(maxsize=64)
-def _fill_row(channels: int, dtype: torch.dtype, device: torch.device, value: float) -> torch.Tensor:
-    """A [1, channels] row of ``value``, made once (read only): one launch less per gather."""
-    return torch.full((1, channels), value, dtype=dtype, device=device)
-
-
-def _with_fill_row(src: torch.Tensor, value: float = 0.0) -> torch.Tensor:
-    """src [n, C] with a row of ``value`` appended: [n + 1, C], the row that misses index."""
-    return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, value)])
-
-
 def _padded_gather(src: torch.Tensor, idx: torch.Tensor, miss: float = 0.0) -> torch.Tensor:
     """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (``miss`` for misses)."""
-    src = _with_fill_row(src, miss)
-    return src.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1] * src.shape[1])
+    gathered = rows.gather_rows(rows.source(src, miss), src.shape[0], idx.reshape(-1), miss)
+    return gathered.view(idx.shape[0], idx.shape[1] * src.shape[1])
 
 
 def _padded_scatter(vals: torch.Tensor, idx: torch.Tensor, n_dst: int) -> torch.Tensor:
@@ -267,13 +255,12 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
     with gathered [b - a, K*C] the partners of rows a..b-1 in one reused buffer."""
     n, k = table.shape
     c = src.shape[1]
-    src = _with_fill_row(src)
-    rows = max(1, _GATHER_BLOCK_ELEMENTS.get(src.device.type, 1 << 19) // (k * c))
-    buf = src.new_empty(min(rows, n) * k, c)
-    for a in range(0, n, rows):
-        b = min(n, a + rows)
-        block = buf[: (b - a) * k]
-        torch.index_select(src, 0, table[a:b].reshape(-1), out=block)
+    source = rows.source(src)
+    block_rows = max(1, _GATHER_BLOCK_ELEMENTS.get(src.device.type, 1 << 19) // (k * c))
+    buf = src.new_empty(min(block_rows, n) * k, c)
+    for a in range(0, n, block_rows):
+        b = min(n, a + block_rows)
+        block = rows.gather_rows(source, src.shape[0], table[a:b].reshape(-1), out=buf[: (b - a) * k])
         yield a, b, block.view(b - a, k * c)
 
 

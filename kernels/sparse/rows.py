@@ -1,0 +1,74 @@
+"""Row gathers with a fill value for misses: the padded and gather layouts' one data movement.
+
+``gather_rows(src, index, fill)`` is ``[src; fill row][index]``: row r of the result is
+``src[index[r]]``, or a row of ``fill`` where ``index[r] == len(src)`` (a kernel map's miss). Where
+:data:`WARP_GATHER` holds for the device, one Warp kernel copies the rows as 32-bit words and writes
+the fill itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src
+(a launch and its bytes) per gather. The Warp kernel needs rows of whole 32-bit words of 16- or
+32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count); other rows (fp64 among
+them) take the other way.
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
+
+from ..runtime import launch
+
+wp.set_module_options({"enable_backward": False})  # copies: no adjoints to compile
+
+# per device type: whether gathers run the Warp kernel. Off on CPU, where Warp runs one thread and
+# torch's index_select two; on CUDA it saves the copy of src and one launch per gather (the padded
+# layout's 42 per `scannet` predict).
+WARP_GATHER = {"cuda": True, "cpu": False}
+
+
+@wp.kernel
+def _gather_words(src: wp.array2d(dtype=wp.int32), index: wp.array(dtype=wp.int32),
+                  fill: wp.int32, out: wp.array2d(dtype=wp.int32)):
+    r, w = wp.tid()
+    i = index[r]
+    value = fill
+    if i < src.shape[0]:
+        value = src[i, w]
+    out[r, w] = value
+
+
+@functools.lru_cache(maxsize=64)
+def _fill_row(channels: int, dtype: torch.dtype, device: torch.device, value: float) -> torch.Tensor:
+    """A [1, channels] row of ``value``, made once (read only)."""
+    return torch.full((1, channels), value, dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=64)
+def _fill_word(dtype: torch.dtype, value: float) -> int:
+    """The int32 bit pattern of a 32-bit word of ``value``s in ``dtype`` (one fp32, two halves)."""
+    per_word = 32 // torch.finfo(dtype).bits
+    return int(torch.full((per_word,), value, dtype=dtype).view(torch.int32).item())
+
+
+def source(src: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+    """What :func:`gather_rows` reads for ``src`` [n, C]: src itself where the Warp kernel gathers
+    (the device's :data:`WARP_GATHER`; 16- or 32-bit floats in rows of whole 32-bit words), else
+    src with a row of ``fill`` appended (the row misses index). Made once, it serves every gather
+    from src (e.g. one per block of output rows)."""
+    if (WARP_GATHER.get(src.device.type, False) and src.is_contiguous() and src.element_size() <= 4
+            and src.shape[1] * src.element_size() % 4 == 0):
+        return src
+    return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, fill)])
+
+
+def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill: float = 0.0,
+                out: torch.Tensor | None = None) -> torch.Tensor:
+    """Rows ``index`` (int32 [R], ``n_src`` for a miss) of ``src_source`` (:func:`source` of an
+    [n_src, C] tensor, made with the same ``fill``) -> [R, C] (into ``out`` if given)."""
+    if src_source.shape[0] != n_src:  # the fill row is appended: torch gathers
+        return torch.index_select(src_source, 0, index, out=out)
+    if out is None:
+        out = src_source.new_empty(index.shape[0], src_source.shape[1])
+    words_in, words_out = src_source.view(torch.int32), out.view(torch.int32)
+    launch(_gather_words, (index.shape[0], words_in.shape[1]),
+           [words_in, index, _fill_word(src_source.dtype, fill), words_out], src_source.device)
+    return out
