@@ -17,6 +17,7 @@ import torch
 from bench.timing import median_p90, print_profile, times_ms
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import modules as sparse_modules
+from kernels.sparse import rows as sparse_rows
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
 from tun3d.model.batch import collate
@@ -61,12 +62,17 @@ def main():
     p.add_argument("--gather-min-fill", type=float, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
                         "table on the gather layout (functional.GATHER_MIN_FILL's training entry)")
+    p.add_argument("--torch-gather", action="store_true",
+                   help="gather our padded / gather layouts' rows with torch's index_select on a "
+                        "copy of the source with its fill row (kernels.sparse.rows.WARP_GATHER off)")
     p.add_argument("--no-fold", action="store_true",
                    help="run our inference BatchNorms apart from their convs "
                         "(kernels.sparse.modules.FOLD_BATCHNORM = False)")
     args = p.parse_args()
     device = torch.device(args.device)
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
+    if args.torch_gather:
+        sparse_rows.WARP_GATHER[device.type] = False
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
     if args.gather_min_fill is not None:
@@ -78,7 +84,8 @@ def main():
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
           f"(training, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
-          f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}")
+          f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers: "
+          f"{sparse_rows.WARP_GATHER.get(device.type, False)}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
