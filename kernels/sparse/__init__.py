@@ -12,8 +12,9 @@ Every tensor derived from one input shares a :class:`CoordinateManager`: coordin
 Warp hash tables and every kernel map are built once and reused by all convs of a level (and by a
 second forward). Kernel offsets are ordered x fastest (MinkowskiEngine's order for odd kernels);
 weights are ``[k^D, C_in, C_out]`` (cross-correlation; ``kernel_from_dense`` / ``kernel_to_dense``
-convert from / to torch's dense layout). Feature math is torch gather -> GEMM -> scatter on the
-feats' device and dtype (autocast-aware), or, opt-in, implicit-GEMM Warp tile kernels
+convert from / to torch's dense layout). Feature math is gather -> GEMM -> scatter on the feats'
+device and dtype (autocast-aware; the padded and gather layouts' row gathers are one Warp kernel on
+CUDA, :mod:`kernels.sparse.rows`), or, opt-in, implicit-GEMM Warp tile kernels
 (:mod:`kernels.sparse.tile_conv`). 2D counterparts (``Conv2d``, ...) run on BEV tensors.
 """
 from .functional import conv, conv_transpose, kernel_from_dense, kernel_to_dense, max_pool

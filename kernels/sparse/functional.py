@@ -6,10 +6,11 @@ size and device, see :func:`_layout`): on the pair lists, for each group of offs
 ``index_add_`` into the destination, the identity offset (centre tap of a submanifold conv) as a
 plain GEMM; on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
 (im2col for a conv, its adjoint for a transposed conv); or the gather layout (CPU inference by
-default): blocks of output rows, each one ``index_select`` of its K partners per row (the output
-side's table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into the
-output rows, no scatter (its backward: a weight-gradient GEMM per block, and for a submanifold
-map the mirrored forward). The opt-in tile layout is :mod:`kernels.sparse.tile_conv`. In
+default): blocks of output rows, each one gather of its K partners per row (the output side's
+table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into the output
+rows, no scatter (its backward: a weight-gradient GEMM per block, and for a submanifold
+map the mirrored forward). The padded and gather layouts' gathers are
+:func:`kernels.sparse.rows.gather_rows`. The opt-in tile layout is :mod:`kernels.sparse.tile_conv`. In
 inference the bias is added inside the GEMM where the layout allows. Everything runs on the feats' device in the feats' dtype (under autocast:
 autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are
 ``[K, C_in, C_out]`` with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
