@@ -24,11 +24,12 @@ class _CoordSet:
     unknown; lets a derived set skip the device read of its coordinate range."""
     __slots__ = ("coords", "stride", "bounds", "table", "batch_size")
 
-    def __init__(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None):
+    def __init__(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None,
+                 table: HashTable | None):
         self.coords = coords
         self.stride = stride
         self.bounds = bounds
-        self.table = None
+        self.table = table
         self.batch_size = None
 
 
@@ -57,8 +58,7 @@ class CoordinateManager:
         if key is not None:
             return key
         key = len(self._sets)
-        self._sets.append(_CoordSet(coords, stride, bounds))
-        self._sets[key].table = table
+        self._sets.append(_CoordSet(coords, stride, bounds, table))
         self._default.setdefault((coords.shape[1] - 1, stride), key)
         return key
 
@@ -188,6 +188,18 @@ class CoordinateManager:
         return self._cached(("bev", key), build)
 
 
+def _check_feats_and_coords(feats: torch.Tensor, coords: torch.Tensor) -> None:
+    """The shapes, dtypes and device a SparseTensor's feats [N, C] and coords int32 [N, 1+D] need."""
+    check_tensor("feats", feats, ndim=2, floating=True)
+    check_tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
+    if coords.shape[1] not in (3, 4):
+        raise ValueError(f"coords must have 4 columns (batch, x, y, z) or 3 (batch, x, y), "
+                         f"got shape {tuple(coords.shape)}")
+    if feats.shape[0] != coords.shape[0]:
+        raise ValueError(f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}")
+    check_same_device(feats=feats, coords=coords)
+
+
 def _checked_bounds(coords: torch.Tensor, stride: int, table: HashTable) -> tuple[int, int]:
     """Check coordinates from outside in one read-back: in the key range, multiples of
     ``stride``, unique (``table`` holds them). Returns their spatial bounds (see :class:`_CoordSet`)."""
@@ -217,14 +229,7 @@ class SparseTensor:
 
     def __init__(self, feats: torch.Tensor, coords: torch.Tensor, stride: int = 1,
                  manager: CoordinateManager | None = None):
-        check_tensor("feats", feats, ndim=2, floating=True)
-        check_tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
-        if coords.shape[1] not in (3, 4):
-            raise ValueError(f"coords must have 4 columns (batch, x, y, z) or 3 (batch, x, y), "
-                             f"got shape {tuple(coords.shape)}")
-        if feats.shape[0] != coords.shape[0]:
-            raise ValueError(f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}")
-        check_same_device(feats=feats, coords=coords)
+        _check_feats_and_coords(feats, coords)
         if isinstance(stride, bool) or not isinstance(stride, numbers.Integral) or stride < 1:
             raise ValueError(f"stride must be a positive int, got {stride!r}")
         stride = int(stride)
@@ -244,14 +249,10 @@ class SparseTensor:
         ``hi`` the smallest / largest value of each coords column (python ints, batch column
         first: what ``kernels.voxelize(..., return_bounds=True)`` returns). They are checked
         against the key range on the host; nothing is read back from the device."""
-        check_tensor("feats", feats, ndim=2, floating=True)
-        check_tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
-        if coords.shape[1] not in (3, 4) or len(lo) != coords.shape[1] or len(hi) != coords.shape[1]:
-            raise ValueError(f"coords must have 4 or 3 columns and lo / hi one value per column, "
-                             f"got coords {tuple(coords.shape)}, {len(lo)} / {len(hi)} values")
-        if feats.shape[0] != coords.shape[0]:
-            raise ValueError(f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}")
-        check_same_device(feats=feats, coords=coords)
+        _check_feats_and_coords(feats, coords)
+        if len(lo) != coords.shape[1] or len(hi) != coords.shape[1]:
+            raise ValueError(f"lo / hi need one value per coords column ({coords.shape[1]}), got "
+                             f"{len(lo)} / {len(hi)}")
         manager = CoordinateManager()
         coords = coords.contiguous()
         bounds = coordinate_bounds(list(lo), list(hi)) if coords.shape[0] else (0, 0)

@@ -7,7 +7,6 @@ import numpy as np
 import torch
 from torch import nn
 
-
 from .assign import assign_boxes, assign_walls
 from .backbone import MinkResNet
 from .batch import Batch, collate
