@@ -79,7 +79,7 @@ def main(argv=None):
     parser.add_argument("--syncs", action="store_true",
                         help="CUDA: list the lines of one predict that make the host wait for the "
                              "device (torch's sync debug mode), with their counts")
-    parser.add_argument("--choices-of", metavar="DEVICE_TYPE",
+    parser.add_argument("--choices-of", choices=("cpu", "cuda"),
                         help="choose conv layouts, block sizes and map builders as on this device "
                              "type (e.g. `--choices-of cuda --ops` on a CPU box: the ops and host "
                              "read-backs of the CUDA predict's code path)")
