@@ -3,6 +3,7 @@
     python -m bench.model_forward [--config scannet] [--points 100000] [--repeats 3] [--device cpu]
 
 Prints the parameter count and a table of median wall times (ms) per stage: voxelize (collate),
+maps (every kernel map and coordinate set of the forward, built from the last forward's plan),
 backbone, neck, heads (detection + layout), decoding (NMS), and the whole ``predict_batch``.
 The scene is a synthetic room (``tun3d.data.synthetic.generate_scene``, 1 cm point spacing).
 No peer runs here: the spconv peer (``bench/spconv_peer.py``) needs spconv, staged on the GPU box.
@@ -40,7 +41,9 @@ def _stages(model, scene, device):
 
     batch = collate([scene], model.config.voxel_size, model.config.color_mean, device=device)
     lap("voxelize")
-    stages = model.backbone(batch.sparse_tensor())
+    x = model._network_input(batch)  # the maps of the last forward (none in the first run)
+    lap("maps")
+    stages = model.backbone(x)
     lap("backbone")
     levels = model.neck(stages)
     lap("neck")

@@ -102,9 +102,8 @@ def main():
             model.predict(scenes[0]["points"])
     rows.append(("predict (voxelize+net+NMS), 1 scene", *timed(predict, device, args.repeats), None))
 
-    def ours_forward(batch):
-        x = batch.sparse_tensor()
-        levels = model.neck(model.backbone(x))
+    def ours_forward(batch):  # as in TUN3D._run: the maps of the last forward built first
+        levels = model.neck(model.backbone(model._network_input(batch)))
         return [model.det_head(level) for level in levels]
 
     def fwd():

@@ -389,3 +389,22 @@ def test_predict_batch_equals_scene_by_scene(device):
         assert torch.equal(batched["labels"], alone["labels"])
         for key in ("boxes", "scores", "walls", "wall_scores"):
             torch.testing.assert_close(batched[key], alone[key], rtol=1e-4, atol=1e-4)
+
+
+def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypatch):
+    """The second predict builds the whole coordinate plan of the first before its convs, and
+    predicts exactly what a model without a plan predicts."""
+    from kernels.sparse.tensor import CoordinateManager
+    built = []
+    build_plan = CoordinateManager.build_plan
+    monkeypatch.setattr(CoordinateManager, "build_plan",
+                        lambda self, plan: built.append((build_plan(self, plan), len(plan))))
+    model = _tiny().eval()
+    other = generate_scene(5, shape="rect", max_points=3000, points_spacing=0.03)
+    model.predict(other["points"])
+    planned = model.predict(scene["points"])
+    assert built[0] == (0, 0) and built[1][0] == built[1][1] > 20
+    fresh = _tiny().eval().predict(scene["points"])
+    assert len(planned["boxes"]) > 0
+    for key in ("boxes", "scores", "labels", "walls", "wall_scores"):
+        assert torch.equal(planned[key], fresh[key]), key

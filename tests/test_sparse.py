@@ -338,6 +338,43 @@ def test_kernel_map_cached_and_shared(device):
     assert maps[("sub", x.coord_key, 3)] is kmap
 
 
+class _PlanNet(torch.nn.Module):
+    """Strided conv, submanifold conv, generative transposed conv, union-add, BEV projection:
+    every kind of structure a coordinate manager caches."""
+
+    def __init__(self):
+        super().__init__()
+        self.down = sp.Conv3d(3, 4, 3, stride=2)
+        self.conv = sp.Conv3d(4, 4, 3)
+        self.up = sp.ConvTranspose3d(4, 3, 3, stride=2, generative=True)
+        self.bev = sp.Conv2d(3, 2, 3)
+
+    def forward(self, x):
+        y = self.conv(self.down(x))
+        return self.bev((x + self.up(y)).to_bev()).feats
+
+
+def test_build_plan_replays_a_forward(device):
+    """A manager that builds another's plan first serves the whole forward from its cache, and the
+    forward computes exactly what it computes without the plan; a plan of another input stops."""
+    net = _PlanNet().double().to(device)
+    first = sp.SparseTensor(*random_sparse(device, 3, seed=21))
+    net(first)
+    plan = first.manager.plan
+    assert sorted({name[0] for name, _ in plan}) == ["bev", "down", "generative", "strided", "sub",
+                                                     "union"]
+    feats, coords = random_sparse(device, 3, seed=22)
+    planned = sp.SparseTensor(feats, coords)
+    assert planned.manager.build_plan(plan) == len(plan)
+    misses = planned.manager.misses
+    out = net(planned)
+    assert planned.manager.misses == misses  # nothing left to build in the forward
+    assert torch.equal(out, net(sp.SparseTensor(feats, coords)))
+    # an input at another tensor stride: the first entry names a set it lacks, nothing is built
+    other = sp.SparseTensor(*random_sparse(device, 3, stride=2, seed=23), stride=2)
+    assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0
+
+
 def test_state_dict_round_trip(device):
     torch.manual_seed(0)
 

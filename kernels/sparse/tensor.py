@@ -5,7 +5,11 @@ units of the finest voxel; the tensor stride says what one step means at a level
 multiples of it). Every tensor derived from one input shares one :class:`CoordinateManager`, which
 holds each distinct coordinate set once (keyed by an int) with its hash table, and caches every
 kernel map, downsampled set, union and BEV projection built on those sets: all convs of a level
-reuse one map, and a second forward over the same tensors builds nothing.
+reuse one map, and a second forward over the same tensors builds nothing. A network's structures
+depend on coordinates only, so a manager can build them all before the first conv runs from the
+list another manager of the same network recorded (:meth:`CoordinateManager.build_plan`): on
+CUDA the host then waits for the device (data-dependent sizes) only while maps are built, and the
+convs queue back to back.
 """
 from __future__ import annotations
 
@@ -33,11 +37,19 @@ class _CoordSet:
         self.batch_size = None
 
 
+# per kind of cache name: the manager method that builds it, and how many of its arguments
+# (the first ones) are coordinate-set keys
+_BUILDERS = {"sub": ("submanifold_map", 1), "down": ("downsample", 1),
+             "strided": ("strided_map", 2), "transposed": ("transposed_map", 2),
+             "generative": ("generative", 1), "union": ("union", 2), "bev": ("bev", 1)}
+
+
 class CoordinateManager:
     """Coordinate sets and the kernel maps between them, for all tensors derived from one input.
 
     ``hits`` / ``misses`` count cache look-ups of derived structures (kernel maps, downsampled
-    sets, unions, BEV projections); a miss builds and stores the structure.
+    sets, unions, BEV projections); a miss builds and stores the structure and appends it to
+    ``plan`` (see :meth:`build_plan`).
     """
 
     def __init__(self):
@@ -47,6 +59,7 @@ class CoordinateManager:
         self._parents: dict[tuple[int, int], torch.Tensor] = {}  # (set, its downsampling) -> rows
         self.hits = 0
         self.misses = 0
+        self.plan: list[tuple[tuple, tuple]] = []  # (cache name, (stride, dimension) of its sets)
 
     # ---- coordinate sets
     def register(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None = None,
@@ -101,11 +114,31 @@ class CoordinateManager:
         value = self._cache.get(name)
         if value is None:
             self.misses += 1
+            sets = tuple(self._signature(key) for key in name[1:1 + _BUILDERS[name[0]][1]])
             value = build()
             self._cache[name] = value
+            self.plan.append((name, sets))
         else:
             self.hits += 1
         return value
+
+    def _signature(self, key: int) -> tuple[int, int]:
+        s = self._sets[key]
+        return s.stride, s.coords.shape[1] - 1
+
+    def build_plan(self, plan) -> int:
+        """Build, in order, the structures another manager built (its ``plan``): those of one
+        forward of a network, which a later forward of it over new coordinates asks for in the
+        same order. Stops at the first entry whose sets this manager lacks or holds at another
+        stride or dimension (a different network or input); the forward builds the rest on
+        demand, as without a plan. Returns how many entries were built or found."""
+        for done, (name, sets) in enumerate(plan):
+            method, n_sets = _BUILDERS[name[0]]
+            if any(key >= len(self._sets) or self._signature(key) != sig
+                   for key, sig in zip(name[1:1 + n_sets], sets)):
+                return done
+            getattr(self, method)(*name[1:])
+        return len(plan)
 
     def kernel_maps(self) -> dict:
         """The kernel maps built so far, by cache key: ``(kind, input set key, ...)`` with kind

@@ -7,6 +7,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from kernels.sparse import SparseTensor
+
 from .assign import assign_boxes, assign_walls
 from .backbone import MinkResNet
 from .batch import Batch, collate
@@ -54,6 +56,7 @@ class TUN3D(nn.Module):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = config
         self._dataset_tables = {}  # (kind, dataset, device) -> tensor, see _dataset_table
+        self._coord_plan = []  # the coordinate structures the last forward built, see _run
         self.wall_param = get_wall_param(config.wall_param)
         self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
         self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
@@ -100,11 +103,20 @@ class TUN3D(nn.Module):
         return collate(batch, self.config.voxel_size, self.config.color_mean,
                        reduce="random" if self.training else "first", device=device)
 
+    def _network_input(self, batch: Batch) -> SparseTensor:
+        """The batch's input tensor, its manager holding every kernel map, downsampling, union and
+        BEV projection the last forward built, in that order (``CoordinateManager.build_plan``):
+        on CUDA the host waits for the device (sizes of new sets and pair lists) only here,
+        before the first conv, and the forward's convs are queued without a wait."""
+        x = batch.sparse_tensor()
+        x.manager.build_plan(self._coord_plan)
+        self._coord_plan = x.manager.plan  # this forward's, completed by what it builds itself
+        return x
+
     def _run(self, batch: Batch):
         """Network outputs: per level (locations [N,3] m, batch [N], reg [N,6], cls [N,C]) and the
         layout head's (locations [M,D], batch [M], cls [M,1], reg [M,n])."""
-        x = batch.sparse_tensor()
-        levels = self.neck(self.backbone(x))
+        levels = self.neck(self.backbone(self._network_input(batch)))
         for level, stride in zip(levels, _LEVEL_STRIDES):
             if level.stride != stride:
                 raise RuntimeError(f"head level has tensor stride {level.stride}, expected {stride}")
