@@ -20,6 +20,7 @@ from kernels.sparse import modules as sparse_modules
 from kernels.sparse import rows as sparse_rows
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
+from tun3d.model import tun3d as tun3d_module
 from tun3d.model.batch import collate
 
 
@@ -68,9 +69,13 @@ def main():
     p.add_argument("--no-fold", action="store_true",
                    help="run our inference BatchNorms apart from their convs "
                         "(kernels.sparse.modules.FOLD_BATCHNORM = False)")
+    p.add_argument("--no-plan", action="store_true",
+                   help="build each of our kernel maps when a conv first asks for it, not all "
+                        "of the last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)")
     args = p.parse_args()
     device = torch.device(args.device)
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
+    tun3d_module.BUILD_MAPS_FIRST = not args.no_plan
     if args.torch_gather:
         sparse_rows.WARP_GATHER[device.type] = False
     if args.padded_max_elements is not None:
@@ -85,7 +90,8 @@ def main():
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
           f"(training, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
           f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers: "
-          f"{sparse_rows.WARP_GATHER.get(device.type, False)}")
+          f"{sparse_rows.WARP_GATHER.get(device.type, False)}; maps built first: "
+          f"{tun3d_module.BUILD_MAPS_FIRST}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]

@@ -25,6 +25,9 @@ __all__ = ["TUN3D"]
 _FORMAT = "tun3d-checkpoint"
 _LEVEL_STRIDES = (16, 32)  # the head levels in input-voxel units (0.16 m, 0.32 m at 1 cm)
 _LAYOUT_LEVEL = 1
+# build the last forward's coordinate structures before the first conv (TUN3D._network_input);
+# False: each when a conv first asks for it (for side-by-side timings, bench.model_speed --no-plan)
+BUILD_MAPS_FIRST = True
 
 
 def _scene_rows(batch_index: torch.Tensor, b: int, n_scenes: int):
@@ -109,7 +112,8 @@ class TUN3D(nn.Module):
         on CUDA the host waits for the device (sizes of new sets and pair lists) only here,
         before the first conv, and the forward's convs are queued without a wait."""
         x = batch.sparse_tensor()
-        x.manager.build_plan(self._coord_plan)
+        if BUILD_MAPS_FIRST:
+            x.manager.build_plan(self._coord_plan)
         self._coord_plan = x.manager.plan  # this forward's, completed by what it builds itself
         return x
 
