@@ -72,8 +72,12 @@ def main():
     p.add_argument("--no-plan", action="store_true",
                    help="build each of our kernel maps when a conv first asks for it, not all "
                         "of the last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)")
+    p.add_argument("--tf32", action="store_true",
+                   help="fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
+                        "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike")
     args = p.parse_args()
     device = torch.device(args.device)
+    torch.backends.cuda.matmul.allow_tf32 = args.tf32
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
     tun3d_module.BUILD_MAPS_FIRST = not args.no_plan
     if args.torch_gather:
@@ -91,7 +95,7 @@ def main():
           f"(training, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
           f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers: "
           f"{sparse_rows.WARP_GATHER.get(device.type, False)}; maps built first: "
-          f"{tun3d_module.BUILD_MAPS_FIRST}")
+          f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
@@ -120,6 +124,8 @@ def main():
     peer = None
     try:
         from bench.spconv_peer import SpconvTR3D, to_spconv
+        from spconv import constants as spconv_constants
+        spconv_constants.SPCONV_ALLOW_TF32 = args.tf32  # read by spconv's ops at each call
         peer = SpconvTR3D(n_classes=len(model.config.classes)).to(device).eval()
     except ImportError as err:
         print(f"note: spconv peer skipped ({err})")
