@@ -224,10 +224,13 @@ def _op_counts(model, scene, top=25):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep
     counts = {kind: (collections.Counter(), collections.Counter())
               for kind in ("torch ops", "Warp launches", "host read-backs")}
+    phase = ["voxelize"]  # the predict's phase, switched by the wrappers of its two stages below
+    by_phase = {kind: collections.Counter() for kind in counts}
 
     def count(kind, name):
         by_name, by_line = counts[kind]
         by_name[name] += 1
+        by_phase[kind][phase[0]] += 1
         skip = ("model_forward.py", "runtime.py") if kind == "Warp launches" else ("model_forward.py",)
         caller = next((f for f in reversed(traceback.extract_stack()[:-2])
                        if f.filename.startswith(root) and not f.filename.endswith(skip)), None)
@@ -256,17 +259,38 @@ def _op_counts(model, scene, top=25):
     patches = [(torch.Tensor, m, "host read-backs", m) for m in _READ_BACK_METHODS] + [
         (Launch, "launch", "Warp launches", "replayed"), (wp, "launch", "Warp launches", "wp.launch"),
         (wp, "launch_tiled", "Warp launches", "wp.launch_tiled")]
+    def entering(stage, then):
+        method = getattr(model, stage)
+
+        def wrapper(*args):
+            phase[0] = then[0]
+            out = method(*args)
+            phase[0] = then[1]
+            return out
+        return wrapper
+
     originals = []
     try:
         for owner, attr, kind, name in patches:
             original, wrapper = counted(owner, attr, kind, name)
             originals.append((owner, attr, original))
             setattr(owner, attr, wrapper)
+        # instance attributes shadowing the methods, deleted below
+        model._network_input = entering("_network_input", ("maps", "forward"))
+        model._run = entering("_run", ("maps", "decoding"))
         with torch.no_grad(), Count():
             model.predict_batch([scene])
     finally:
         for owner, attr, original in originals:
             setattr(owner, attr, original)
+        for stage in ("_network_input", "_run"):
+            model.__dict__.pop(stage, None)
+    phases = ("voxelize", "maps", "forward", "decoding")
+    print("by phase (voxelize: collate; maps: every coordinate set and kernel map, built from the "
+          "last forward's plan; forward: network and heads; decoding: NMS):")
+    print(f"{'':18}" + "".join(f"{p:>10}" for p in phases))
+    for kind, per in by_phase.items():
+        print(f"{kind:18}" + "".join(f"{per[p]:10d}" for p in phases))
     for kind, (by_name, by_line) in counts.items():
         print(f"{kind} in one predict{' (views left out)' if kind == 'torch ops' else ''}: "
               f"{sum(by_name.values())}; by name: "

@@ -44,17 +44,27 @@ def test_model_forward_counts_the_cuda_path_on_cpu(capsys):
     from kernels.sparse import functional, kmap
     before = (dict(functional.PADDED_MAX_ELEMENTS), dict(kmap.HALF_LOOKUP))
 
+    kinds = ("torch ops", "Warp launches", "host read-backs")
+
     def counts(*choices):
         main(["--config", "synthetic_small", "--points", "3000", "--repeats", "1", *choices, "--ops"])
-        found = {}
+        found, phases = {}, {}
         for line in capsys.readouterr().out.splitlines():
-            for kind in ("torch ops", "Warp launches", "host read-backs"):
+            for kind in kinds:
                 if line.startswith(f"{kind} in one predict"):
                     found[kind] = int(line.split(":")[1].split(";")[0])
-        assert set(found) == {"torch ops", "Warp launches", "host read-backs"}
-        return found
+                elif line.startswith(kind) and len(line.split()) == len(kind.split()) + 4:
+                    phases[kind] = dict(zip(("voxelize", "maps", "forward", "decoding"),
+                                            map(int, line.split()[-4:])))
+        assert set(found) == set(phases) == set(kinds)
+        for kind in kinds:  # the phase table splits the totals
+            assert sum(phases[kind].values()) == found[kind]
+        return found, phases
 
-    cuda_path, cpu_path = counts("--choices-of", "cuda"), counts()
+    (cuda_path, cuda_phases), (cpu_path, _) = counts("--choices-of", "cuda"), counts()
     assert (functional.PADDED_MAX_ELEMENTS, kmap.HALF_LOOKUP) == before
     assert cuda_path["torch ops"] > cuda_path["Warp launches"] > 0 and cuda_path["host read-backs"] > 0
     assert cpu_path["Warp launches"] > cuda_path["Warp launches"]
+    # with the maps built first (the plan of the run before), the forward never waits for the GPU
+    assert cuda_phases["host read-backs"]["forward"] == 0 < cuda_phases["host read-backs"]["maps"]
+    assert cuda_phases["torch ops"]["forward"] > 0
