@@ -63,18 +63,18 @@ def main():
     p.add_argument("--gather-min-fill", type=float, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
                         "table on the gather layout (functional.GATHER_MIN_FILL's training entry)")
-    p.add_argument("--torch-gather", action="store_true",
-                   help="gather our padded / gather layouts' rows with torch's index_select on a "
-                        "copy of the source with its fill row (kernels.sparse.rows.WARP_GATHER off)")
-    p.add_argument("--no-fold", action="store_true",
-                   help="run our inference BatchNorms apart from their convs "
-                        "(kernels.sparse.modules.FOLD_BATCHNORM = False)")
-    p.add_argument("--no-plan", action="store_true",
-                   help="build each of our kernel maps when a conv first asks for it, not all "
-                        "of the last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)")
-    p.add_argument("--tf32", action="store_true",
-                   help="fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
-                        "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike")
+    switches = {  # on/off flags, each turning one of our choices (or both sides' TF32) around
+        "--torch-gather": "gather our padded / gather layouts' rows with torch's index_select on a "
+                          "copy of the source with its fill row (kernels.sparse.rows.WARP_GATHER off)",
+        "--no-fold": "run our inference BatchNorms apart from their convs "
+                     "(kernels.sparse.modules.FOLD_BATCHNORM = False)",
+        "--no-plan": "build each of our kernel maps when a conv first asks for it, not all of the "
+                     "last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)",
+        "--tf32": "fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
+                  "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike",
+    }
+    for flag, text in switches.items():
+        p.add_argument(flag, action="store_true", help=text)
     args = p.parse_args()
     device = torch.device(args.device)
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
