@@ -408,3 +408,11 @@ def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypat
     assert len(planned["boxes"]) > 0
     for key in ("boxes", "scores", "labels", "walls", "wall_scores"):
         assert torch.equal(planned[key], fresh[key]), key
+    # training forwards too: the loss and its gradients with the plan equal a fresh model's
+    batch = collate([scene], model.config.voxel_size, model.config.color_mean)
+    grads = []
+    for m in (model.train(), _tiny().train()):
+        m(batch)["loss"].backward()
+        grads.append([p.grad for p in m.parameters()])
+    assert built[-2][0] == built[-2][1] > 20 and built[-1] == (0, 0)  # planned, then fresh
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
