@@ -97,7 +97,8 @@ def main():
           f"{sparse_rows.WARP_GATHER.get(device.type, False)}; maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
-    scenes = [generate_scene(seed, max_points=args.points) for seed in range(min(args.batch, 4))]
+    n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one
+    scenes = [generate_scene(seed, max_points=args.points) for seed in range(n_distinct)]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
     model = TUN3D.from_config(args.config).to(device).eval()
     rows = []
