@@ -59,7 +59,7 @@ class TUN3D(nn.Module):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = config
         self._dataset_tables = {}  # (kind, dataset, device) -> tensor, see _dataset_table
-        self._coord_plan = []  # the coordinate structures the last forward built, see _run
+        self._coord_plan = []  # the coordinate structures the last forward built, see _network_input
         self.wall_param = get_wall_param(config.wall_param)
         self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
         self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
