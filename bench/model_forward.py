@@ -20,6 +20,7 @@ import torch
 from bench.timing import print_profile
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
+from tun3d.model import tun3d as tun3d_module
 from tun3d.model.postprocess import postprocess_detections, postprocess_walls
 
 
@@ -86,10 +87,29 @@ def main(argv=None):
                         help="choose conv layouts, block sizes and map builders as on this device "
                              "type (e.g. `--choices-of cuda --ops` on a CPU box: the ops and host "
                              "read-backs of the CUDA predict's code path)")
+    parser.add_argument("--convs", type=int, default=0, metavar="SCENES",
+                        help="the GEMM arithmetic of every conv of one forward over SCENES rooms "
+                             "(seeds from --seed; the convs found in one forward over the first, "
+                             "only the maps built for the batch): its layout, fill, "
+                             "multiply-adds of the pairs that exist and of what the layout computes, "
+                             "and the pair path's gathered plus scattered bytes")
+    parser.add_argument("--train-layouts", action="store_true",
+                        help="with --convs: the layouts the tables choose for convs that need a "
+                             "gradient (a training step's), not inference's")
+    parser.add_argument("--no-plan", action="store_true",
+                        help="build each kernel map when a conv first asks for it "
+                             "(tun3d.model.tun3d.BUILD_MAPS_FIRST off; e.g. with --ops: where the "
+                             "read-backs fall without the plan)")
     args = parser.parse_args(argv)
+    if args.convs < 0:
+        parser.error("--convs must be >= 0")
     device = torch.device(args.device)
-    with _choices_as(args.choices_of, device.type):
-        _run(args, device)
+    plan_before, tun3d_module.BUILD_MAPS_FIRST = tun3d_module.BUILD_MAPS_FIRST, not args.no_plan
+    try:
+        with _choices_as(args.choices_of, device.type):
+            _run(args, device)
+    finally:
+        tun3d_module.BUILD_MAPS_FIRST = plan_before
 
 
 def _run(args, device):
@@ -133,6 +153,67 @@ def _run(args, device):
         _op_counts(model, scene)
     if args.syncs and device.type == "cuda":
         _syncs(model, scene, device)
+    if args.convs:
+        scenes = [scene] + [generate_scene(args.seed + i, max_points=args.points, points_spacing=0.01)
+                            for i in range(1, args.convs)]
+        _conv_arithmetic(model, scenes, device, args.train_layouts)
+
+
+def _conv_arithmetic(model, scenes, device, for_training: bool):
+    """Per conv of one forward over ``scenes``, as the layout tables choose for it (for training:
+    convs that need a gradient): n_out, K, C_in, C_out, fill (pairs / (K x n_out)), GFLOP of the
+    pairs that exist and of what the layout multiplies (padded and gather layouts: every K x
+    centre slot, misses as zero rows), and for the pair path the bytes it gathers and scatters
+    (pairs x (C_in + C_out) x 4, fp32). The convs are found in one predict; their maps are then
+    built for the batch from its plan, without running a conv."""
+    import collections
+    from kernels.sparse import functional
+    convs, record = [], functional._conv_forward
+
+    def recording(feats, weight, kernel_map, *args):
+        convs.append((kernel_map, weight.shape))
+        return record(feats, weight, kernel_map, *args)
+
+    functional._conv_forward = recording
+    try:
+        with torch.no_grad():
+            x = model._network_input(collate(scenes[:1], model.config.voxel_size,
+                                             model.config.color_mean, device=device))
+            model.neck(model.backbone(x))
+    finally:
+        functional._conv_forward = record
+    names = {}  # id of a cached map -> (cache name, index in a cached tuple or None)
+    for name, value in x.manager._cache.items():
+        for i, item in enumerate(value if isinstance(value, tuple) else (value,)):
+            names[id(item)] = (name, i if isinstance(value, tuple) else None)
+    batch = collate(scenes, model.config.voxel_size, model.config.color_mean, device=device)
+    with torch.no_grad():
+        manager = model._network_input(batch).manager
+    totals = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
+    print(f"convs of one forward over {len(scenes)} scene(s), {len(batch.coords):,} voxels, "
+          f"{'training' if for_training else 'inference'} layouts:")
+    print(f"{'layout':<8}{'n_out':>9}{'K':>4}{'C_in':>6}{'C_out':>6}{'fill':>6}{'GFLOP':>9}"
+          f"{'computed':>10}{'pair MB':>9}")
+    for kernel_map, (k, c_in, c_out) in convs:
+        name, index = names[id(kernel_map)]
+        m = manager._cache[name] if index is None else manager._cache[name][index]
+        layout = functional._layout(m, c_in, c_out, torch.float32, for_training)
+        useful = 2 * m.n_pairs * c_in * c_out
+        slots = {"padded": m.n_out if m.centre_is_out else m.n_in, "gather": m.n_out}.get(layout)
+        computed = useful if slots is None else 2 * m.volume * slots * c_in * c_out
+        moved = m.n_pairs * (c_in + c_out) * 4 if layout == "pairs" else 0
+        fill = m.n_pairs / (k * m.n_out) if m.n_out else 0.0
+        print(f"{layout:<8}{m.n_out:>9}{k:>4}{c_in:>6}{c_out:>6}{fill:>6.2f}{useful / 1e9:>9.2f}"
+              f"{computed / 1e9:>10.2f}{moved / 1e6:>9.1f}")
+        for key in (layout, "all"):
+            t = totals[key]
+            t[0] += 1
+            t[1] += useful / 1e9
+            t[2] += computed / 1e9
+            t[3] += moved / 1e9
+    for key, (n, useful, computed, moved) in totals.items():
+        print(f"{key}: {n} convs, {useful:.1f} GFLOP of pairs, {computed:.1f} GFLOP computed"
+              + (f", {moved:.2f} GB gathered + scattered" if moved else ""))
 
 
 @contextlib.contextmanager

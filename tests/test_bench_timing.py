@@ -65,6 +65,29 @@ def test_model_forward_counts_the_cuda_path_on_cpu(capsys):
     assert (functional.PADDED_MAX_ELEMENTS, kmap.HALF_LOOKUP) == before
     assert cuda_path["torch ops"] > cuda_path["Warp launches"] > 0 and cuda_path["host read-backs"] > 0
     assert cpu_path["Warp launches"] > cuda_path["Warp launches"]
-    # with the maps built first (the plan of the run before), the forward never waits for the GPU
+    # with the maps built first (the plan of the run before), the forward never waits for the GPU;
+    # without the plan it waits where the maps are built
     assert cuda_phases["host read-backs"]["forward"] == 0 < cuda_phases["host read-backs"]["maps"]
     assert cuda_phases["torch ops"]["forward"] > 0
+    _, unplanned = counts("--choices-of", "cuda", "--no-plan")
+    assert unplanned["host read-backs"]["maps"] == 0
+    assert unplanned["host read-backs"]["forward"] == cuda_phases["host read-backs"]["maps"]
+
+
+def test_model_forward_conv_arithmetic(capsys):
+    """bench.model_forward --convs: one row per conv of the network, totals that add up, layouts
+    that never compute less than the pairs that exist; training layouts of a two-scene batch."""
+    from bench.model_forward import main
+    main(["--config", "synthetic_small", "--points", "3000", "--repeats", "1", "--convs", "2",
+          "--train-layouts"])
+    out = capsys.readouterr().out.splitlines()
+    start = next(i for i, line in enumerate(out) if line.startswith("layout"))
+    rows = [line.split() for line in out[start + 1:] if line.split()[0] in ("pairs", "padded", "gather")
+            and ":" not in line]
+    total = next(line for line in out if line.startswith("all:"))
+    assert int(total.split()[1]) == len(rows) > 10
+    assert "over 2 scene(s)" in out[start - 1] and "training layouts" in out[start - 1]
+    for row in rows:
+        assert float(row[7]) >= float(row[6]) >= 0  # computed >= GFLOP of existing pairs
+    # rows print 2 decimals, the total 1
+    assert abs(sum(float(r[6]) for r in rows) - float(total.split()[3])) <= 0.005 * len(rows) + 0.05
