@@ -103,6 +103,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.convs < 0:
         parser.error("--convs must be >= 0")
+    if args.train_layouts and not args.convs:
+        parser.error("--train-layouts needs --convs")
     device = torch.device(args.device)
     plan_before, tun3d_module.BUILD_MAPS_FIRST = tun3d_module.BUILD_MAPS_FIRST, not args.no_plan
     try:
