@@ -3,7 +3,8 @@
 # peer) for the GPU machine, whose Python 3.12 has torch but reaches no package index. The wheels
 # are unpacked into one site folder, packed as one xz tarball (~178 MB instead of ~300 MB of
 # wheels) and split into bundles that each fit one device call with the working tree (64 MiB in
-# all), so that three calls stage everything (the plain wheels take seven).
+# all): three calls at today's tree size (the ~300 MB of plain wheels take at least seven of
+# ../shared/device/stage-wheels' 45 MiB bundles).
 #
 # usage (from the repository root):   bash bench/stage_gpu.sh
 # then, while the machine is warm, one call per bundle in order, carrying only that bundle:
@@ -11,6 +12,7 @@
 # The last call unpacks everything into /tmp/site; that call and later ones start with
 #   export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=/tmp/warpcache
 set -euo pipefail
+[ $# -eq 0 ] || { sed -n 2,13p "$0"; exit 2; }
 cd "$(git rev-parse --show-toplevel)"
 grep -qx '/.device/' .git/info/exclude 2>/dev/null || echo '/.device/' >> .git/info/exclude
 work=$(mktemp -d)
@@ -28,13 +30,14 @@ tar -C "$work/site" -cf - . | xz -9 -T0 > "$work/site.tar.xz"
 # each bundle gets what a call has left after the working tree (tracked and untracked files), less 1 MiB
 tree=$(git ls-files -co --exclude-standard -z | xargs -0 du -cb 2>/dev/null | tail -1 | cut -f1)
 room=$(( 64 * 1024 * 1024 - tree - 1024 * 1024 ))
+[ "$room" -gt 0 ] || { echo "the working tree ($tree bytes) leaves no room in a 64 MiB device call" >&2; exit 1; }
 total=$(stat -c %s "$work/site.tar.xz")
 n=$(( (total + room - 1) / room ))
 rm -rf .device/s[0-9]*
-split -n "$n" -d -a 1 "$work/site.tar.xz" "$work/part."
+split -n "$n" -d -a 3 "$work/site.tar.xz" "$work/part."
 for i in $(seq 1 "$n"); do
   mkdir -p ".device/s$i"
-  mv "$work/part.$((i - 1))" ".device/s$i/"
+  mv "$work/$(printf 'part.%03d' $((i - 1)))" ".device/s$i/"
   cat > ".device/s$i/unpack.sh" <<EOS
 set -e; mkdir -p /tmp/parts; cp "\$(dirname "\$0")"/part.* /tmp/parts/
 if [ $i -eq $n ]; then
