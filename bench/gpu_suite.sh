@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# Issue #9's GPU benchmarks as named groups, for one device call each once bench/stage_gpu.sh's
+# bundles are unpacked into /tmp/site. Each command's output goes to the terminal and to
+# $OUT/<group>-<n>.log (./gpu-logs without $OUT); a command past its time limit is stopped and
+# logged as such, and the next one runs.
+#
+# usage (from the repository root):   bash bench/gpu_suite.sh GROUP [GROUP ...]
+#   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
+#             with and without the coordinate plan, TF32, torch row gathers
+#   profile   per-stage forward, torch profiler and the lines where predict waits for the device
+#   tests     the tests marked gpu
+#   train     training steps against spconv (scannet batch 8, synthetic_small batch 16)
+set -uo pipefail
+groups=("$@")
+[ ${#groups[@]} -gt 0 ] || { sed -n 2,11p "$0"; exit 2; }
+cd "$(dirname "$0")/.."
+export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
+logs=${OUT:-gpu-logs}
+mkdir -p "$logs"
+
+step=0
+run() {  # run LIMIT_S GROUP COMMAND...: one timed, logged command
+  local limit=$1 group=$2; shift 2
+  step=$((step + 1))
+  local log="$logs/$group-$step.log"
+  echo "### $* (limit ${limit}s)" | tee "$log"
+  timeout "$limit" "$@" 2>&1 | tee -a "$log"
+  local rc=${PIPESTATUS[0]}
+  [ "$rc" -eq 124 ] && echo "### stopped after ${limit}s" | tee -a "$log"
+  [ "$rc" -eq 0 ] || echo "### exit status $rc" | tee -a "$log"
+}
+
+speed="python -m bench.model_speed --device cuda"
+for group in "${groups[@]}"; do
+  case $group in
+    predict)
+      nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$logs/card.txt"
+      run 150 predict $speed --config scannet --repeats 9 --no-train
+      run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
+      run 90 predict $speed --config synthetic_small --repeats 9 --no-train
+      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32
+      run 60 predict $speed --config scannet --repeats 9 --no-train --torch-gather ;;
+    profile)
+      run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
+    tests)
+      run 300 tests python -m pytest -q -m gpu tests/test_sparse.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py ;;
+    train)
+      run 200 train $speed --config scannet --repeats 3 --batch 8
+      run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
+    *) echo "unknown group '$group' (predict, profile, tests, train)" >&2; exit 2 ;;
+  esac
+done
