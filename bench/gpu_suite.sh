@@ -6,13 +6,14 @@
 #
 # usage (from the repository root):   bash bench/gpu_suite.sh GROUP [GROUP ...]
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
-#             with and without the coordinate plan, TF32, torch row gathers
-#   profile   per-stage forward, torch profiler and the lines where predict waits for the device
+#             with and without the coordinate plan, TF32
+#   profile   torch row gathers; per-stage forward, torch profiler, the lines where predict waits
 #   tests     the tests marked gpu
-#   train     training steps against spconv (scannet batch 8, synthetic_small batch 16)
+#   train     training steps against spconv (scannet batch 8, also on the gather layout;
+#             synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
-[ ${#groups[@]} -gt 0 ] || { sed -n 2,11p "$0"; exit 2; }
+[ ${#groups[@]} -gt 0 ] || { sed -n 2,12p "$0"; exit 2; }
 cd "$(dirname "$0")/.."
 export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
 logs=${OUT:-gpu-logs}
@@ -35,17 +36,18 @@ for group in "${groups[@]}"; do
   case $group in
     predict)
       nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$logs/card.txt"
-      run 150 predict $speed --config scannet --repeats 9 --no-train
+      run 240 predict $speed --config scannet --repeats 9 --no-train  # first: Warp compiles
       run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
       run 90 predict $speed --config synthetic_small --repeats 9 --no-train
-      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32
-      run 60 predict $speed --config scannet --repeats 9 --no-train --torch-gather ;;
+      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
     profile)
+      run 60 profile $speed --config scannet --repeats 9 --no-train --torch-gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
     tests)
       run 300 tests python -m pytest -q -m gpu tests/test_sparse.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py ;;
     train)
       run 200 train $speed --config scannet --repeats 3 --batch 8
+      run 150 train $speed --config scannet --repeats 3 --batch 8 --gather-min-fill 0.5
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
     *) echo "unknown group '$group' (predict, profile, tests, train)" >&2; exit 2 ;;
   esac
