@@ -14,6 +14,12 @@
 set -uo pipefail
 groups=("$@")
 [ ${#groups[@]} -gt 0 ] || { sed -n 2,12p "$0"; exit 2; }
+for group in "${groups[@]}"; do  # every name checked before the first (long) command runs
+  case $group in
+    predict|profile|tests|train) ;;
+    *) echo "unknown group '$group' (predict, profile, tests, train)" >&2; exit 2 ;;
+  esac
+done
 cd "$(dirname "$0")/.."
 export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache} PYTHONUNBUFFERED=1
 logs=${OUT:-gpu-logs}
@@ -27,8 +33,8 @@ run() {  # run LIMIT_S GROUP COMMAND...: one timed, logged command
   echo "### $* (limit ${limit}s)" | tee "$log"
   timeout "$limit" "$@" 2>&1 | tee -a "$log"
   local rc=${PIPESTATUS[0]}
-  [ "$rc" -eq 124 ] && echo "### stopped after ${limit}s" | tee -a "$log"
-  [ "$rc" -eq 0 ] || echo "### exit status $rc" | tee -a "$log"
+  if [ "$rc" -eq 124 ]; then echo "### stopped after ${limit}s" | tee -a "$log"
+  elif [ "$rc" -ne 0 ]; then echo "### exit status $rc" | tee -a "$log"; fi
 }
 
 speed="python -m bench.model_speed --device cuda"
@@ -49,6 +55,5 @@ for group in "${groups[@]}"; do
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --gather-min-fill 0.5
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
-    *) echo "unknown group '$group' (predict, profile, tests, train)" >&2; exit 2 ;;
   esac
 done
