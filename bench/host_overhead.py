@@ -45,7 +45,7 @@ def _conv_block_pair(device):
         spf._check_geometry(3, 1)
         spf._check_weight(x, conv.kernel, 3)
         kmap = x.manager.submanifold_map(x.coord_key, 3)
-        feats = x.feats.to(spf._compute_dtype(x.feats))
+        feats = x.feats.to(spf.compute_dtype(x.feats))
         layout = spf._layout(kmap, 8, 8, feats.dtype, False)
         out = spf._SparseConvFunction.apply(feats, conv.kernel, kmap, layout)
         y = sp.SparseTensor._derived(out, x.manager, x.coord_key)

@@ -96,6 +96,9 @@ def main(argv=None):
     parser.add_argument("--train-layouts", action="store_true",
                         help="with --convs: the layouts the tables choose for convs that need a "
                              "gradient (a training step's), not inference's")
+    parser.add_argument("--amp", choices=("fp16", "bf16"), default=None,
+                        help="run every predict under torch.autocast in this dtype (the counts of "
+                             "--ops and --host-profile too)")
     parser.add_argument("--no-plan", action="store_true",
                         help="build each kernel map when a conv first asks for it "
                              "(tun3d.model.tun3d.BUILD_MAPS_FIRST off; e.g. with --ops: where the "
@@ -108,7 +111,9 @@ def main(argv=None):
     device = torch.device(args.device)
     plan_before, tun3d_module.BUILD_MAPS_FIRST = tun3d_module.BUILD_MAPS_FIRST, not args.no_plan
     try:
-        with _choices_as(args.choices_of, device.type):
+        amp = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(args.amp)
+        with _choices_as(args.choices_of, device.type), \
+                torch.autocast(device.type, dtype=amp, enabled=amp is not None):
             _run(args, device)
     finally:
         tun3d_module.BUILD_MAPS_FIRST = plan_before

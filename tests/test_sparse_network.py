@@ -138,6 +138,31 @@ def test_conv_norm_folds_batchnorm_in_inference(device):
         sp.conv_norm(convs[0], torch.nn.BatchNorm1d(5), x)
 
 
+def test_folded_batchnorm_is_kept_in_the_autocast_dtype(device):
+    """Under autocast the folded kernel and bias are cast to the compute dtype once and kept
+    (no cast per call), and the conv computes exactly what it computes with the fp32 fold cast
+    on the way in; outside autocast the fp32 fold comes back."""
+    dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+    gen = torch.Generator().manual_seed(3)
+    coords = torch.unique(torch.cat([torch.zeros(600, 1, dtype=torch.long),
+                                     torch.randint(0, 16, (600, 3), generator=gen)], 1), dim=0)
+    x = sp.SparseTensor(torch.randn(len(coords), 4, generator=gen).to(device),
+                        coords.to(torch.int32).to(device))
+    conv, norm = sp.Conv3d(4, 8, 3).to(device), _random_norm(8, gen).to(device).eval()
+    with torch.no_grad():
+        kernel32, bias32 = norm.folded(conv)
+        with torch.autocast(device.type, dtype=dtype):
+            out = sp.conv_norm(conv, norm, x, relu=True)
+            kernel, bias = norm.folded(conv, dtype)
+            assert kernel.dtype == bias.dtype == dtype
+            assert norm.folded(conv, dtype)[0] is kernel  # kept, not cast again
+            reference = conv.run(x, kernel32, bias32, relu=True)  # fp32 fold, cast in the conv
+        assert out.feats.dtype == dtype
+        assert torch.equal(out.feats, reference.feats)
+        assert torch.equal(kernel, kernel32.to(dtype)) and torch.equal(bias, bias32.to(dtype))
+        assert norm.folded(conv)[0].dtype == torch.float32
+
+
 def test_conv_norm_module_state_dict_and_fold(device, monkeypatch):
     """ConvNorm keeps the nn.Sequential(conv, BatchNorm, ReLU) state dict, and its inference
     output equals that Sequential's."""

@@ -368,7 +368,8 @@ class _SparseConvFunction(torch.autograd.Function):
         return grad_feats, grad_w, None, None
 
 
-def _compute_dtype(feats: torch.Tensor) -> torch.dtype:
+def compute_dtype(feats: torch.Tensor) -> torch.dtype:
+    """The dtype a conv on ``feats`` computes in: autocast's where it is on, else feats'."""
     device_type = feats.device.type
     if torch.is_autocast_enabled(device_type):
         return torch.get_autocast_dtype(device_type)
@@ -396,7 +397,7 @@ def _check_geometry(kernel_size: int, stride: int) -> None:
 
 def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
            out_key: int, relu: bool) -> SparseTensor:
-    feats = x.feats.to(_compute_dtype(x.feats))
+    feats = x.feats.to(compute_dtype(x.feats))
     needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
     layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
     if not needs_grad:  # no graph to record: skip autograd's Function machinery (host time)

@@ -133,22 +133,26 @@ class BatchNorm(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         return x._with_feats(self.bn(x.feats))
 
-    def folded(self, conv: _ConvBase) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """``(kernel, bias [C_out])`` of one conv equal to ``self(conv(x))`` in inference (see
-        :func:`fold_batchnorm`), or None."""
+    def folded(self, conv: _ConvBase, dtype: torch.dtype | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(kernel, bias [C_out])`` of one conv equal to ``self(conv(x))`` in inference, in
+        ``dtype`` if given (see :func:`fold_batchnorm`), or None."""
         params = conv._parameters  # read directly: nn.Module attribute look-ups are host time here
-        return fold_batchnorm(self.bn, params["kernel"], params.get("bias"), self.__dict__)
+        return fold_batchnorm(self.bn, params["kernel"], params.get("bias"), self.__dict__, dtype)
 
 
 def fold_batchnorm(bn: nn.BatchNorm1d, weight: torch.Tensor, bias: torch.Tensor | None,
-                   cache: dict) -> tuple[torch.Tensor, torch.Tensor] | None:
+                   cache: dict, dtype: torch.dtype | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``(weight', bias')`` of the linear map ``bn(x @ weight + bias)`` in inference: the
     normalisation's scale ``gamma / sqrt(var + eps)`` multiplied into ``weight``'s output channels
     (its last dimension: a sparse kernel [K, C_in, C_out] or a matrix [C_in, C_out]) and its shift
-    into a bias [C_out] (fp32, like the parameters). None where the normalisation is not a fixed
-    affine map or a gradient may be recorded (training mode, no running statistics, autograd on,
-    ``FOLD_BATCHNORM`` off). Kept in ``cache`` (the caller's ``__dict__``) until a tensor involved
-    changes (in place, e.g. an optimizer step or ``load_state_dict``, or by ``to()``)."""
+    into a bias [C_out], computed in the parameters' dtype and then cast to ``dtype`` if given
+    (the compute dtype under autocast: the cast each conv would make per call, made once). None
+    where the normalisation is not a fixed affine map or a gradient may be recorded (training
+    mode, no running statistics, autograd on, ``FOLD_BATCHNORM`` off). Kept in ``cache`` (the
+    caller's ``__dict__``) until a tensor involved changes (in place, e.g. an optimizer step or
+    ``load_state_dict``, or by ``to()``) or another ``dtype`` is asked for."""
     if bn.training or torch.is_grad_enabled() or not FOLD_BATCHNORM:
         return None
     norm_params, stats = bn._parameters, bn._buffers
@@ -157,7 +161,7 @@ def fold_batchnorm(bn: nn.BatchNorm1d, weight: torch.Tensor, bias: torch.Tensor 
         return None
     gamma, beta = norm_params.get("weight"), norm_params.get("bias")
     key = [(t.data_ptr(), t._version) for t in (weight, bias, gamma, beta, mean, var)
-           if t is not None]
+           if t is not None] + [dtype]
     cached = cache.get("_folded")
     if cached is None or cached[0] != key:
         scale = var.add(bn.eps).rsqrt()
@@ -166,7 +170,10 @@ def fold_batchnorm(bn: nn.BatchNorm1d, weight: torch.Tensor, bias: torch.Tensor 
         shift = (-mean if bias is None else bias.reshape(-1) - mean) * scale
         if beta is not None:
             shift = shift + beta
-        cached = key, (weight * scale, shift)
+        weight = weight * scale
+        if dtype is not None:
+            weight, shift = weight.to(dtype), shift.to(dtype)
+        cached = key, (weight, shift)
         cache["_folded"] = cached
     return cached[1]
 
@@ -188,7 +195,7 @@ def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args,
     if not isinstance(conv, _ConvBase) or not isinstance(norm, BatchNorm):
         raise TypeError(f"conv_norm takes a sparse conv and a kernels.sparse.BatchNorm, got "
                         f"{type(conv).__name__} and {type(norm).__name__}")
-    folded = norm.folded(conv)
+    folded = norm.folded(conv, F.compute_dtype(x.feats))
     if folded is None:
         out = norm(conv(x, *args))
         return out._with_feats(torch.relu(out.feats)) if relu else out
