@@ -6,7 +6,7 @@
 #
 # usage (from the repository root):   bash bench/gpu_suite.sh GROUP [GROUP ...]
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
-#             with and without the coordinate plan, TF32
+#             with and without the coordinate plan, TF32, fp16 autocast
 #   profile   torch row gathers; per-stage forward, torch profiler, the lines where predict waits
 #   tests     the tests marked gpu
 #   train     training steps against spconv (scannet batch 8, also on the gather layout;
@@ -45,7 +45,8 @@ for group in "${groups[@]}"; do
       run 240 predict $speed --config scannet --repeats 9 --no-train  # first: Warp compiles
       run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
       run 90 predict $speed --config synthetic_small --repeats 9 --no-train
-      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
+      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32
+      run 60 predict $speed --config scannet --repeats 9 --no-train --amp fp16 ;;
     profile)
       run 60 profile $speed --config scannet --repeats 9 --no-train --torch-gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
