@@ -42,11 +42,12 @@ for group in "${groups[@]}"; do
   case $group in
     predict)
       nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$logs/card.txt"
-      run 240 predict $speed --config scannet --repeats 9 --no-train  # first: Warp compiles
-      run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
+      # most telling first, should the call run out: the first also waits for Warp's compiles
+      run 240 predict $speed --config scannet --repeats 9 --no-train
+      run 60 predict $speed --config scannet --repeats 9 --no-train --amp fp16
       run 90 predict $speed --config synthetic_small --repeats 9 --no-train
-      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32
-      run 60 predict $speed --config scannet --repeats 9 --no-train --amp fp16 ;;
+      run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
+      run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
     profile)
       run 60 profile $speed --config scannet --repeats 9 --no-train --torch-gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
