@@ -160,6 +160,8 @@ def fold_batchnorm(bn: nn.BatchNorm1d, weight: torch.Tensor, bias: torch.Tensor 
     if var is None:
         return None
     gamma, beta = norm_params.get("weight"), norm_params.get("bias")
+    if dtype == weight.dtype:
+        dtype = None  # one cache entry for "the parameters' dtype", asked for either way
     key = [(t.data_ptr(), t._version) for t in (weight, bias, gamma, beta, mean, var)
            if t is not None] + [dtype]
     cached = cache.get("_folded")
