@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from bench.timing import print_profile
+from bench.timing import AMP_DTYPES, autocast, print_profile
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
 from tun3d.model import tun3d as tun3d_module
@@ -96,7 +96,7 @@ def main(argv=None):
     parser.add_argument("--train-layouts", action="store_true",
                         help="with --convs: the layouts the tables choose for convs that need a "
                              "gradient (a training step's), not inference's")
-    parser.add_argument("--amp", choices=("fp16", "bf16"), default=None,
+    parser.add_argument("--amp", choices=tuple(AMP_DTYPES), default=None,
                         help="run every predict under torch.autocast in this dtype (the counts of "
                              "--ops and --host-profile too)")
     parser.add_argument("--no-plan", action="store_true",
@@ -111,9 +111,7 @@ def main(argv=None):
     device = torch.device(args.device)
     plan_before, tun3d_module.BUILD_MAPS_FIRST = tun3d_module.BUILD_MAPS_FIRST, not args.no_plan
     try:
-        amp = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(args.amp)
-        with _choices_as(args.choices_of, device.type), \
-                torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+        with _choices_as(args.choices_of, device.type), autocast(args.amp, device.type):
             _run(args, device)
     finally:
         tun3d_module.BUILD_MAPS_FIRST = plan_before

@@ -14,7 +14,7 @@ import copy
 
 import torch
 
-from bench.timing import median_p90, print_profile, times_ms
+from bench.timing import AMP_DTYPES, autocast, median_p90, print_profile, times_ms
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import modules as sparse_modules
 from kernels.sparse import rows as sparse_rows
@@ -46,7 +46,7 @@ def main():
     p.add_argument("--batch", type=int, default=16, help="scenes per training step")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--no-train", action="store_true", help="skip the training-step rows")
-    p.add_argument("--amp", choices=("fp16", "bf16"), default=None,
+    p.add_argument("--amp", choices=tuple(AMP_DTYPES), default=None,
                    help="autocast dtype for ours and the peer (spconv 2.3 has no bf16 kernels: use fp16 with it)")
     p.add_argument("--padded-max-elements", type=int, default=None,
                    help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device, "
@@ -102,8 +102,7 @@ def main():
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
     model = TUN3D.from_config(args.config).to(device).eval()
     rows = []
-    amp_dtype = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(args.amp, torch.float32)
-    amp = torch.autocast("cuda", dtype=amp_dtype, enabled=args.amp is not None and device.type == "cuda")
+    amp = autocast(args.amp if device.type == "cuda" else None, "cuda")
 
     one = collate(scenes[:1], model.config.voxel_size, device=device)
     print(f"scene: {len(scenes[0]['points'])} points -> {len(one.coords)} voxels; card: {card}")

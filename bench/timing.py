@@ -1,4 +1,5 @@
-"""Wall-clock timing shared by the bench scripts (CUDA work is synchronised around each call)."""
+"""Wall-clock timing shared by the bench scripts (CUDA work is synchronised around each call), and
+their ``--amp`` choice."""
 from __future__ import annotations
 
 import statistics
@@ -6,6 +7,14 @@ import time
 
 import numpy as np
 import torch
+
+# the bench scripts' ``--amp`` names -> autocast dtypes
+AMP_DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+def autocast(amp: str | None, device_type: str):
+    """``torch.autocast`` on ``device_type`` in ``AMP_DTYPES[amp]``; off where ``amp`` is None."""
+    return torch.autocast(device_type, dtype=AMP_DTYPES.get(amp), enabled=amp is not None)
 
 
 def times_ms(fn, device, repeats: int, warmup: int = 1) -> list:

@@ -1,7 +1,8 @@
-"""bench.timing: the wall-clock helpers and the profiler printout the bench scripts share."""
+"""bench.timing: the wall-clock helpers, the profiler printout and the --amp autocast the bench
+scripts share."""
 import torch
 
-from bench.timing import median_p90, print_profile, times_ms
+from bench.timing import autocast, median_p90, print_profile, times_ms
 
 
 def test_times_ms_runs_warmup_then_repeats():
@@ -91,3 +92,10 @@ def test_model_forward_conv_arithmetic(capsys):
         assert float(row[7]) >= float(row[6]) >= 0  # computed >= GFLOP of existing pairs
     # rows print 2 decimals, the total 1
     assert abs(sum(float(r[6]) for r in rows) - float(total.split()[3])) <= 0.005 * len(rows) + 0.05
+
+
+def test_autocast_follows_the_amp_name():
+    with autocast("bf16", "cpu"):
+        assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+    with autocast(None, "cpu"):
+        assert not torch.is_autocast_enabled("cpu")
