@@ -7,7 +7,7 @@
 # usage (from the repository root):   bash bench/gpu_suite.sh GROUP [GROUP ...]
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
 #             with and without the coordinate plan, TF32, fp16 autocast
-#   profile   torch row gathers; per-stage forward, torch profiler, the lines where predict waits
+#   profile   Warp row gathers; per-stage forward, torch profiler, the lines where predict waits
 #   tests     the tests marked gpu
 #   train     training steps against spconv (scannet batch 8, also on the gather layout;
 #             synthetic_small batch 16)
@@ -49,7 +49,7 @@ for group in "${groups[@]}"; do
       run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
       run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
     profile)
-      run 60 profile $speed --config scannet --repeats 9 --no-train --torch-gather
+      run 60 profile $speed --config scannet --repeats 9 --no-train --warp-gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
     tests)
       run 300 tests python -m pytest -q -m gpu tests/test_sparse.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py ;;

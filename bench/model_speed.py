@@ -64,8 +64,9 @@ def main():
                    help="run our training convs whose kernel maps fill at least F of their output "
                         "table on the gather layout (functional.GATHER_MIN_FILL's training entry)")
     switches = {  # on/off flags, each turning one of our choices (or both sides' TF32) around
-        "--torch-gather": "gather our padded / gather layouts' rows with torch's index_select on a "
-                          "copy of the source with its fill row (kernels.sparse.rows.WARP_GATHER off)",
+        "--warp-gather": "gather our padded / gather layouts' rows with the Warp kernel instead of "
+                         "index_select on a copy of the source with its fill row "
+                         "(kernels.sparse.rows.WARP_GATHER on)",
         "--no-fold": "run our inference BatchNorms apart from their convs "
                      "(kernels.sparse.modules.FOLD_BATCHNORM = False)",
         "--no-plan": "build each of our kernel maps when a conv first asks for it, not all of the "
@@ -80,8 +81,8 @@ def main():
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
     tun3d_module.BUILD_MAPS_FIRST = not args.no_plan
-    if args.torch_gather:
-        sparse_rows.WARP_GATHER[device.type] = False
+    if args.warp_gather:
+        sparse_rows.WARP_GATHER[device.type] = True
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
     if args.gather_min_fill is not None:

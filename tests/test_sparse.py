@@ -669,3 +669,21 @@ def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch,
             outs.append((y.feats, sp.max_pool(y, 2, 2).feats))
     for a, b in zip(*outs):
         assert torch.equal(a, b)
+
+
+def test_max_pool_gradient_with_the_row_gather_kernel(device, monkeypatch):
+    # a padded max pool in training gathers outside any conv's autograd Function: with the Warp
+    # row gather switched on, its gradient still reaches the input (the kernel has no adjoint, so
+    # such a gather takes index_select) and equals the one without the kernel
+    from kernels.sparse import rows
+    monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (1 << 30, 1 << 30))
+    feats, coords = random_sparse(device, 4, dtype=torch.float32, seed=10)
+    x = sp.SparseTensor(feats, coords)
+    grads = []
+    for warp_gather in (False, True):
+        monkeypatch.setitem(rows.WARP_GATHER, device.type, warp_gather)
+        f = feats.clone().requires_grad_(True)
+        y = sp.max_pool(x.replace(f), 2, 2)
+        (y.feats * torch.arange(1.0, 5.0, device=device)).sum().backward()
+        grads.append(f.grad)
+    assert grads[0].abs().sum() > 0 and torch.equal(grads[0], grads[1])

@@ -5,8 +5,9 @@
 :data:`WARP_GATHER` holds for the device, one Warp kernel copies the rows as 32-bit words and writes
 the fill itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src
 (a launch and its bytes) per gather. The Warp kernel needs rows of whole 32-bit words of 16- or
-32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count); other rows (fp64 among
-them) take the other way.
+32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count) and a source whose
+gradient autograd does not record (a conv's gathers run inside its autograd Function; a max pool's
+in training do not); other gathers (fp64 among them) take the other way.
 """
 from __future__ import annotations
 
@@ -20,9 +21,10 @@ from ..runtime import launch
 wp.set_module_options({"enable_backward": False})  # copies: no adjoints to compile
 
 # per device type: whether gathers run the Warp kernel. Off on CPU, where Warp runs one thread and
-# torch's index_select two; on CUDA it saves the copy of src and one launch per gather (the padded
-# layout's 42 per `scannet` predict).
-WARP_GATHER = {"cuda": True, "cpu": False}
+# torch's index_select two. Off on CUDA too: it saves the copy of src and a launch per gather, but on
+# an H200 (2026-12-20, bench/README.md) the kernel's 42 gathers took 3.3 ms of a `scannet` predict's
+# device time and the predict ran 31.6 ms with it, 25.6 ms with index_select.
+WARP_GATHER = {"cuda": False, "cpu": False}
 
 
 @wp.kernel
@@ -51,11 +53,13 @@ def _fill_word(dtype: torch.dtype, value: float) -> int:
 
 def source(src: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
     """What :func:`gather_rows` reads for ``src`` [n, C]: src itself where the Warp kernel gathers
-    (the device's :data:`WARP_GATHER`; 16- or 32-bit floats in rows of whole 32-bit words), else
-    src with a row of ``fill`` appended (the row misses index). Made once, it serves every gather
-    from src (e.g. one per block of output rows)."""
-    if (WARP_GATHER.get(src.device.type, False) and src.is_contiguous() and src.element_size() <= 4
-            and src.shape[1] * src.element_size() % 4 == 0):
+    (the device's :data:`WARP_GATHER`; 16- or 32-bit floats in rows of whole 32-bit words; no
+    gradient for autograd to record, which the kernel has not), else src with a row of ``fill``
+    appended (the row misses index). Made once, it serves every gather from src (e.g. one per
+    block of output rows)."""
+    records_grad = src.requires_grad and torch.is_grad_enabled()
+    if (WARP_GATHER.get(src.device.type, False) and not records_grad and src.is_contiguous()
+            and src.element_size() <= 4 and src.shape[1] * src.element_size() % 4 == 0):
         return src
     return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, fill)])
 
