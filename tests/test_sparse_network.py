@@ -141,8 +141,9 @@ def test_conv_norm_folds_batchnorm_in_inference(device):
 def test_folded_batchnorm_is_kept_in_the_autocast_dtype(device):
     """Under autocast the folded kernel and bias are cast to the compute dtype once and kept
     (no cast per call), and the conv computes exactly what it computes with the fp32 fold cast
-    on the way in; outside autocast the fp32 fold comes back."""
-    dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+    on the way in; outside autocast the fp32 fold comes back. bf16 is not folded (too coarse for
+    the folded shift)."""
+    dtype = torch.float16
     gen = torch.Generator().manual_seed(3)
     coords = torch.unique(torch.cat([torch.zeros(600, 1, dtype=torch.long),
                                      torch.randint(0, 16, (600, 3), generator=gen)], 1), dim=0)
@@ -161,6 +162,7 @@ def test_folded_batchnorm_is_kept_in_the_autocast_dtype(device):
         assert torch.equal(out.feats, reference.feats)
         assert torch.equal(kernel, kernel32.to(dtype)) and torch.equal(bias, bias32.to(dtype))
         assert norm.folded(conv)[0].dtype == torch.float32
+        assert norm.folded(conv, torch.bfloat16) is None
 
 
 def test_conv_norm_module_state_dict_and_fold(device, monkeypatch):

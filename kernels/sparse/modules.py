@@ -150,10 +150,13 @@ def fold_batchnorm(bn: nn.BatchNorm1d, weight: torch.Tensor, bias: torch.Tensor 
     into a bias [C_out], computed in the parameters' dtype and then cast to ``dtype`` if given
     (the compute dtype under autocast: the cast each conv would make per call, made once). None
     where the normalisation is not a fixed affine map or a gradient may be recorded (training
-    mode, no running statistics, autograd on, ``FOLD_BATCHNORM`` off). Kept in ``cache`` (the
+    mode, no running statistics, autograd on, ``FOLD_BATCHNORM`` off), and for ``dtype`` bfloat16:
+    its 8-bit mantissa rounds the folded shift and the shifted output, which widened the shipped
+    model's wall-score error against fp32 from 0.0066 (apart) to 0.0095 (folded) on a held-out
+    room on CPU and past the 0.01 bf16 tolerance on an H200. Kept in ``cache`` (the
     caller's ``__dict__``) until a tensor involved changes (in place, e.g. an optimizer step or
     ``load_state_dict``, or by ``to()``) or another ``dtype`` is asked for."""
-    if bn.training or torch.is_grad_enabled() or not FOLD_BATCHNORM:
+    if bn.training or torch.is_grad_enabled() or not FOLD_BATCHNORM or dtype == torch.bfloat16:
         return None
     norm_params, stats = bn._parameters, bn._buffers
     mean, var = stats.get("running_mean"), stats.get("running_var")
