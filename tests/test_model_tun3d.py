@@ -386,9 +386,28 @@ def test_predict_batch_equals_scene_by_scene(device):
     for scene, batched in zip(scenes, together):
         alone = model.predict_batch([scene])[0]
         assert len(alone["boxes"]) > 0 and len(alone["walls"]) > 0
-        assert torch.equal(batched["labels"], alone["labels"])
-        for key in ("boxes", "scores", "walls", "wall_scores"):
-            torch.testing.assert_close(batched[key], alone[key], rtol=1e-4, atol=1e-4)
+        if device.type == "cpu":
+            assert torch.equal(batched["labels"], alone["labels"])
+            for key in ("boxes", "scores", "walls", "wall_scores"):
+                torch.testing.assert_close(batched[key], alone[key], rtol=1e-4, atol=1e-4)
+        else:  # the batch's GEMMs have other shapes and round differently: on an H200 two
+            # detections whose scores tied to 1.5e-8 swapped places; the same set, in any order
+            _assert_same_up_to_order(batched["boxes"], batched["scores"], batched["labels"],
+                                     alone["boxes"], alone["scores"], alone["labels"])
+            _assert_same_up_to_order(batched["walls"].flatten(1), batched["wall_scores"], None,
+                                     alone["walls"].flatten(1), alone["wall_scores"], None)
+
+
+def _assert_same_up_to_order(items, scores, labels, ref_items, ref_scores, ref_labels, tol=1e-4):
+    """Each of ``ref_items`` [N, D] (with its score and label, if any) has its own match among
+    ``items``: same label, every value and the score within ``tol``."""
+    assert items.shape == ref_items.shape
+    gap = (ref_items[:, None] - items[None]).abs().amax(-1)                       # [N, N]
+    gap = torch.maximum(gap, (ref_scores[:, None] - scores[None]).abs())
+    if labels is not None:
+        gap = gap.masked_fill(ref_labels[:, None] != labels[None], torch.inf)
+    best, match = gap.min(1)
+    assert best.max() <= tol and match.unique().numel() == len(match)
 
 
 def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypatch):

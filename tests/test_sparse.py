@@ -369,7 +369,12 @@ def test_build_plan_replays_a_forward(device):
     misses = planned.manager.misses
     out = net(planned)
     assert planned.manager.misses == misses  # nothing left to build in the forward
-    assert torch.equal(out, net(sp.SparseTensor(feats, coords)))
+    unplanned = net(sp.SparseTensor(feats, coords))
+    if device.type == "cpu":
+        assert torch.equal(out, unplanned)
+    else:  # CUDA's index_add_ atomics sum in a varying order: on an H200 the same forward run
+        # twice (fp64) differed by 2.2e-16
+        torch.testing.assert_close(out, unplanned, rtol=0, atol=1e-12)
     # an input at another tensor stride: the first entry names a set it lacks, nothing is built
     other = sp.SparseTensor(*random_sparse(device, 3, stride=2, seed=23), stride=2)
     assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0

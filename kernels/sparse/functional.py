@@ -24,7 +24,7 @@ import torch
 from ..runtime import check_tensor
 from . import rows, tile_conv
 from .kmap import KernelMap
-from .tensor import SparseTensor
+from .tensor import SparseTensor, sum_dtype
 
 __all__ = ["conv", "conv_transpose", "max_pool", "kernel_from_dense", "kernel_to_dense"]
 
@@ -204,11 +204,13 @@ def _padded_gather(src: torch.Tensor, idx: torch.Tensor, miss: float = 0.0) -> t
 
 
 def _padded_scatter(vals: torch.Tensor, idx: torch.Tensor, n_dst: int) -> torch.Tensor:
-    """vals [M, K*C] -> [n_dst, C]: row idx[m, k] accumulates vals[m, k*C:(k+1)*C]."""
+    """vals [M, K*C] -> [n_dst, C] in vals' dtype: row idx[m, k] accumulates vals[m, k*C:(k+1)*C]
+    (in :func:`~kernels.sparse.tensor.sum_dtype`)."""
     c = vals.shape[1] // idx.shape[1]
-    out = vals.new_zeros(n_dst + 1, c)
-    out.index_add_(0, idx.reshape(-1), vals.reshape(-1, c))
-    return out[:n_dst]
+    acc = sum_dtype(vals.dtype)
+    out = vals.new_zeros(n_dst + 1, c, dtype=acc)
+    out.index_add_(0, idx.reshape(-1), vals.reshape(-1, c).to(acc))
+    return out[:n_dst].to(vals.dtype)
 
 
 def _padded_forward(feats, w, kernel_map: KernelMap, bias=None, relu: bool = False) -> torch.Tensor:

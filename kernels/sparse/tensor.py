@@ -384,15 +384,24 @@ class SparseTensor:
 
     def to_bev(self) -> "SparseTensor":
         """Project a 3D tensor onto (batch, x, y) columns: a 2D SparseTensor (same stride and
-        manager) whose feats are the mean over z of each column, with ``inverse`` (int64 [N]:
-        the column of each voxel). Differentiable in feats; columns sorted by (batch, x, y)."""
+        manager) whose feats are the mean over z of each column (summed in :func:`sum_dtype`),
+        with ``inverse`` (int64 [N]: the column of each voxel). Differentiable in feats; columns
+        sorted by (batch, x, y)."""
         if self.dimension != 3:
             raise ValueError(f"to_bev needs a 3D tensor, got dimension {self.dimension}")
         key, inverse, counts = self.manager.bev(self.coord_key)
-        sums = self.feats.new_zeros(counts.shape[0], self.feats.shape[1]).index_add(
-            0, inverse, self.feats)
-        return SparseTensor._derived(sums / counts.unsqueeze(1).to(sums.dtype), self.manager, key,
-                                     inverse)
+        acc = sum_dtype(self.feats.dtype)
+        sums = self.feats.new_zeros(counts.shape[0], self.feats.shape[1], dtype=acc).index_add(
+            0, inverse, self.feats.to(acc))
+        means = (sums / counts.unsqueeze(1).to(acc)).to(self.feats.dtype)
+        return SparseTensor._derived(means, self.manager, key, inverse)
+
+
+def sum_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype sums of ``dtype`` feats accumulate in: fp32 for 16-bit floats, whose 8- or
+    10-bit mantissa would round every partial sum (in an order CUDA's atomics vary), else
+    ``dtype`` itself."""
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
 def cat(tensors) -> SparseTensor:
