@@ -9,7 +9,7 @@
 #             with and without the coordinate plan, TF32, fp16 autocast
 #   profile   Warp row gathers; per-stage forward, torch profiler, the lines where predict waits
 #   tests     the tests marked gpu
-#   train     training steps against spconv (scannet batch 8, also on the gather layout;
+#   train     training steps against spconv (scannet batch 8, also without the gather layout;
 #             synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
@@ -55,7 +55,7 @@ for group in "${groups[@]}"; do
       run 300 tests python -m pytest -q -m gpu tests/test_sparse.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py ;;
     train)
       run 200 train $speed --config scannet --repeats 3 --batch 8
-      run 150 train $speed --config scannet --repeats 3 --batch 8 --gather-min-fill 0.5
+      run 150 train $speed --config scannet --repeats 3 --batch 8 --gather-min-fill none
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
   esac
 done

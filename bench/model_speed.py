@@ -24,6 +24,16 @@ from tun3d.model import tun3d as tun3d_module
 from tun3d.model.batch import collate
 
 
+def _fill_or_none(text: str):
+    """--gather-min-fill's value: a fill fraction, or "none"."""
+    if text.lower() == "none":
+        return "none"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction or 'none', got {text!r}") from None
+
+
 def timed(fn, device, repeats, warmup=3):
     return median_p90(times_ms(fn, device, repeats, warmup))
 
@@ -60,9 +70,10 @@ def main():
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
                         "time, launches and copies per call")
-    p.add_argument("--gather-min-fill", type=float, default=None, metavar="F",
+    p.add_argument("--gather-min-fill", type=_fill_or_none, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
-                        "table on the gather layout (functional.GATHER_MIN_FILL's training entry)")
+                        "table on the gather layout, 'none': on none of them "
+                        "(functional.GATHER_MIN_FILL's training entry)")
     switches = {  # on/off flags, each turning one of our choices (or both sides' TF32) around
         "--warp-gather": "gather our padded / gather layouts' rows with the Warp kernel instead of "
                          "index_select on a copy of the source with its fill row "
@@ -87,7 +98,8 @@ def main():
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
     if args.gather_min_fill is not None:
         inference_fill = sparse_functional.GATHER_MIN_FILL.get(device.type, (None, None))[1]
-        sparse_functional.GATHER_MIN_FILL[device.type] = (args.gather_min_fill, inference_fill)
+        training_fill = None if args.gather_min_fill == "none" else args.gather_min_fill
+        sparse_functional.GATHER_MIN_FILL[device.type] = (training_fill, inference_fill)
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))

@@ -52,12 +52,14 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair path wins. Its backward runs
 # the same blocks: the weight gradient one GEMM per block, the input gradient of a submanifold
 # conv the forward with the kernel mirrored (other maps: the pair path's). It moves about
-# 2 / fill times the gathered rows' bytes against ~4x on the pair path, with no atomics, so it
-# should pay from fill ~0.5 on a GPU: not measured yet, so training stays on pairs / padded
-# (``bench.model_speed --gather-min-fill F`` tries it). CPU training keeps the pair path, so it
-# computes bit for bit what it did (the overfit test's 200 steps at lr 1e-2 turn last-bit
-# differences into a different wall solution).
-GATHER_MIN_FILL = {"cpu": (None, 0.8), "cuda": (None, None)}
+# 2 / fill times the gathered rows' bytes against ~4x on the pair path, with no atomics. CUDA
+# training runs it from fill 0.5: on an H200 (2026-12-20, ``bench.model_speed --gather-min-fill
+# F``) the `scannet` batch-8 step took 226.9 ms from fill 0.5, 260.2 from 0.3 and 256.2 without
+# it (peak 3768 vs 4177 MiB), the `synthetic_small` batch-16 step 86.4 vs 87.1 ms. CUDA inference
+# keeps the padded layout (fill None). CPU training keeps the pair path, so it computes bit for
+# bit what it did (the overfit test's 200 steps at lr 1e-2 turn last-bit differences into a
+# different wall solution).
+GATHER_MIN_FILL = {"cpu": (None, 0.8), "cuda": (0.5, None)}
 
 # Tile layout (per device type; None: never): one implicit-GEMM Warp kernel per conv direction and
 # one for the weight gradient (:mod:`kernels.sparse.tile_conv`), used when the pairs fill at least
