@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Stage the Python packages the GPU benchmarks need (Taichi, Warp, trimesh, spconv 2.3.8 for the
-# peer) for the GPU machine, whose Python 3.12 has torch but reaches no package index. The wheels
+# Stage the Python packages the GPU benchmarks need (Taichi, Warp, trimesh, shapely, spconv 2.3.8
+# for the peer) for the GPU machine, whose Python 3.12 has torch but reaches no package index. The wheels
 # are unpacked into one site folder, packed as one xz tarball (~178 MB instead of ~300 MB of
 # wheels) and split into bundles that each fit one device call with the working tree (64 MiB in
 # all): three calls at today's tree size (the ~300 MB of plain wheels take at least seven of
@@ -20,7 +20,7 @@ trap 'rm -rf "$work"' EXIT
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform any -d "$work/wheels" \
-  taichi==1.7.4 warp-lang==1.19.0 dill colorama trimesh \
+  taichi==1.7.4 warp-lang==1.19.0 dill colorama trimesh shapely \
   spconv-cu126==2.3.8 "cumm-cu126<0.8" pccm ccimport pybind11 fire lark portalocker termcolor
 mkdir "$work/site"
 for w in "$work"/wheels/*.whl; do unzip -q -o "$w" -d "$work/site"; done
