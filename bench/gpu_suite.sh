@@ -8,7 +8,7 @@
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
 #             with and without the coordinate plan, TF32, fp16 autocast
 #   profile   Warp row gathers; per-stage forward, torch profiler, the lines where predict waits
-#   tests     the tests marked gpu
+#   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8, also without the gather layout;
 #             synthetic_small batch 16)
 set -uo pipefail
@@ -52,7 +52,10 @@ for group in "${groups[@]}"; do
       run 60 profile $speed --config scannet --repeats 9 --no-train --warp-gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
     tests)
-      run 300 tests python -m pytest -q -m gpu tests/test_sparse.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py ;;
+      net="tests/test_sparse.py tests/test_sparse_network.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py"
+      run 200 tests python -m pytest -q -m gpu $net
+      # the rest, less the tile kernels (their cuBLASDx link takes minutes; run them on their own)
+      run 300 tests python -m pytest -q -m gpu tests $(printf -- '--ignore=%s ' $net tests/test_sparse_tile.py) ;;
     train)
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --gather-min-fill none
