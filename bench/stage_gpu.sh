@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Stage the Python packages the GPU benchmarks need (Taichi, Warp, trimesh, shapely, spconv 2.3.8
-# for the peer) for the GPU machine, whose Python 3.12 has torch but reaches no package index. The wheels
-# are unpacked into one site folder, packed as one xz tarball (~178 MB instead of ~300 MB of
-# wheels) and split into bundles that each fit one device call with the working tree (64 MiB in
-# all): three calls at today's tree size (the ~300 MB of plain wheels take at least seven of
+# for the peer) for the GPU machine, whose Python 3.12 has torch but reaches no package index. The
+# wheels are unpacked into one site folder, packed as one xz tarball (~178 MB instead of ~300 MB
+# of wheels) and split into bundles that each fit one device call with the working tree (64 MiB in
+# all): four calls at today's tree size (the ~300 MB of plain wheels take at least seven of
 # ../shared/device/stage-wheels' 45 MiB bundles).
 #
 # usage (from the repository root):   bash bench/stage_gpu.sh
