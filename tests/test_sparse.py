@@ -211,6 +211,25 @@ def test_max_pool_matches_dense(device, path, kernel_size, stride, tensor_stride
     torch.testing.assert_close(y.feats.cpu(), ref, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("dtype,small", [(torch.bfloat16, 2.0 ** -8), (torch.float16, 2.0 ** -11)])
+@pytest.mark.parametrize("transposed", [False, True])
+def test_16bit_convs_sum_in_fp32(device, path, dtype, small, transposed, monkeypatch):
+    # on a solid 4^3 block with unit feats, a 3x3x3 kernel of 1 at the centre and `small` (half
+    # an ulp of 1) elsewhere gives an inner voxel 1 + 26 * small, exact in 16 bits; summing in 16
+    # bits would round 1 + small back to 1 at every step and return 1 (one pair block per offset:
+    # a single CPU index_add_ sums its own rows in fp32; CUDA's atomics add one row at a time)
+    monkeypatch.setitem(spf._BLOCK_ELEMENTS, device.type, 1)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    coords = torch.cat([torch.zeros(len(grid), 1, dtype=torch.long), grid], 1).to(torch.int32)
+    x = sp.SparseTensor(torch.ones(len(coords), 1, dtype=dtype, device=device), coords.to(device))
+    weight = torch.full((27, 1, 1), small, dtype=dtype, device=device)
+    weight[13] = 1.0  # the centre offset
+    y = sp.conv_transpose(x, weight, 3) if transposed else sp.conv(x, weight, 3)
+    inner = ((y.coords[:, 1:] >= 1) & (y.coords[:, 1:] <= 2)).all(1)
+    assert y.feats.dtype == dtype and inner.sum() == 8
+    assert torch.equal(y.feats[inner, 0].float().cpu(), torch.full((8,), 1 + 26 * small))
+
+
 # ------------------------------------------------------------------ gradients
 
 def _gradcheck(fn, *inputs):

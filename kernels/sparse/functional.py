@@ -11,8 +11,9 @@ table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight i
 rows, no scatter (its backward: a weight-gradient GEMM per block, and for a submanifold
 map the mirrored forward). The padded and gather layouts' gathers are
 :func:`kernels.sparse.rows.gather_rows`. The opt-in tile layout is :mod:`kernels.sparse.tile_conv`. In
-inference the bias is added inside the GEMM where the layout allows. Everything runs on the feats' device in the feats' dtype (under autocast:
-autocast's dtype), with torch's accumulation (fp32 inside ``mm``). Weights are
+inference the bias is added inside the GEMM where the layout allows. Everything runs on the feats'
+device in the feats' dtype (under autocast: autocast's dtype), with fp32 accumulation inside each
+``mm`` and, for 16-bit feats, fp32 scatters (:func:`~kernels.sparse.tensor.sum_dtype`). Weights are
 ``[K, C_in, C_out]`` with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
 """
 from __future__ import annotations
@@ -127,30 +128,31 @@ def _gather_mm_scatter(dst: torch.Tensor, src: torch.Tensor, weight: torch.Tenso
     c_out = dst.shape[1]
     for a, b, group in _blocks(counts, max(src.shape[1], c_out), src.device):
         gathered = src.index_select(0, src_idx[a:b])
-        buf = torch.empty(b - a, c_out, dtype=dst.dtype, device=dst.device)
+        buf = torch.empty(b - a, c_out, dtype=src.dtype, device=dst.device)
         for k, s, e in group:
             torch.mm(gathered[s:e], weight[k].t() if transpose else weight[k], out=buf[s:e])
-        dst.index_add_(0, dst_idx[a:b], buf)
+        dst.index_add_(0, dst_idx[a:b], buf.to(dst.dtype))
 
 
 def _pairs_forward(feats, w, kernel_map: KernelMap, transpose: bool, bias=None) -> torch.Tensor:
     """Forward (``transpose=False``: in -> out with W) or input gradient (out -> in with W^T),
-    plus ``bias`` [1, C_dst] if given."""
+    plus ``bias`` [1, C_dst] if given; in feats' dtype, summed in :func:`sum_dtype`."""
     in_idx, out_idx, counts = kernel_map.pairs
     if transpose:
         n_dst, c_dst, src_idx, dst_idx = kernel_map.n_in, w.shape[1], out_idx, in_idx
     else:
         n_dst, c_dst, src_idx, dst_idx = kernel_map.n_out, w.shape[2], in_idx, out_idx
+    acc = sum_dtype(feats.dtype)
     if kernel_map.identity is not None:
         centre = w[kernel_map.identity]
         centre = centre.t() if transpose else centre
-        dst = feats @ centre if bias is None else torch.addmm(bias, feats, centre)
+        dst = (feats @ centre if bias is None else torch.addmm(bias, feats, centre)).to(acc)
     elif bias is None:
-        dst = feats.new_zeros(n_dst, c_dst)
+        dst = feats.new_zeros(n_dst, c_dst, dtype=acc)
     else:
-        dst = bias.expand(n_dst, c_dst).contiguous()
+        dst = bias.expand(n_dst, c_dst).to(acc).contiguous()
     _gather_mm_scatter(dst, feats, w, src_idx, dst_idx, counts, transpose)
-    return dst
+    return dst.to(feats.dtype)
 
 
 def _pairs_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool, want_weight: bool):
@@ -160,9 +162,10 @@ def _pairs_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool,
     in_idx, out_idx, counts = kernel_map.pairs
     grad_in = grad_w = None
     centre = None if kernel_map.identity is None else w[kernel_map.identity]
+    acc = sum_dtype(grad_out.dtype)
     if want_input:
-        grad_in = (grad_out @ centre.t() if centre is not None
-                   else grad_out.new_zeros(kernel_map.n_in, w.shape[1]))
+        grad_in = ((grad_out @ centre.t()).to(acc) if centre is not None
+                   else grad_out.new_zeros(kernel_map.n_in, w.shape[1], dtype=acc))
     if want_weight:
         grad_w = torch.zeros_like(w)
         if centre is not None:
@@ -173,12 +176,12 @@ def _pairs_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool,
             buf = torch.empty(b - a, w.shape[1], dtype=grad_out.dtype, device=grad_out.device)
             for k, s, e in group:
                 torch.mm(gathered_out[s:e], w[k].t(), out=buf[s:e])
-            grad_in.index_add_(0, in_idx[a:b], buf)
+            grad_in.index_add_(0, in_idx[a:b], buf.to(acc))
         if want_weight:
             gathered_in = feats.index_select(0, in_idx[a:b])
             for k, s, e in group:
                 torch.mm(gathered_in[s:e].t(), gathered_out[s:e], out=grad_w[k])
-    return grad_in, grad_w
+    return (None if grad_in is None else grad_in.to(grad_out.dtype)), grad_w
 
 
 # ---- one GEMM with bias and ReLU
