@@ -57,8 +57,8 @@ def source(src: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
     gradient for autograd to record, which the kernel has not), else src with a row of ``fill``
     appended (the row misses index). Made once, it serves every gather from src (e.g. one per
     block of output rows)."""
-    records_grad = src.requires_grad and torch.is_grad_enabled()
-    if (WARP_GATHER.get(src.device.type, False) and not records_grad and src.is_contiguous()
+    if (WARP_GATHER.get(src.device.type, False)
+            and not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
             and src.element_size() <= 4 and src.shape[1] * src.element_size() % 4 == 0):
         return src
     return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, fill)])
