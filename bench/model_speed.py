@@ -34,6 +34,20 @@ def _fill_or_none(text: str):
         raise argparse.ArgumentTypeError(f"expected a fraction or 'none', got {text!r}") from None
 
 
+def _name_layout_ranges() -> None:
+    """Wrap each conv layout's forward and backward (``sparse_functional._LAYOUT_FUNCTIONS``) in a
+    profiler range ``conv <layout> forward|backward``, so that ``--profile`` sums our convs' time
+    per layout (a few microseconds of host time per conv more: only for the profiled runs)."""
+    def ranged(name, fn):
+        def run(*args):
+            with torch.profiler.record_function(name):
+                return fn(*args)
+        return run
+    for layout, (forward, backward) in list(sparse_functional._LAYOUT_FUNCTIONS.items()):
+        sparse_functional._LAYOUT_FUNCTIONS[layout] = (ranged(f"conv {layout} forward", forward),
+                                                       ranged(f"conv {layout} backward", backward))
+
+
 def timed(fn, device, repeats, warmup=3):
     return median_p90(times_ms(fn, device, repeats, warmup))
 
@@ -69,7 +83,7 @@ def main():
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
-                        "time, launches and copies per call")
+                        "time, our convs' time per layout, launches and copies per call")
     p.add_argument("--gather-min-fill", type=_fill_or_none, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
                         "table on the gather layout, 'none': on none of them "
@@ -202,8 +216,10 @@ def main():
         peer_s = f"{peer_t[0]:.2f}" if peer_t else "-"
         ratio = f"{peer_t[0] / med:.2f}x" if peer_t else "-"
         print(f"| {name} | {med:.2f} | {p90:.2f} | {peer_s} | {ratio} |")
+    if args.profile:
+        _name_layout_ranges()
     for what, fn in profiled if args.profile else ():
-        print_profile(fn, device, args.profile, what)
+        print_profile(fn, device, args.profile, what, ranges="conv ")
 
 
 if __name__ == "__main__":

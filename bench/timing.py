@@ -39,10 +39,12 @@ def median_p90(times: list) -> tuple:
     return statistics.median(times), float(np.percentile(times, 90))
 
 
-def print_profile(fn, device, n: int, what: str) -> None:
+def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> None:
     """Run ``fn`` ``n`` times under the torch profiler and print its top ops (by self device time
     on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
-    synchronisation calls per call. ``what`` names one call in the printout."""
+    synchronisation calls per call. ``what`` names one call in the printout. ``ranges``: also the
+    time (device time on CUDA) and count per call of the ``record_function`` ranges whose names
+    start with it, children included."""
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
@@ -62,6 +64,11 @@ def print_profile(fn, device, n: int, what: str) -> None:
     if device.type == "cuda":
         device_ms = sum(e.self_device_time_total for e in events) / 1e3 / n
         print(f"device time {device_ms:.2f} ms per {what} against {wall_ms:.2f} ms wall (profiled)")
+    if ranges is not None:
+        total = "device_time_total" if device.type == "cuda" else "cpu_time_total"
+        spans = sorted((e for e in events if e.key.startswith(ranges)), key=lambda e: -getattr(e, total))
+        for e in spans:
+            print(f"{e.key}: {getattr(e, total) / 1e3 / n:.2f} ms in {e.count / n:.0f} calls per {what}")
     calls = {e.key: e.count for e in events}
     for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
                 "cudaDeviceSynchronize"):
