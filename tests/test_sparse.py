@@ -655,12 +655,14 @@ def test_from_unique_trusts_voxelized_rows_and_checks_bounds_on_the_host(device)
     assert voxelize(pts[:0], 0.1, return_bounds=True)[3] == ([0] * 4, [0] * 4)
 
 
-@pytest.mark.parametrize("dtype,channels", [(torch.float32, 5), (torch.float16, 6), (torch.bfloat16, 4),
+@pytest.mark.parametrize("dtype,channels", [(torch.float32, 5), (torch.float32, 4), (torch.float16, 6),
+                                            (torch.float16, 8), (torch.bfloat16, 4),
                                             (torch.float16, 3), (torch.float64, 2)])
 def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, channels):
-    # the Warp row gather (CUDA's default, forced here on every device) copies the very bits of
-    # index_select on src with a fill row appended, for zero and -inf fills and into a given
-    # buffer; rows that are not whole 32-bit words (odd fp16, fp64) take the torch way
+    # the Warp row gather (forced here on every device) copies the very bits of index_select on
+    # src with a fill row appended, for zero and -inf fills and into a given buffer, in 64-bit
+    # words (fp32 x4, fp16 x8, bf16 x4) or 32-bit ones (fp32 x5, fp16 x6); rows that are not whole
+    # 32-bit words (odd fp16, fp64) take the torch way
     from kernels.sparse import rows
     monkeypatch.setitem(rows.WARP_GATHER, device.type, True)
     gen = torch.Generator().manual_seed(channels)

@@ -2,15 +2,15 @@
 
 ``gather_rows(src, index, fill)`` is ``[src; fill row][index]``: row r of the result is
 ``src[index[r]]``, or a row of ``fill`` where ``index[r] == len(src)`` (a kernel map's miss). Where
-:data:`WARP_GATHER` holds for the device, one Warp kernel copies the rows as 32-bit words and writes
-the fill itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src
+:data:`WARP_GATHER` holds for the device, one Warp kernel copies the rows in 64-bit words (32-bit
+where a row is not a whole number of those) and writes the fill itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src
 (a launch and its bytes) per gather. The Warp kernel needs rows of whole 32-bit words of 16- or
 32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count) and a source whose
 gradient autograd does not record (a conv's gathers run inside its autograd Function; a max pool's
 in training do not); other gathers (fp64 among them) take the other way.
 """
-from __future__ import annotations
-
+# (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
+# a variable of the enclosing factory)
 import functools
 
 import torch
@@ -27,15 +27,23 @@ wp.set_module_options({"enable_backward": False})  # copies: no adjoints to comp
 WARP_GATHER = {"cuda": False, "cpu": False}
 
 
-@wp.kernel
-def _gather_words(src: wp.array2d(dtype=wp.int32), index: wp.array(dtype=wp.int32),
-                  fill: wp.int32, out: wp.array2d(dtype=wp.int32)):
-    r, w = wp.tid()
-    i = index[r]
-    value = fill
-    if i < src.shape[0]:
-        value = src[i, w]
-    out[r, w] = value
+# word types a row may be copied in, widest first: one word per thread
+_WORDS = ((torch.int64, wp.int64), (torch.int32, wp.int32))
+
+
+@functools.cache
+def _gather_kernel(word):
+    """The row gather copying ``word``s (a Warp int type): thread (r, w) writes word w of row r."""
+    @wp.kernel(module="unique")
+    def gather_words(src: wp.array2d(dtype=word), index: wp.array(dtype=wp.int32), fill: word,
+                     out: wp.array2d(dtype=word)):
+        r, w = wp.tid()
+        i = index[r]
+        value = fill
+        if i < src.shape[0]:
+            value = src[i, w]
+        out[r, w] = value
+    return gather_words
 
 
 @functools.lru_cache(maxsize=64)
@@ -45,10 +53,10 @@ def _fill_row(channels: int, dtype: torch.dtype, device: torch.device, value: fl
 
 
 @functools.lru_cache(maxsize=64)
-def _fill_word(dtype: torch.dtype, value: float) -> int:
-    """The int32 bit pattern of a 32-bit word of ``value``s in ``dtype`` (one fp32, two halves)."""
-    per_word = 32 // torch.finfo(dtype).bits
-    return int(torch.full((per_word,), value, dtype=dtype).view(torch.int32).item())
+def _fill_word(dtype: torch.dtype, value: float, word: torch.dtype) -> int:
+    """The bit pattern (a ``word`` int) of one word of ``value``s in ``dtype``."""
+    per_word = word.itemsize // dtype.itemsize
+    return int(torch.full((per_word,), value, dtype=dtype).view(word).item())
 
 
 def source(src: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
@@ -72,7 +80,9 @@ def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill:
         return torch.index_select(src_source, 0, index, out=out)
     if out is None:
         out = src_source.new_empty(index.shape[0], src_source.shape[1])
-    words_in, words_out = src_source.view(torch.int32), out.view(torch.int32)
-    launch(_gather_words, (index.shape[0], words_in.shape[1]),
-           [words_in, index, _fill_word(src_source.dtype, fill), words_out], src_source.device)
+    row_bytes = src_source.shape[1] * src_source.element_size()
+    word, wp_word = next(w for w in _WORDS if row_bytes % w[0].itemsize == 0)
+    words_in, words_out = src_source.view(word), out.view(word)
+    launch(_gather_kernel(wp_word), (index.shape[0], words_in.shape[1]),
+           [words_in, index, _fill_word(src_source.dtype, fill, word), words_out], src_source.device)
     return out

@@ -1,0 +1,79 @@
+"""Row gathers of the padded and gather layouts (``kernels.sparse.rows``): one submanifold 3x3x3
+map's output-side table [N, 27] gathered from [N, C] feats, block by block as the gather layout
+does (``functional._GATHER_BLOCK_ELEMENTS`` on the device), per dtype and channel count.
+
+    python -m bench.row_gather [--devices cuda] [--sizes 1e5 1e6] [--channels 64 128] [--repeats 5]
+
+Columns (best of ``--repeats``, ms, and GB/s of gathered bytes written plus read): the Warp kernel
+in 64-bit and in 32-bit words, and the peers ``index_select`` on the feats with a fill row appended
+(the library's other way, the ``cat`` included) and a contiguous ``copy_`` of the same bytes (what
+the memory system gives without the indexing).
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import kernels.sparse as sp
+from bench.sparse_conv import shell_cloud, timed
+from kernels.sparse import functional, rows
+
+
+def _gathers(feats: torch.Tensor, table: torch.Tensor, block_rows: int, word_types, warp: bool):
+    """One pass over ``table``'s blocks of ``block_rows`` rows into one reused buffer."""
+    n, k = table.shape
+    saved = rows._WORDS
+    rows._WORDS = word_types
+    rows.WARP_GATHER[feats.device.type] = warp
+    try:
+        source = rows.source(feats)
+        buf = feats.new_empty(min(block_rows, n) * k, feats.shape[1])
+        for a in range(0, n, block_rows):
+            b = min(n, a + block_rows)
+            rows.gather_rows(source, n, table[a:b].reshape(-1), out=buf[: (b - a) * k])
+    finally:
+        rows._WORDS = saved
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--devices", nargs="+", default=["cuda"] if torch.cuda.is_available() else ["cpu"])
+    p.add_argument("--sizes", nargs="+", type=float, default=[1e5, 1e6], help="voxels of the cloud")
+    p.add_argument("--channels", nargs="+", type=int, default=[64, 128])
+    p.add_argument("--dtypes", nargs="+", choices=("float32", "float16"), default=["float16", "float32"])
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args(argv)
+    warp_default = dict(rows.WARP_GATHER)
+    for device in map(torch.device, args.devices):
+        card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+        print(f"\n| {card} | voxels | C | dtype | MB gathered | Warp 64-bit | Warp 32-bit | "
+              f"index_select | copy_ |\n|---|---|---|---|---|---|---|---|---|")
+        for size in args.sizes:
+            coords = shell_cloud(int(size), torch.Generator().manual_seed(0)).to(device)
+            x = sp.SparseTensor(torch.zeros(len(coords), 1, device=device), coords)
+            table = x.manager.submanifold_map(x.coord_key, 3).out_table
+            n, k = table.shape
+            for c in args.channels:
+                for dtype in map(lambda name: getattr(torch, name), args.dtypes):
+                    feats = torch.randn(n, c, device=device).to(dtype)
+                    block_rows = max(1, functional._GATHER_BLOCK_ELEMENTS[device.type] // (k * c))
+                    gathered = n * k * c * feats.element_size()
+                    src_copy = torch.empty(min(block_rows, n) * k * c, dtype=dtype, device=device)
+                    dst_copy = torch.empty_like(src_copy)
+
+                    def copies():  # the same bytes, block by block, contiguously
+                        for a in range(0, n, block_rows):
+                            m = (min(n, a + block_rows) - a) * k * c
+                            dst_copy[:m].copy_(src_copy[:m])
+                    ms = [timed(lambda: _gathers(feats, table, block_rows, rows._WORDS, True), device, args.repeats),
+                          timed(lambda: _gathers(feats, table, block_rows, rows._WORDS[1:], True), device, args.repeats),
+                          timed(lambda: _gathers(feats, table, block_rows, rows._WORDS, False), device, args.repeats),
+                          timed(copies, device, args.repeats)]
+                    cells = " | ".join(f"{t:.2f} ({2 * gathered / t / 1e6:.0f})" for t in ms)
+                    print(f"| | {n:,} | {c} | {str(dtype)[6:]} | {gathered / 1e6:.0f} | {cells} |")
+    rows.WARP_GATHER.update(warp_default)
+
+
+if __name__ == "__main__":
+    main()
