@@ -45,6 +45,7 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
     synchronisation calls per call. ``what`` names one call in the printout. ``ranges``: also the
     time (device time on CUDA) and count per call of the ``record_function`` ranges whose names
     start with it, children included."""
+    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
@@ -62,11 +63,15 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
     print(f"\ntorch profiler, {n} x {what}:")
     print(events.table(sort_by=sort, row_limit=25))
     if device.type == "cuda":
-        device_ms = sum(e.self_device_time_total for e in events) / 1e3 / n
+        # each kernel once: its own event (an op's event repeats its kernels' time, a range's
+        # device-side twin spans the range on the device's timeline), as the table's total does
+        device_ms = sum(e.self_device_time_total for e in events if e.device_type == DeviceType.CUDA
+                        and not getattr(e, "is_user_annotation", False)) / 1e3 / n
         print(f"device time {device_ms:.2f} ms per {what} against {wall_ms:.2f} ms wall (profiled)")
-    if ranges is not None:
+    if ranges is not None:  # the host-side event of each range: the kernels it launched
         total = "device_time_total" if device.type == "cuda" else "cpu_time_total"
-        spans = sorted((e for e in events if e.key.startswith(ranges)), key=lambda e: -getattr(e, total))
+        spans = sorted((e for e in events if e.key.startswith(ranges) and e.device_type == DeviceType.CPU),
+                       key=lambda e: -getattr(e, total))
         for e in spans:
             print(f"{e.key}: {getattr(e, total) / 1e3 / n:.2f} ms in {e.count / n:.0f} calls per {what}")
     calls = {e.key: e.count for e in events}
