@@ -86,8 +86,8 @@ def main():
                         "time, our convs' time per layout, launches and copies per call")
     p.add_argument("--gather-min-fill", type=_fill_or_none, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
-                        "table on the gather layout, 'none': on none of them "
-                        "(functional.GATHER_MIN_FILL's training entry)")
+                        "table on the gather layout, 'none': on none of them, fp32 and fp16 / bf16 "
+                        "alike (functional.GATHER_MIN_FILL's training entries)")
     switches = {  # on/off flags, each turning one of our choices (or both sides' TF32) around
         "--warp-gather": "gather our padded / gather layouts' rows with the Warp kernel instead of "
                          "index_select on a copy of the source with its fill row "
@@ -111,15 +111,15 @@ def main():
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
     if args.gather_min_fill is not None:
-        inference_fill = sparse_functional.GATHER_MIN_FILL.get(device.type, (None, None))[1]
+        inference_fill = sparse_functional.GATHER_MIN_FILL.get(device.type, (None,) * 3)[2]
         training_fill = None if args.gather_min_fill == "none" else args.gather_min_fill
-        sparse_functional.GATHER_MIN_FILL[device.type] = (training_fill, inference_fill)
+        sparse_functional.GATHER_MIN_FILL[device.type] = (training_fill, training_fill, inference_fill)
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
-          f"(training, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
+          f"(training fp32, training 16-bit, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
           f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers: "
           f"{sparse_rows.WARP_GATHER.get(device.type, False)}; maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")

@@ -74,7 +74,7 @@ def bench_one(coords, channels, device, dtype, path, repeats):
     limit = _PADDED_CAP if path == "padded" else 0
     fill = 0.0 if path == "gather" else None
     spf.PADDED_MAX_ELEMENTS = {"cpu": (limit, limit), "cuda": (limit, limit)}
-    spf.GATHER_MIN_FILL = {"cpu": (fill, fill), "cuda": (fill, fill)}
+    spf.GATHER_MIN_FILL = {"cpu": (fill,) * 3, "cuda": (fill,) * 3}
     tile_fill = 0.0 if path == "tile" else None
     spf.TILE_MIN_FILL = {"cpu": tile_fill, "cuda": tile_fill}
     coords = coords.to(device)

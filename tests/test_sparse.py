@@ -23,7 +23,7 @@ def path(request, monkeypatch):
     limit = 1 << 62 if request.param == "padded" else 0
     fill = 0.0 if request.param == "gather" else None
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": (limit, limit), "cuda": (limit, limit)})
-    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": (fill, fill), "cuda": (fill, fill)})
+    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": (fill,) * 3, "cuda": (fill,) * 3})
     monkeypatch.setattr(spf, "_GATHER_BLOCK_ELEMENTS", {"cpu": 100, "cuda": 100})  # several blocks on tiny grids
     return request.param
 
@@ -684,7 +684,7 @@ def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch,
     # the same outputs whether their gathers run the Warp kernel or index_select
     from kernels.sparse import rows
     monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (1 << 30, 1 << 30))
-    monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0, 0.0) if layout == "gather" else (None, None))
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0,) * 3 if layout == "gather" else (None,) * 3)
     feats, coords = random_sparse(device, 4, dtype=torch.float32, seed=9)
     down, sub = sp.Conv3d(4, 6, 3, stride=2).to(device), sp.Conv3d(6, 6, 3).to(device)
     outs = []
@@ -713,3 +713,20 @@ def test_max_pool_gradient_with_the_row_gather_kernel(device, monkeypatch):
         (y.feats * torch.arange(1.0, 5.0, device=device)).sum().backward()
         grads.append(f.grad)
     assert grads[0].abs().sum() > 0 and torch.equal(grads[0], grads[1])
+
+
+def test_gather_layout_fill_follows_the_training_dtype(monkeypatch):
+    # GATHER_MIN_FILL holds one training threshold for fp32 and one for 16-bit feats (whose GEMMs
+    # run on tensor cores on CUDA), and one for inference: a map between them takes the gather
+    # layout only in 16-bit training
+    feats, coords = random_sparse("cpu", 4, dtype=torch.float32, seed=5)
+    x = sp.SparseTensor(feats, coords)
+    kernel_map = x.manager.submanifold_map(x.coord_key, 3)
+    fill = kernel_map.n_pairs / (kernel_map.volume * kernel_map.n_out)
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, "cpu", (fill + 0.01, fill - 0.01, fill + 0.01))
+    monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, "cpu", (0, 0))
+    chosen = {(dtype, grad): spf._layout(kernel_map, 4, 4, dtype, grad)
+              for dtype in (torch.float32, torch.float16, torch.bfloat16) for grad in (True, False)}
+    assert chosen == {(torch.float32, True): "pairs", (torch.float16, True): "gather",
+                      (torch.bfloat16, True): "gather", (torch.float32, False): "pairs",
+                      (torch.float16, False): "pairs", (torch.bfloat16, False): "pairs"}

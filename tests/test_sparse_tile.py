@@ -48,7 +48,7 @@ def _assert_tile_matches_pairs(x, weight, fn, monkeypatch):
     """Output, input and weight gradients of the tile layout equal the pair layout's (fp32 sums of
     the same products in another order)."""
     monkeypatch.setattr(spf, "PADDED_MAX_ELEMENTS", {"cpu": (0, 0), "cuda": (0, 0)})
-    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": (None, None), "cuda": (None, None)})
+    monkeypatch.setattr(spf, "GATHER_MIN_FILL", {"cpu": (None,) * 3, "cuda": (None,) * 3})
     tile = _run(x, weight, fn, True, monkeypatch)
     pairs = _run(x, weight, fn, False, monkeypatch)
     assert tile[0].shape == pairs[0].shape and tile[0].shape[0] > tile_conv.TILE_ROWS

@@ -46,21 +46,23 @@ _BLOCK_ELEMENTS = {"cuda": 1 << 24, "cpu": 1 << 20}
 PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 
 
-# Gather layout (per device type: (convs that need a gradient, inference convs); None: never):
-# used when the pairs fill at least this fraction of the output table (pairs / (K * outputs)),
-# i.e. when at most 1 - fill of its GEMM FLOPs multiply padding zeros. On CPU inference it then
-# beats the pair path (no scatter, one GEMM over K*C per block: the neck's level-0 3x3x3 convs,
-# fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair path wins. Its backward runs
-# the same blocks: the weight gradient one GEMM per block, the input gradient of a submanifold
-# conv the forward with the kernel mirrored (other maps: the pair path's). It moves about
-# 2 / fill times the gathered rows' bytes against ~4x on the pair path, with no atomics. CUDA
-# training runs it from fill 0.5: on an H200 (2026-12-20, ``bench.model_speed --gather-min-fill
-# F``) the `scannet` batch-8 step took 226.9 ms from fill 0.5, 260.2 from 0.3 and 256.2 without
-# it (peak 3768 vs 4177 MiB), the `synthetic_small` batch-16 step 86.4 vs 87.1 ms. CUDA inference
+# Gather layout (per device type: (convs that need a gradient in fp32, the same in fp16 / bf16,
+# inference convs); None: never): used when the pairs fill at least this fraction of the output
+# table (pairs / (K * outputs)), i.e. when at most 1 - fill of its GEMM FLOPs multiply padding
+# zeros. On CPU inference it then beats the pair path (no scatter, one GEMM over K*C per block:
+# the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair
+# path wins. Its backward runs the same blocks: the weight gradient one GEMM per block, the input
+# gradient of a submanifold conv the forward with the kernel mirrored (other maps: the pair
+# path's). It moves about 2 / fill times the gathered rows' bytes against ~4x on the pair path,
+# with no atomics. CUDA training (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8
+# --gather-min-fill F``): in fp32 from fill 0.5, the step took 226.9 ms from fill 0.5, 260.2 from
+# 0.3 and 256.2 without it (peak 3768 vs 4177 MiB; `synthetic_small` batch 16: 86.4 vs 87.1 ms);
+# in fp16, whose GEMMs run on tensor cores so that the zeros cost less, from fill 0.3 (the
+# backbone's maps fill 0.44-0.49): 197.4 / 194.9 ms against 220.4 from fill 0.5. CUDA inference
 # keeps the padded layout (fill None). CPU training keeps the pair path, so it computes bit for
 # bit what it did (the overfit test's 200 steps at lr 1e-2 turn last-bit differences into a
 # different wall solution).
-GATHER_MIN_FILL = {"cpu": (None, 0.8), "cuda": (0.5, None)}
+GATHER_MIN_FILL = {"cpu": (None, None, 0.8), "cuda": (0.5, 0.3, None)}
 
 # Tile layout (per device type; None: never): one implicit-GEMM Warp kernel per conv direction and
 # one for the weight gradient (:mod:`kernels.sparse.tile_conv`), used when the pairs fill at least
@@ -89,7 +91,8 @@ def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
         if kernel_map.tile_fill >= tile_fill:
             return "tile"
     channels = max(c_in, c_out)
-    fill = GATHER_MIN_FILL.get(device_type, (None, None))[0 if needs_grad else 1]
+    fill = GATHER_MIN_FILL.get(device_type, (None, None, None))[
+        (1 if dtype.itemsize == 2 else 0) if needs_grad else 2]
     if fill is not None and kernel_map.n_out and kernel_map.n_in:
         if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
             return "gather"
