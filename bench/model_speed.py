@@ -76,6 +76,10 @@ def main():
                    help="override kernels.sparse.functional.PADDED_MAX_ELEMENTS for the device, "
                         "training and inference convs alike (largest K x centres x channels run "
                         "on the padded layout; to tune it)")
+    p.add_argument("--gather-block-elements", type=int, default=None, metavar="N",
+                   help="rows x K x C_in of one gathered block of our gather layout "
+                        "(functional._GATHER_BLOCK_ELEMENTS on the device; fewer, larger blocks: "
+                        "fewer launches, a larger buffer)")
     p.add_argument("--tile-min-fill", type=float, default=None, metavar="F",
                    help="run our convs whose kernel maps fill at least F of their K x centres table "
                         "on the tile layout (kernels.sparse.tile_conv, functional.TILE_MIN_FILL; "
@@ -114,12 +118,15 @@ def main():
         inference_fill = sparse_functional.GATHER_MIN_FILL.get(device.type, (None,) * 3)[2]
         training_fill = None if args.gather_min_fill == "none" else args.gather_min_fill
         sparse_functional.GATHER_MIN_FILL[device.type] = (training_fill, training_fill, inference_fill)
+    if args.gather_block_elements is not None:
+        sparse_functional._GATHER_BLOCK_ELEMENTS[device.type] = args.gather_block_elements
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
-          f"(training fp32, training 16-bit, inference); tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
+          f"(training fp32, training 16-bit, inference) in blocks of "
+          f"{sparse_functional._GATHER_BLOCK_ELEMENTS.get(device.type)} elements; tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
           f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers: "
           f"{sparse_rows.WARP_GATHER.get(device.type, False)}; maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
