@@ -7,13 +7,15 @@
 # usage (from the repository root):   bash bench/gpu_suite.sh GROUP [GROUP ...]
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
 #             with and without the coordinate plan, TF32, fp16 autocast
-#   profile   Warp row gathers; per-stage forward, torch profiler, the lines where predict waits
+#   profile   every layout's row gathers on the Warp kernel; per-stage forward, torch profiler, the
+#             lines where predict waits
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
-#   train     training steps against spconv (scannet batch 8, also without the gather layout;
-#             synthetic_small batch 16)
+#   train     training steps against spconv (scannet batch 8 in fp32 and fp16, the fp16 one also
+#             with the earlier gather layout: 2^25-element blocks, index_select; synthetic_small
+#             batch 16)
 set -uo pipefail
 groups=("$@")
-[ ${#groups[@]} -gt 0 ] || { sed -n 2,12p "$0"; exit 2; }
+[ ${#groups[@]} -gt 0 ] || { sed -n 2,15p "$0"; exit 2; }
 for group in "${groups[@]}"; do  # every name checked before the first (long) command runs
   case $group in
     predict|profile|tests|train) ;;
@@ -49,7 +51,7 @@ for group in "${groups[@]}"; do
       run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
       run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
     profile)
-      run 60 profile $speed --config scannet --repeats 9 --no-train --warp-gather
+      run 60 profile $speed --config scannet --repeats 9 --no-train --warp-gather padded,gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
     tests)
       net="tests/test_sparse.py tests/test_sparse_network.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py"
@@ -58,7 +60,8 @@ for group in "${groups[@]}"; do
       run 300 tests python -m pytest -q -m gpu tests $(printf -- '--ignore=%s ' $net tests/test_sparse_tile.py) ;;
     train)
       run 200 train $speed --config scannet --repeats 3 --batch 8
-      run 150 train $speed --config scannet --repeats 3 --batch 8 --gather-min-fill none
+      run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
+      run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
   esac
 done

@@ -226,10 +226,10 @@ def _choices_as(source: str | None, target: str):
     """Within the context, device type ``target`` makes the per-device algorithm choices of
     device type ``source`` (None: its own)."""
     from kernels import nms
-    from kernels.sparse import functional, kmap, rows
+    from kernels.sparse import functional, kmap
     tables = (functional.PADDED_MAX_ELEMENTS, functional.GATHER_MIN_FILL, functional.TILE_MIN_FILL,
               functional._BLOCK_ELEMENTS, functional._GATHER_BLOCK_ELEMENTS, kmap.HALF_LOOKUP,
-              kmap.STRIDED_FROM_INPUTS, nms.TRIM_MASK_ROWS, rows.WARP_GATHER)
+              kmap.STRIDED_FROM_INPUTS, nms.TRIM_MASK_ROWS, functional.WARP_GATHER_LAYOUTS)
     saved = [table.get(target) for table in tables]
     try:
         if source is not None:

@@ -17,7 +17,6 @@ import torch
 from bench.timing import AMP_DTYPES, autocast, median_p90, print_profile, times_ms
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import modules as sparse_modules
-from kernels.sparse import rows as sparse_rows
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
 from tun3d.model import tun3d as tun3d_module
@@ -46,6 +45,15 @@ def _name_layout_ranges() -> None:
     for layout, (forward, backward) in list(sparse_functional._LAYOUT_FUNCTIONS.items()):
         sparse_functional._LAYOUT_FUNCTIONS[layout] = (ranged(f"conv {layout} forward", forward),
                                                        ranged(f"conv {layout} backward", backward))
+
+
+def _layouts(text: str) -> tuple:
+    """--warp-gather's value: comma-separated layout names, or "none"."""
+    names = () if text.lower() == "none" else tuple(text.split(","))
+    unknown = set(names) - {"padded", "gather"}
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown layouts {sorted(unknown)} (padded, gather, or none)")
+    return names
 
 
 def timed(fn, device, repeats, warmup=3):
@@ -80,6 +88,10 @@ def main():
                    help="rows x K x C_in of one gathered block of our gather layout "
                         "(functional._GATHER_BLOCK_ELEMENTS on the device; fewer, larger blocks: "
                         "fewer launches, a larger buffer)")
+    p.add_argument("--warp-gather", type=_layouts, default=None, metavar="LAYOUTS",
+                   help="the layouts whose row gathers run the Warp kernel instead of index_select "
+                        "on a copy of the source with its fill row, comma-separated ('padded,gather'), "
+                        "or 'none' (functional.WARP_GATHER_LAYOUTS on the device)")
     p.add_argument("--tile-min-fill", type=float, default=None, metavar="F",
                    help="run our convs whose kernel maps fill at least F of their K x centres table "
                         "on the tile layout (kernels.sparse.tile_conv, functional.TILE_MIN_FILL; "
@@ -93,9 +105,6 @@ def main():
                         "table on the gather layout, 'none': on none of them, fp32 and fp16 / bf16 "
                         "alike (functional.GATHER_MIN_FILL's training entries)")
     switches = {  # on/off flags, each turning one of our choices (or both sides' TF32) around
-        "--warp-gather": "gather our padded / gather layouts' rows with the Warp kernel instead of "
-                         "index_select on a copy of the source with its fill row "
-                         "(kernels.sparse.rows.WARP_GATHER on)",
         "--no-fold": "run our inference BatchNorms apart from their convs "
                      "(kernels.sparse.modules.FOLD_BATCHNORM = False)",
         "--no-plan": "build each of our kernel maps when a conv first asks for it, not all of the "
@@ -110,8 +119,8 @@ def main():
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
     tun3d_module.BUILD_MAPS_FIRST = not args.no_plan
-    if args.warp_gather:
-        sparse_rows.WARP_GATHER[device.type] = True
+    if args.warp_gather is not None:
+        sparse_functional.WARP_GATHER_LAYOUTS[device.type] = args.warp_gather
     if args.padded_max_elements is not None:
         sparse_functional.PADDED_MAX_ELEMENTS[device.type] = (args.padded_max_elements,) * 2
     if args.gather_min_fill is not None:
@@ -127,8 +136,8 @@ def main():
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
           f"(training fp32, training 16-bit, inference) in blocks of "
           f"{sparse_functional._GATHER_BLOCK_ELEMENTS.get(device.type)} elements; tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
-          f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers: "
-          f"{sparse_rows.WARP_GATHER.get(device.type, False)}; maps built first: "
+          f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers in layouts "
+          f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one

@@ -25,9 +25,8 @@ def _gathers(feats: torch.Tensor, table: torch.Tensor, block_rows: int, word_typ
     n, k = table.shape
     saved = rows._WORDS
     rows._WORDS = word_types
-    rows.WARP_GATHER[feats.device.type] = warp
     try:
-        source = rows.source(feats)
+        source = rows.source(feats, warp=warp)
         buf = feats.new_empty(min(block_rows, n) * k, feats.shape[1])
         for a in range(0, n, block_rows):
             b = min(n, a + block_rows)
@@ -44,7 +43,6 @@ def main(argv=None):
     p.add_argument("--dtypes", nargs="+", choices=("float32", "float16"), default=["float16", "float32"])
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args(argv)
-    warp_default = dict(rows.WARP_GATHER)
     for device in map(torch.device, args.devices):
         card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
         print(f"\n| {card} | voxels | C | dtype | MB gathered | Warp 64-bit | Warp 32-bit | "
@@ -72,7 +70,6 @@ def main(argv=None):
                           timed(copies, device, args.repeats)]
                     cells = " | ".join(f"{t:.2f} ({2 * gathered / t / 1e6:.0f})" for t in ms)
                     print(f"| | {n:,} | {c} | {str(dtype)[6:]} | {gathered / 1e6:.0f} | {cells} |")
-    rows.WARP_GATHER.update(warp_default)
 
 
 if __name__ == "__main__":

@@ -664,13 +664,12 @@ def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, chan
     # words (fp32 x4, fp16 x8, bf16 x4) or 32-bit ones (fp32 x5, fp16 x6); rows that are not whole
     # 32-bit words (odd fp16, fp64) take the torch way
     from kernels.sparse import rows
-    monkeypatch.setitem(rows.WARP_GATHER, device.type, True)
     gen = torch.Generator().manual_seed(channels)
     src = torch.randn(40, channels, generator=gen).to(device, dtype)
     index = torch.randint(0, 41, (300,), generator=gen, dtype=torch.int32).to(device)
     in_place = dtype != torch.float64 and channels * src.element_size() % 4 == 0
     for fill in (0.0, -torch.inf):
-        source = rows.source(src, fill)
+        source = rows.source(src, fill, warp=True)
         assert (source is src) == in_place
         ref = torch.cat([src, torch.full((1, channels), fill, dtype=dtype, device=device)])[index.long()]
         assert torch.equal(rows.gather_rows(source, 40, index, fill), ref)
@@ -681,18 +680,25 @@ def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, chan
 @pytest.mark.parametrize("layout", ["padded", "gather"])
 def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch, layout):
     # a strided conv, a submanifold conv and a max pool through the padded / gather layouts give
-    # the same outputs whether their gathers run the Warp kernel or index_select
-    from kernels.sparse import rows
+    # the same outputs, and the convs the same gradients, whether their gathers run the Warp
+    # kernel or index_select
     monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (1 << 30, 1 << 30))
     monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0,) * 3 if layout == "gather" else (None,) * 3)
     feats, coords = random_sparse(device, 4, dtype=torch.float32, seed=9)
     down, sub = sp.Conv3d(4, 6, 3, stride=2).to(device), sp.Conv3d(6, 6, 3).to(device)
+    params = [*down.parameters(), *sub.parameters()]
     outs = []
-    for warp_gather in (False, True):
-        monkeypatch.setitem(rows.WARP_GATHER, device.type, warp_gather)
+    for warp_layouts in ((), ("padded", "gather")):
+        monkeypatch.setitem(spf.WARP_GATHER_LAYOUTS, device.type, warp_layouts)
+        f = feats.clone().requires_grad_(True)
+        y = sub(down(sp.SparseTensor(f, coords)))
+        (y.feats * torch.arange(1.0, 7.0, device=device)).sum().backward()
         with torch.no_grad():
-            y = sub(down(sp.SparseTensor(feats, coords)))
-            outs.append((y.feats, sp.max_pool(y, 2, 2).feats))
+            pooled = sp.max_pool(y, 2, 2).feats
+        outs.append([y.feats.detach(), pooled, f.grad] + [p.grad for p in params])
+        for p in params:
+            p.grad = None
+    assert outs[0][2].abs().sum() > 0
     for a, b in zip(*outs):
         assert torch.equal(a, b)
 
@@ -701,13 +707,12 @@ def test_max_pool_gradient_with_the_row_gather_kernel(device, monkeypatch):
     # a padded max pool in training gathers outside any conv's autograd Function: with the Warp
     # row gather switched on, its gradient still reaches the input (the kernel has no adjoint, so
     # such a gather takes index_select) and equals the one without the kernel
-    from kernels.sparse import rows
     monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (1 << 30, 1 << 30))
     feats, coords = random_sparse(device, 4, dtype=torch.float32, seed=10)
     x = sp.SparseTensor(feats, coords)
     grads = []
-    for warp_gather in (False, True):
-        monkeypatch.setitem(rows.WARP_GATHER, device.type, warp_gather)
+    for warp_layouts in ((), ("padded",)):
+        monkeypatch.setitem(spf.WARP_GATHER_LAYOUTS, device.type, warp_layouts)
         f = feats.clone().requires_grad_(True)
         y = sp.max_pool(x.replace(f), 2, 2)
         (y.feats * torch.arange(1.0, 5.0, device=device)).sum().backward()

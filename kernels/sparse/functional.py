@@ -76,8 +76,22 @@ GATHER_MIN_FILL = {"cpu": (None, None, 0.8), "cuda": (0.5, 0.3, None)}
 TILE_MIN_FILL = {"cuda": None, "cpu": None}
 
 # elements (rows x K x C_in) of one gathered block of the gather layout, per device type: on CPU a
-# few MiB, so the block stays in cache between its gather and its GEMM; on CUDA few launches
-_GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 25}
+# few MiB, so the block stays in cache between its gather and its GEMM; on CUDA few launches:
+# H200, 2026-12-20, `scannet` batch-8 training step (``bench.model_speed --gather-block-elements
+# N``), 2^27 against 2^25: fp16 188.4 vs 197.2 ms, and with the Warp row gathers (below) 151.0 /
+# 143.0 ms; fp32 with those 227.6 vs 238.9 ms; peak 2307 vs 2184 MiB (fp16), 4014 vs 3768 (fp32)
+_GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 27}
+
+# per device type, the layouts whose row gathers run the Warp kernel (``kernels.sparse.rows``)
+# instead of ``index_select`` on a copy of the source with its fill row. CUDA: the gather layout's
+# (CUDA training's large gathers, bound by the device): on an H200 (2026-12-20, ``bench.row_gather``)
+# the kernel's 64-bit words gathered a 1M-voxel map's rows 1.6-3.4x faster than index_select
+# (e.g. 64 fp16 channels 4.96 vs 16.89 ms), and with 2^27-element blocks the `scannet` batch-8 fp16
+# step took 151.0 / 143.0 ms with it against 188.4 without. Not the padded layout's (inference's
+# many small gathers, bound by the host, where a Warp launch costs more host time than
+# ``index_select``: the 32-bit kernel made the H200 predict 31.6 ms against 25.6). CPU: none
+# (Warp runs one thread, torch's index_select two).
+WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
 
 
 def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
@@ -207,7 +221,8 @@ def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch
 
 def _padded_gather(src: torch.Tensor, idx: torch.Tensor, miss: float = 0.0) -> torch.Tensor:
     """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (``miss`` for misses)."""
-    gathered = rows.gather_rows(rows.source(src, miss), src.shape[0], idx.reshape(-1), miss)
+    warp = "padded" in WARP_GATHER_LAYOUTS.get(src.device.type, ())
+    gathered = rows.gather_rows(rows.source(src, miss, warp), src.shape[0], idx.reshape(-1), miss)
     return gathered.view(idx.shape[0], idx.shape[1] * src.shape[1])
 
 
@@ -266,7 +281,7 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
     with gathered [b - a, K*C] the partners of rows a..b-1 in one reused buffer."""
     n, k = table.shape
     c = src.shape[1]
-    source = rows.source(src)
+    source = rows.source(src, warp="gather" in WARP_GATHER_LAYOUTS.get(src.device.type, ()))
     block_rows = max(1, _GATHER_BLOCK_ELEMENTS.get(src.device.type, 1 << 19) // (k * c))
     buf = src.new_empty(min(block_rows, n) * k, c)
     for a in range(0, n, block_rows):

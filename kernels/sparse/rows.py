@@ -1,13 +1,14 @@
 """Row gathers with a fill value for misses: the padded and gather layouts' one data movement.
 
 ``gather_rows(src, index, fill)`` is ``[src; fill row][index]``: row r of the result is
-``src[index[r]]``, or a row of ``fill`` where ``index[r] == len(src)`` (a kernel map's miss). Where
-:data:`WARP_GATHER` holds for the device, one Warp kernel copies the rows in 64-bit words (32-bit
-where a row is not a whole number of those) and writes the fill itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src
-(a launch and its bytes) per gather. The Warp kernel needs rows of whole 32-bit words of 16- or
-32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count) and a source whose
-gradient autograd does not record (a conv's gathers run inside its autograd Function; a max pool's
-in training do not); other gathers (fp64 among them) take the other way.
+``src[index[r]]``, or a row of ``fill`` where ``index[r] == len(src)`` (a kernel map's miss). With
+``source(src, fill, warp=True)`` one Warp kernel copies the rows in 64-bit words (32-bit where a
+row is not a whole number of those) and writes the fill itself; else ``index_select`` reads src
+with a fill row appended, which costs a copy of src (a launch and its bytes) per source. The Warp
+kernel needs rows of whole 32-bit words of 16- or 32-bit floats (every fp32 row; fp16 / bf16 rows
+of an even channel count) and a source whose gradient autograd does not record (a conv's gathers
+run inside its autograd Function; a max pool's in training do not); other gathers (fp64 among
+them) take the other way. Which layouts ask for the kernel is ``functional.WARP_GATHER_LAYOUTS``.
 """
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # a variable of the enclosing factory)
@@ -20,11 +21,6 @@ from ..runtime import launch
 
 wp.set_module_options({"enable_backward": False})  # copies: no adjoints to compile
 
-# per device type: whether gathers run the Warp kernel. Off on CPU, where Warp runs one thread and
-# torch's index_select two. Off on CUDA too: it saves the copy of src and a launch per gather, but on
-# an H200 (2026-12-20, bench/README.md) the kernel's 42 gathers took 3.3 ms of a `scannet` predict's
-# device time and the predict ran 31.6 ms with it, 25.6 ms with index_select.
-WARP_GATHER = {"cuda": False, "cpu": False}
 
 
 # word types a row may be copied in, widest first: one word per thread
@@ -59,13 +55,13 @@ def _fill_word(dtype: torch.dtype, value: float, word: torch.dtype) -> int:
     return int(torch.full((per_word,), value, dtype=dtype).view(word).item())
 
 
-def source(src: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+def source(src: torch.Tensor, fill: float = 0.0, warp: bool = False) -> torch.Tensor:
     """What :func:`gather_rows` reads for ``src`` [n, C]: src itself where the Warp kernel gathers
-    (the device's :data:`WARP_GATHER`; 16- or 32-bit floats in rows of whole 32-bit words; no
-    gradient for autograd to record, which the kernel has not), else src with a row of ``fill``
-    appended (the row misses index). Made once, it serves every gather from src (e.g. one per
-    block of output rows)."""
-    if (WARP_GATHER.get(src.device.type, False)
+    (``warp`` asked for it; 16- or 32-bit floats in rows of whole 32-bit words; no gradient for
+    autograd to record, which the kernel has not), else src with a row of ``fill`` appended (the
+    row misses index). Made once, it serves every gather from src (e.g. one per block of output
+    rows)."""
+    if (warp
             and not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
             and src.element_size() <= 4 and src.shape[1] * src.element_size() % 4 == 0):
         return src
