@@ -677,6 +677,21 @@ def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, chan
         assert rows.gather_rows(source, 40, index, fill, out=out) is out and torch.equal(out, ref)
 
 
+def test_gather_rows_kernel_on_unaligned_rows(device):
+    # a source whose data is 32- but not 64-bit aligned is copied in 32-bit words, one only 16-bit
+    # aligned takes the torch way; both give index_select's rows
+    from kernels.sparse import rows
+    gen = torch.Generator().manual_seed(1)
+    base = torch.randn(41 * 8, generator=gen).to(device, torch.float16)
+    index = torch.randint(0, 41, (200,), generator=gen, dtype=torch.int32).to(device)
+    for start, in_place in ((2, True), (1, False)):
+        src = base[start:start + 40 * 8].view(40, 8)
+        source = rows.source(src, warp=True)
+        assert (source is src) == in_place
+        ref = torch.cat([src, src.new_zeros(1, 8)])[index.long()]
+        assert torch.equal(rows.gather_rows(source, 40, index), ref)
+
+
 @pytest.mark.parametrize("layout", ["padded", "gather"])
 def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch, layout):
     # a strided conv, a submanifold conv and a max pool through the padded / gather layouts give

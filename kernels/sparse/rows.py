@@ -21,8 +21,6 @@ from ..runtime import launch
 
 wp.set_module_options({"enable_backward": False})  # copies: no adjoints to compile
 
-
-
 # word types a row may be copied in, widest first: one word per thread
 _WORDS = ((torch.int64, wp.int64), (torch.int32, wp.int32))
 
@@ -40,6 +38,14 @@ def _gather_kernel(word):
             value = src[i, w]
         out[r, w] = value
     return gather_words
+
+
+def _word(row_bytes: int, *addresses: int) -> tuple:
+    """The widest of :data:`_WORDS` that divides a row and aligns with every address."""
+    for word in _WORDS:
+        if all(v % word[0].itemsize == 0 for v in (row_bytes, *addresses)):
+            return word
+    raise ValueError(f"rows of {row_bytes} bytes at addresses {addresses} are not 32-bit aligned")
 
 
 @functools.lru_cache(maxsize=64)
@@ -63,7 +69,8 @@ def source(src: torch.Tensor, fill: float = 0.0, warp: bool = False) -> torch.Te
     rows)."""
     if (warp
             and not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
-            and src.element_size() <= 4 and src.shape[1] * src.element_size() % 4 == 0):
+            and src.element_size() <= 4 and src.shape[1] * src.element_size() % 4 == 0
+            and src.data_ptr() % 4 == 0):
         return src
     return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, fill)])
 
@@ -71,13 +78,14 @@ def source(src: torch.Tensor, fill: float = 0.0, warp: bool = False) -> torch.Te
 def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill: float = 0.0,
                 out: torch.Tensor | None = None) -> torch.Tensor:
     """Rows ``index`` (int32 [R], ``n_src`` for a miss) of ``src_source`` (:func:`source` of an
-    [n_src, C] tensor, made with the same ``fill``) -> [R, C] (into ``out`` if given)."""
+    [n_src, C] tensor, made with the same ``fill``) -> [R, C] (into ``out``, 32-bit aligned like
+    every tensor torch allocates, if given)."""
     if src_source.shape[0] != n_src:  # the fill row is appended: torch gathers
         return torch.index_select(src_source, 0, index, out=out)
     if out is None:
         out = src_source.new_empty(index.shape[0], src_source.shape[1])
-    row_bytes = src_source.shape[1] * src_source.element_size()
-    word, wp_word = next(w for w in _WORDS if row_bytes % w[0].itemsize == 0)
+    word, wp_word = _word(src_source.shape[1] * src_source.element_size(), src_source.data_ptr(),
+                          out.data_ptr())
     words_in, words_out = src_source.view(word), out.view(word)
     launch(_gather_kernel(wp_word), (index.shape[0], words_in.shape[1]),
            [words_in, index, _fill_word(src_source.dtype, fill, word), words_out], src_source.device)
