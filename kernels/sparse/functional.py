@@ -5,13 +5,14 @@ size and device, see :func:`_layout`): on the pair lists, for each group of offs
 ``index_select`` of the source rows, one ``mm`` per offset into a shared buffer, one
 ``index_add_`` into the destination, the identity offset (centre tap of a submanifold conv) as a
 plain GEMM; on the padded [M, K] neighbour table, one gather and one GEMM over all offsets
-(im2col for a conv, its adjoint for a transposed conv); or the gather layout (CPU inference by
-default): blocks of output rows, each one gather of its K partners per row (the output side's
-table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into the output
-rows, no scatter (its backward: a weight-gradient GEMM per block, and for a submanifold
-map the mirrored forward). The padded and gather layouts' gathers are
-:func:`kernels.sparse.rows.gather_rows`. The opt-in tile layout is :mod:`kernels.sparse.tile_conv`. In
-inference the bias is added inside the GEMM where the layout allows. Everything runs on the feats'
+(im2col for a conv, its adjoint for a transposed conv); or the gather layout (CPU inference and
+CUDA training by default): blocks of output rows, each one gather of its K partners per row (the
+output side's table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into
+the output rows, no scatter (its backward on a submanifold map: the output gradient gathered the
+same way once, for the mirrored forward and a weight-gradient GEMM per block). The padded and
+gather layouts' gathers are :func:`kernels.sparse.rows.gather_rows`. The opt-in tile layout is
+:mod:`kernels.sparse.tile_conv`. In inference the bias is added inside the GEMM where the layout
+allows. Everything runs on the feats'
 device in the feats' dtype (under autocast: autocast's dtype), with fp32 accumulation inside each
 ``mm`` and, for 16-bit feats, fp32 scatters (:func:`~kernels.sparse.tensor.sum_dtype`). Weights are
 ``[K, C_in, C_out]`` with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
@@ -51,10 +52,11 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # table (pairs / (K * outputs)), i.e. when at most 1 - fill of its GEMM FLOPs multiply padding
 # zeros. On CPU inference it then beats the pair path (no scatter, one GEMM over K*C per block:
 # the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair
-# path wins. Its backward runs the same blocks: the weight gradient one GEMM per block, the input
-# gradient of a submanifold conv the forward with the kernel mirrored (other maps: the pair
-# path's). It moves about 2 / fill times the gathered rows' bytes against ~4x on the pair path,
-# with no atomics. CUDA training (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8
+# path wins. Its backward on a submanifold map gathers the output gradient through the same table
+# once, for the input gradient (the forward with the kernel mirrored) and the weight gradient (one
+# GEMM per block with feats' own rows); other maps: the pair path's input gradient and a second
+# gather of feats. It moves about 1 / fill times the gathered rows' bytes per pass (two passes
+# in a training step), against ~4x per pass on the pair path, with no atomics. CUDA training (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8
 # --gather-min-fill F``): in fp32 from fill 0.5, the step took 226.9 ms from fill 0.5, 260.2 from
 # 0.3 and 256.2 without it (peak 3768 vs 4177 MiB; `synthetic_small` batch 16: 86.4 vs 87.1 ms);
 # in fp16, whose GEMMs run on tensor cores so that the zeros cost less, from fill 0.3 (the
@@ -303,21 +305,40 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     return out
 
 
-def _gather_input_grad(grad_out: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    """A submanifold map is its own transpose with offset k mirrored to K-1-k (``i = o + off_k``
-    iff ``o = i + off_{K-1-k}``): the forward with the kernel mirrored and transposed. Other maps
-    run the pair path's input gradient."""
-    if not kernel_map.mirrored:
-        return _pairs_forward(grad_out, w, kernel_map, transpose=True)
-    return _gather_mm(grad_out, w.flip(0).transpose(1, 2), kernel_map)
-
-
 def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
     """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out]."""
     grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
         grad_w.addmm_(gathered.t(), grad_out[a:b])
     return grad_w.view(w.shape)
+
+
+def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool, want_weight: bool):
+    """The gather layout's (input gradient or None, weight gradient or None).
+
+    A submanifold map is its own transpose with offset k mirrored to K-1-k (``i = o + off_k`` iff
+    ``o = i + off_{K-1-k}``), so one pass over blocks of ``G[i, j] = grad_out[table[i, j]]`` (the
+    output gradient gathered through the map's own table) gives both: ``grad_in[i] = sum_j G[i, j]
+    @ W[K-1-j].T`` (the forward with the kernel mirrored and transposed) and ``grad_W[K-1-j] =
+    sum_i feats[i].T @ G[i, j]``, which reads feats' own rows, no gather of them. Other maps: the
+    pair path's input gradient and :func:`_gather_weight_grad`."""
+    if not kernel_map.mirrored:
+        return (_pairs_forward(grad_out, w, kernel_map, transpose=True) if want_input else None,
+                _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
+    k, c_in, c_out = w.shape
+    w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
+    grad_in = grad_out.new_empty(kernel_map.n_in, c_in) if want_input else None
+    # [(K-1-k, C_out), C_in]: the transpose of feats.T @ G, whose tall shape ran ~1.6x slower on CPU
+    grad_w_t = w.new_zeros(k * c_out, c_in) if want_weight else None
+    for a, b, gathered in _gather_blocks(grad_out, kernel_map.out_table):
+        if want_input:
+            torch.mm(gathered, w_mirrored, out=grad_in[a:b])
+        if want_weight:
+            grad_w_t.addmm_(gathered.t(), feats[a:b])
+    grad_w = None
+    if grad_w_t is not None:
+        grad_w = grad_w_t.view(k, c_out, c_in).flip(0).transpose(1, 2).contiguous()
+    return grad_in, grad_w
 
 
 def _tile_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
@@ -343,7 +364,7 @@ _LAYOUT_FUNCTIONS = {
     "pairs": (lambda feats, w, m, bias, relu: _relu_if(_pairs_forward(feats, w, m, False, bias), relu),
               _pairs_backward),
     "padded": (_padded_forward, _separate_backward(_padded_input_grad, _padded_weight_grad)),
-    "gather": (_gather_mm, _separate_backward(_gather_input_grad, _gather_weight_grad)),
+    "gather": (_gather_mm, _gather_backward),
     "tile": (lambda feats, w, m, bias, relu: _relu_if(
         _add_bias(_tile_conv(feats, w, m, forward=True), bias), relu),
              _separate_backward(lambda grad_out, w, m: _tile_conv(grad_out, w, m, forward=False),
