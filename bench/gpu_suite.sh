@@ -11,8 +11,8 @@
 #             lines where predict waits
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8 in fp32 and fp16, the fp16 one also
-#             with the earlier gather layout: 2^25-element blocks, index_select; synthetic_small
-#             batch 16)
+#             with the earlier gather layout: 2^25-element blocks, index_select; ours alone in
+#             bf16, the training loop's dtype; synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
 [ ${#groups[@]} -gt 0 ] || { sed -n 2,15p "$0"; exit 2; }
@@ -62,6 +62,7 @@ for group in "${groups[@]}"; do
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
+      run 120 train $speed --config scannet --repeats 3 --batch 8 --amp bf16
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
   esac
 done

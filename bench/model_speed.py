@@ -165,13 +165,16 @@ def main():
     ours_fwd = timed(fwd, device, args.repeats)
 
     peer = None
-    try:
-        from bench.spconv_peer import SpconvTR3D, to_spconv
-        from spconv import constants as spconv_constants
-        spconv_constants.SPCONV_ALLOW_TF32 = args.tf32  # read by spconv's ops at each call
-        peer = SpconvTR3D(n_classes=len(model.config.classes)).to(device).eval()
-    except ImportError as err:
-        print(f"note: spconv peer skipped ({err})")
+    if args.amp == "bf16":
+        print("note: spconv peer skipped (spconv 2.3 has no bf16 kernels; --amp fp16 runs both)")
+    else:
+        try:
+            from bench.spconv_peer import SpconvTR3D, to_spconv
+            from spconv import constants as spconv_constants
+            spconv_constants.SPCONV_ALLOW_TF32 = args.tf32  # read by spconv's ops at each call
+            peer = SpconvTR3D(n_classes=len(model.config.classes)).to(device).eval()
+        except ImportError as err:
+            print(f"note: spconv peer skipped ({err})")
     peer_fwd = None
     if peer is not None:
         # spconv's implicit GEMM finds no kernel for fp16 inputs with the fp32 weights autocast leaves
