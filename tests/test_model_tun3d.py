@@ -78,6 +78,29 @@ def test_forward_backward_reaches_every_parameter(scene, device):
     assert not missing, missing
 
 
+def test_training_on_the_gather_layout_matches_the_pair_path(scene, device, monkeypatch):
+    # CUDA trains on the gather layout (fp32 from fill 0.5, 16-bit from 0.3) with the Warp row
+    # gather and one gather of the output gradient for both gradients; forced here for every conv
+    # it takes (several blocks each), the loss and every gradient match the pair path's
+    import kernels.sparse.functional as spf
+    model = _tiny().to(device)
+    runs = []
+    for fill, warp in ((None, ()), (0.0, ("gather",))):
+        monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (fill, fill, None))
+        monkeypatch.setitem(spf.WARP_GATHER_LAYOUTS, device.type, warp)
+        monkeypatch.setitem(spf._GATHER_BLOCK_ELEMENTS, device.type, 4096)
+        monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (0, 0))
+        model.zero_grad(set_to_none=True)
+        torch.manual_seed(1)
+        loss = model([scene])["loss"]
+        loss.backward()
+        runs.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}))
+    (loss_pairs, grads_pairs), (loss_gather, grads_gather) = runs
+    torch.testing.assert_close(loss_gather, loss_pairs, rtol=1e-5, atol=0)
+    for name, grad in grads_pairs.items():
+        torch.testing.assert_close(grads_gather[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def _per_scene_losses(model, batch):
     """Slow reference of ``TUN3D.forward``: every scene assigned and reduced alone, then the
     batch normalisation by the total positive counts."""
