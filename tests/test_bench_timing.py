@@ -21,6 +21,31 @@ def test_print_profile_names_the_call_and_its_ops(capsys):
     assert "aten::mul" in out and "aten::sum" in out
 
 
+def test_print_profile_sums_named_ranges(capsys):
+    x = torch.arange(1000.0)
+
+    def twice():
+        for _ in range(2):
+            with torch.profiler.record_function("step doubling"):
+                (x * 2).sum()
+    print_profile(twice, "cpu", 3, "call", ranges="step ")
+    line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("step doubling:"))
+    assert line.endswith("in 2 calls per call") and float(line.split()[2]) > 0
+
+
+def test_row_gather_bench_prints_every_way(capsys):
+    """bench.row_gather: a row per size, channel count and dtype with the four ways' times; the
+    Warp kernel's word types are restored afterwards."""
+    from bench.row_gather import main
+    from kernels.sparse import rows
+    words = rows._WORDS
+    main(["--devices", "cpu", "--sizes", "2000", "--channels", "8", "--dtypes", "float16", "float32",
+          "--repeats", "1"])
+    assert rows._WORDS is words
+    table = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| |")]
+    assert len(table) == 2 and all(len(l.split("|")) == 11 for l in table)
+
+
 def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
     """bench.host_overhead: every step runs, ours and the way before, with a ratio (no timing
     assertion: speed is read from its printout; the large GEMM row is CUDA's only)."""
