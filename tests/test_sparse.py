@@ -230,6 +230,25 @@ def test_16bit_convs_sum_in_fp32(device, path, dtype, small, transposed, monkeyp
     assert torch.equal(y.feats[inner, 0].float().cpu(), torch.full((8,), 1 + 26 * small))
 
 
+@pytest.mark.parametrize("dtype,small", [(torch.float16, 2.0 ** -11), (torch.bfloat16, 2.0 ** -8)])
+def test_16bit_gather_layout_weight_gradient_sums_in_fp32(device, dtype, small, monkeypatch):
+    # the gather layout's weight gradient adds one block's product at a time: on a solid 4^3 block
+    # of unit 16-bit feats with one output gradient of 1 and 63 of `small` (half an ulp of 1), the
+    # centre offset's gradient is 1 + 63 * small; summed in 16 bits over one-row blocks it would
+    # stay 1
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0,) * 3)
+    monkeypatch.setitem(spf._GATHER_BLOCK_ELEMENTS, device.type, 1)  # one row a block
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    coords = torch.cat([torch.zeros(len(grid), 1, dtype=torch.long), grid], 1).to(torch.int32)
+    x = sp.SparseTensor(torch.ones(len(coords), 1, dtype=dtype, device=device), coords.to(device))
+    weight = torch.zeros(27, 1, 1, device=device, requires_grad=True)  # fp32, as a module's
+    y = sp.conv(x, weight, 3)
+    grad_out = torch.full((len(coords), 1), small, dtype=dtype, device=device)
+    grad_out[0] = 1.0
+    y.feats.backward(grad_out)
+    assert weight.grad[13, 0, 0].item() == 1 + 63 * small
+
+
 # ------------------------------------------------------------------ gradients
 
 def _gradcheck(fn, *inputs):

@@ -305,11 +305,20 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     return out
 
 
+def _add_product(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """``acc += a @ b``; into an fp32 ``acc``, a 16-bit product is rounded once and summed in fp32."""
+    if acc.dtype == a.dtype:
+        acc.addmm_(a, b)
+    else:
+        acc += a @ b
+
+
 def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
-    """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out]."""
-    grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2])
+    """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out], summed in
+    :func:`~kernels.sparse.tensor.sum_dtype`."""
+    grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2], dtype=sum_dtype(w.dtype))
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
-        grad_w.addmm_(gathered.t(), grad_out[a:b])
+        _add_product(grad_w, gathered.t(), grad_out[a:b])
     return grad_w.view(w.shape)
 
 
@@ -328,13 +337,14 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     k, c_in, c_out = w.shape
     w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
     grad_in = grad_out.new_empty(kernel_map.n_in, c_in) if want_input else None
-    # [(K-1-k, C_out), C_in]: the transpose of feats.T @ G, whose tall shape ran ~1.6x slower on CPU
-    grad_w_t = w.new_zeros(k * c_out, c_in) if want_weight else None
+    # [(K-1-k, C_out), C_in]: the transpose of feats.T @ G, whose tall shape ran ~1.6x slower on
+    # CPU; summed over the blocks in sum_dtype
+    grad_w_t = w.new_zeros(k * c_out, c_in, dtype=sum_dtype(w.dtype)) if want_weight else None
     for a, b, gathered in _gather_blocks(grad_out, kernel_map.out_table):
         if want_input:
             torch.mm(gathered, w_mirrored, out=grad_in[a:b])
         if want_weight:
-            grad_w_t.addmm_(gathered.t(), feats[a:b])
+            _add_product(grad_w_t, gathered.t(), feats[a:b])
     grad_w = None
     if grad_w_t is not None:
         grad_w = grad_w_t.view(k, c_out, c_in).flip(0).transpose(1, 2).contiguous()
