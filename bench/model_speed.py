@@ -135,8 +135,9 @@ def main():
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
           f"(training fp32, training 16-bit, inference) in blocks of "
-          f"{sparse_functional._GATHER_BLOCK_ELEMENTS.get(device.type)} elements; tile layout from fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; "
-          f"BatchNorm folded in inference: {sparse_modules.FOLD_BATCHNORM}; Warp row gathers in layouts "
+          f"{sparse_functional._GATHER_BLOCK_ELEMENTS.get(device.type)} elements; tile layout from "
+          f"fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; BatchNorm folded in inference: "
+          f"{sparse_modules.FOLD_BATCHNORM}; Warp row gathers in layouts "
           f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
