@@ -329,9 +329,10 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     ``o = i + off_{K-1-k}``), so one pass over blocks of ``G[i, j] = grad_out[table[i, j]]`` (the
     output gradient gathered through the map's own table) gives both: ``grad_in[i] = sum_j G[i, j]
     @ W[K-1-j].T`` (the forward with the kernel mirrored and transposed) and ``grad_W[K-1-j] =
-    sum_i feats[i].T @ G[i, j]``, which reads feats' own rows, no gather of them. Other maps: the
-    pair path's input gradient and :func:`_gather_weight_grad`."""
-    if not kernel_map.mirrored:
+    sum_i feats[i].T @ G[i, j]``, which reads feats' own rows, no gather of them. Other maps, and
+    a weight gradient alone (one gather either way: of feats, the narrower where C_in < C_out):
+    the pair path's input gradient and :func:`_gather_weight_grad`."""
+    if not kernel_map.mirrored or not want_input:
         return (_pairs_forward(grad_out, w, kernel_map, transpose=True) if want_input else None,
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
     k, c_in, c_out = w.shape
