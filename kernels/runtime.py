@@ -115,14 +115,15 @@ def _array_t():
     return array_t
 
 
-def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
+def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device, device_index: int | None):
     """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
     than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors.
     Built directly (data pointer, shape, byte strides, no gradient): the parameter is a scalar
     array of the tensor's dtype, the one case ``wp.from_torch`` would handle here. It holds no
-    reference to the tensor: the caller keeps the tensor alive while a launch uses it."""
-    if tensor.device.type != device.type or (device.index is not None
-                                             and tensor.device.index != device.index):
+    reference to the tensor: the caller keeps the tensor alive while a launch uses it.
+    ``device_index``: -1 for a CPU launch, else the CUDA device's index (None: any)."""
+    if not (tensor.is_cpu if device_index == -1
+            else tensor.is_cuda and device_index in (None, tensor.get_device())):
         name = "" if param is None else f" '{param[0]}'"
         raise ValueError(f"kernel {kernel.key}: argument{name} is on {tensor.device}, the launch on "
                          f"{device}")
@@ -136,7 +137,7 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device):
                         f"{tensor.dtype} tensor")
     itemsize = tensor.element_size()
     return _array_t()(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
-                      tuple(st * itemsize for st in tensor.stride()))
+                      tuple([st * itemsize for st in tensor.stride()]))
 
 
 def _stream_for(device: torch.device):
@@ -182,7 +183,8 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
     dims = [dim] if isinstance(dim, int) else list(dim)
     if 0 in dims:
         return  # nothing to run (wp.launch returns without a launch, or a command, here)
-    args = [_descriptor(kernel, param, a, device) if isinstance(a, torch.Tensor) else a
+    device_index = -1 if device.type == "cpu" else device.index
+    args = [_descriptor(kernel, param, a, device, device_index) if isinstance(a, torch.Tensor) else a
             for param, a in zip(params, inputs)]
     cache = getattr(_recorded, "launches", None)
     if cache is None:

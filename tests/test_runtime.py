@@ -84,6 +84,8 @@ def test_launch_checks_tensor_dtype_and_ndim_against_the_kernel():
         runtime.launch(_greedy_walk, n, [removed, first_word, group_end, removed, kept], "cpu")
     with pytest.raises(TypeError, match="takes 5 arguments, got 4"):
         runtime.launch(_greedy_walk, n, [mask, first_word, group_end, removed], "cpu")
+    with pytest.raises(ValueError, match="argument 'kept' is on meta, the launch on cpu"):
+        runtime.launch(_greedy_walk, n, [mask, first_word, group_end, removed, kept.to("meta")], "cpu")
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="argument 'kept' is on cpu, the launch on cuda"):
             runtime.launch(_greedy_walk, n, [t.cuda() for t in (mask, first_word, group_end, removed)]
