@@ -12,10 +12,10 @@ the output rows, no scatter (its backward on a submanifold map: the output gradi
 same way once, for the mirrored forward and a weight-gradient GEMM per block). The padded and
 gather layouts' gathers are :func:`kernels.sparse.rows.gather_rows`. The opt-in tile layout is
 :mod:`kernels.sparse.tile_conv`. In inference the bias is added inside the GEMM where the layout
-allows. Everything runs on the feats'
-device in the feats' dtype (under autocast: autocast's dtype), with fp32 accumulation inside each
-``mm`` and, for 16-bit feats, fp32 scatters (:func:`~kernels.sparse.tensor.sum_dtype`). Weights are
-``[K, C_in, C_out]`` with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
+allows. Everything runs on the feats' device in the feats' dtype (under autocast: autocast's
+dtype), with fp32 accumulation inside each ``mm`` and, for 16-bit feats, fp32 scatters and
+weight-gradient sums (:func:`~kernels.sparse.tensor.sum_dtype`). Weights are ``[K, C_in, C_out]``
+with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
 """
 from __future__ import annotations
 
@@ -56,10 +56,10 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # once, for the input gradient (the forward with the kernel mirrored) and the weight gradient (one
 # GEMM per block with feats' own rows); other maps: the pair path's input gradient and a second
 # gather of feats. It moves about 1 / fill times the gathered rows' bytes per pass (two passes
-# in a training step), against ~4x per pass on the pair path, with no atomics. CUDA training (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8
-# --gather-min-fill F``): in fp32 from fill 0.5, the step took 226.9 ms from fill 0.5, 260.2 from
-# 0.3 and 256.2 without it (peak 3768 vs 4177 MiB; `synthetic_small` batch 16: 86.4 vs 87.1 ms);
-# in fp16, whose GEMMs run on tensor cores so that the zeros cost less, from fill 0.3 (the
+# in a training step), against ~4x per pass on the pair path, with no atomics. CUDA training
+# (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8 --gather-min-fill F``): in
+# fp32 from fill 0.5, the step took 226.9 ms from fill 0.5, 260.2 from 0.3 and 256.2 without it
+# (peak 3768 vs 4177 MiB; `synthetic_small` batch 16: 86.4 vs 87.1 ms); in fp16, whose GEMMs run on tensor cores so that the zeros cost less, from fill 0.3 (the
 # backbone's maps fill 0.44-0.49): 197.4 / 194.9 ms against 220.4 from fill 0.5. CUDA inference
 # keeps the padded layout (fill None). CPU training keeps the pair path, so it computes bit for
 # bit what it did (the overfit test's 200 steps at lr 1e-2 turn last-bit differences into a
@@ -221,10 +221,15 @@ def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch
 
 # ---- padded path (``KernelMap.padded``: [M, K] partner indices, misses -> a zero row)
 
+def _warp_gathers(layout: str, src: torch.Tensor) -> bool:
+    """Whether ``layout``'s row gathers from ``src`` ask for the Warp kernel (:data:`WARP_GATHER_LAYOUTS`)."""
+    return layout in WARP_GATHER_LAYOUTS.get(src.device.type, ())
+
+
 def _padded_gather(src: torch.Tensor, idx: torch.Tensor, miss: float = 0.0) -> torch.Tensor:
     """src [n, C] -> [M, K*C]: row m holds src[idx[m, k]] for each k (``miss`` for misses)."""
-    warp = "padded" in WARP_GATHER_LAYOUTS.get(src.device.type, ())
-    gathered = rows.gather_rows(rows.source(src, miss, warp), src.shape[0], idx.reshape(-1), miss)
+    gathered = rows.gather_rows(rows.source(src, miss, _warp_gathers("padded", src)), src.shape[0],
+                                idx.reshape(-1), miss)
     return gathered.view(idx.shape[0], idx.shape[1] * src.shape[1])
 
 
@@ -283,7 +288,7 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
     with gathered [b - a, K*C] the partners of rows a..b-1 in one reused buffer."""
     n, k = table.shape
     c = src.shape[1]
-    source = rows.source(src, warp="gather" in WARP_GATHER_LAYOUTS.get(src.device.type, ()))
+    source = rows.source(src, warp=_warp_gathers("gather", src))
     block_rows = max(1, _GATHER_BLOCK_ELEMENTS.get(src.device.type, 1 << 19) // (k * c))
     buf = src.new_empty(min(block_rows, n) * k, c)
     for a in range(0, n, block_rows):
@@ -337,13 +342,12 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
     k, c_in, c_out = w.shape
     w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
-    grad_in = grad_out.new_empty(kernel_map.n_in, c_in) if want_input else None
+    grad_in = grad_out.new_empty(kernel_map.n_in, c_in)
     # [(K-1-k, C_out), C_in]: the transpose of feats.T @ G, whose tall shape ran ~1.6x slower on
     # CPU; summed over the blocks in sum_dtype
     grad_w_t = w.new_zeros(k * c_out, c_in, dtype=sum_dtype(w.dtype)) if want_weight else None
     for a, b, gathered in _gather_blocks(grad_out, kernel_map.out_table):
-        if want_input:
-            torch.mm(gathered, w_mirrored, out=grad_in[a:b])
+        torch.mm(gathered, w_mirrored, out=grad_in[a:b])
         if want_weight:
             _add_product(grad_w_t, gathered.t(), feats[a:b])
     grad_w = None
