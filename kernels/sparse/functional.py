@@ -59,8 +59,9 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # in a training step), against ~4x per pass on the pair path, with no atomics. CUDA training
 # (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8 --gather-min-fill F``): in
 # fp32 from fill 0.5, the step took 226.9 ms from fill 0.5, 260.2 from 0.3 and 256.2 without it
-# (peak 3768 vs 4177 MiB; `synthetic_small` batch 16: 86.4 vs 87.1 ms); in fp16, whose GEMMs run on tensor cores so that the zeros cost less, from fill 0.3 (the
-# backbone's maps fill 0.44-0.49): 197.4 / 194.9 ms against 220.4 from fill 0.5. CUDA inference
+# (peak 3768 vs 4177 MiB; `synthetic_small` batch 16: 86.4 vs 87.1 ms); in fp16, whose GEMMs
+# run on tensor cores so that the zeros cost less, from fill 0.3 (the backbone's maps fill
+# 0.44-0.49): 197.4 / 194.9 ms against 220.4 from fill 0.5. CUDA inference
 # keeps the padded layout (fill None). CPU training keeps the pair path, so it computes bit for
 # bit what it did (the overfit test's 200 steps at lr 1e-2 turn last-bit differences into a
 # different wall solution).
