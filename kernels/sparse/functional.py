@@ -344,8 +344,8 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     k, c_in, c_out = w.shape
     w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
     grad_in = grad_out.new_empty(kernel_map.n_in, c_in)
-    # [(K-1-k, C_out), C_in]: the transpose of feats.T @ G, whose tall shape ran ~1.6x slower on
-    # CPU; summed over the blocks in sum_dtype
+    # [(K-1-k, C_out), C_in]: the transpose of feats.T @ G, whose wide [C_in, K*C_out] output timed
+    # slower on CPU; summed over the blocks in sum_dtype
     grad_w_t = w.new_zeros(k * c_out, c_in, dtype=sum_dtype(w.dtype)) if want_weight else None
     for a, b, gathered in _gather_blocks(grad_out, kernel_map.out_table):
         torch.mm(gathered, w_mirrored, out=grad_in[a:b])
