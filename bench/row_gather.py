@@ -43,6 +43,8 @@ def main(argv=None):
     p.add_argument("--dtypes", nargs="+", choices=("float32", "float16"), default=["float16", "float32"])
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args(argv)
+    if "cuda" in args.devices and not torch.cuda.is_available():
+        p.error("--devices cuda: no CUDA device here")
     for device in map(torch.device, args.devices):
         card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
         print(f"\n| {card} | voxels | C | dtype | MB gathered | Warp 64-bit | Warp 32-bit | "
