@@ -5,19 +5,46 @@ does (``functional._GATHER_BLOCK_ELEMENTS`` on the device), per dtype and channe
     python -m bench.row_gather [--devices cuda] [--sizes 1e5 1e6] [--channels 64 128] [--repeats 5]
 
 Columns (best of ``--repeats``, ms, and GB/s of gathered bytes written plus read): the Warp kernel
-in 64-bit and in 32-bit words, and the peers ``index_select`` on the feats with a fill row appended
-(the library's other way, the ``cat`` included) and a contiguous ``copy_`` of the same bytes (what
-the memory system gives without the indexing).
+in 64-bit and in 32-bit words, and the peers: the same 64-bit copy launched in 2D (thread (row,
+word), as the library launched it until 2026-12-20: Warp unravels the index with 64-bit
+divisions), ``index_select`` on the feats with a fill row appended (the library's other way, the
+``cat`` included) and a contiguous ``copy_`` of the same bytes (what the memory system gives
+without the indexing).
 """
 from __future__ import annotations
 
 import argparse
 
 import torch
+import warp as wp
 
 import kernels.sparse as sp
 from bench.sparse_conv import shell_cloud, timed
+from kernels.runtime import launch
 from kernels.sparse import functional, rows
+
+
+@wp.kernel(module="unique", module_options={"enable_backward": False})
+def _gather_2d(src: wp.array2d(dtype=wp.int64), index: wp.array(dtype=wp.int32), fill: wp.int64,
+               out: wp.array2d(dtype=wp.int64)):
+    """The peer: thread (r, w) of a 2D launch copies word w of row r."""
+    r, w = wp.tid()
+    i = index[r]
+    value = fill
+    if i < src.shape[0]:
+        value = src[i, w]
+    out[r, w] = value
+
+
+def _gathers_2d(feats: torch.Tensor, table: torch.Tensor, block_rows: int):
+    """:func:`_gathers` in 64-bit words with the 2D-launched peer kernel."""
+    n, k = table.shape
+    words = feats.view(torch.int64)
+    buf = words.new_empty(min(block_rows, n) * k, words.shape[1])
+    for a in range(0, n, block_rows):
+        b = min(n, a + block_rows)
+        launch(_gather_2d, ((b - a) * k, words.shape[1]), [words, table[a:b].reshape(-1), 0,
+               buf[: (b - a) * k]], feats.device)
 
 
 def _gathers(feats: torch.Tensor, table: torch.Tensor, block_rows: int, word_types, warp: bool):
@@ -68,6 +95,7 @@ def main(argv=None):
                             dst_copy[:m].copy_(src_copy[:m])
                     ms = [timed(lambda: _gathers(feats, table, block_rows, rows._WORDS, True), device, args.repeats),
                           timed(lambda: _gathers(feats, table, block_rows, rows._WORDS[1:], True), device, args.repeats),
+                          timed(lambda: _gathers_2d(feats, table, block_rows), device, args.repeats),
                           timed(lambda: _gathers(feats, table, block_rows, rows._WORDS, False), device, args.repeats),
                           timed(copies, device, args.repeats)]
                     cells = " | ".join(f"{t:.2f} ({2 * gathered / t / 1e6:.0f})" for t in ms)

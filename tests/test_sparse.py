@@ -694,6 +694,10 @@ def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, chan
         assert torch.equal(rows.gather_rows(source, 40, index, fill), ref)
         out = torch.empty(300, channels, dtype=dtype, device=device)
         assert rows.gather_rows(source, 40, index, fill, out=out) is out and torch.equal(out, ref)
+    # a gather of more threads than one launch takes runs as several launches of whole rows
+    monkeypatch.setattr(rows, "_MAX_LAUNCH_THREADS", 7 * max(1, channels // 2))
+    assert torch.equal(rows.gather_rows(rows.source(src, warp=True), 40, index),
+                       torch.cat([src, src.new_zeros(1, channels)])[index.long()])
 
 
 def test_gather_rows_kernel_on_unaligned_rows(device):

@@ -26,18 +26,27 @@ _WORDS = ((torch.int64, wp.int64), (torch.int32, wp.int32))
 
 
 @functools.cache
-def _gather_kernel(word):
-    """The row gather copying ``word``s (a Warp int type): thread (r, w) writes word w of row r."""
+def _gather_kernel(word, row_words: int):
+    """The row gather copying rows of ``row_words`` ``word``s (a Warp int type), one word per
+    thread: thread t writes word ``t % row_words`` of row ``t // row_words``. A 1D launch with the
+    row length a constant: Warp unravels a 2D launch's thread index with 64-bit divisions, whose
+    arithmetic bounded the copy."""
     @wp.kernel(module="unique")
     def gather_words(src: wp.array2d(dtype=word), index: wp.array(dtype=wp.int32), fill: word,
                      out: wp.array2d(dtype=word)):
-        r, w = wp.tid()
+        t = wp.tid()
+        r = t // row_words
+        w = t - r * row_words
         i = index[r]
         value = fill
         if i < src.shape[0]:
             value = src[i, w]
         out[r, w] = value
     return gather_words
+
+
+# threads per launch at most: the thread index wp.tid() gives is a 32-bit int
+_MAX_LAUNCH_THREADS = 1 << 30
 
 
 def _word(row_bytes: int, *addresses: int) -> tuple:
@@ -87,6 +96,11 @@ def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill:
     word, wp_word = _word(src_source.shape[1] * src_source.element_size(), src_source.data_ptr(),
                           out.data_ptr())
     words_in, words_out = src_source.view(word), out.view(word)
-    launch(_gather_kernel(wp_word), (index.shape[0], words_in.shape[1]),
-           [words_in, index, _fill_word(src_source.dtype, fill, word), words_out], src_source.device)
+    row_words = words_in.shape[1]
+    kernel, fill_word = _gather_kernel(wp_word, row_words), _fill_word(src_source.dtype, fill, word)
+    step = max(1, _MAX_LAUNCH_THREADS // row_words)
+    for a in range(0, index.shape[0], step):
+        b = min(index.shape[0], a + step)
+        launch(kernel, (b - a) * row_words, [words_in, index[a:b], fill_word, words_out[a:b]],
+               src_source.device)
     return out
