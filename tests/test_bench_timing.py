@@ -34,7 +34,7 @@ def test_print_profile_sums_named_ranges(capsys):
 
 
 def test_row_gather_bench_prints_every_way(capsys):
-    """bench.row_gather: a row per size, channel count and dtype with the four ways' times; the
+    """bench.row_gather: a row per size, channel count and dtype with the five ways' times; the
     Warp kernel's word types are restored afterwards."""
     from bench.row_gather import main
     from kernels.sparse import rows
@@ -43,7 +43,7 @@ def test_row_gather_bench_prints_every_way(capsys):
           "--repeats", "1"])
     assert rows._WORDS is words
     table = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| |")]
-    assert len(table) == 2 and all(len(l.split("|")) == 11 for l in table)
+    assert len(table) == 2 and all(len(l.split("|")) == 12 for l in table)
 
 
 def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
