@@ -4,7 +4,8 @@
 
 Prints the parameter count and a table of median wall times (ms) per stage: voxelize (collate),
 maps (every kernel map and coordinate set of the forward, built from the last forward's plan),
-backbone, neck, heads (detection + layout), decoding (NMS), and the whole ``predict_batch``.
+backbone, neck, heads (detection + layout), decoding (NMS), and the whole ``predict_batch``, with
+its page faults (fresh memory the OS maps in; `--retain-freed-memory` keeps freed memory instead).
 The scene is a synthetic room (``tun3d.data.synthetic.generate_scene``, 1 cm point spacing).
 No peer runs here: the spconv peer (``bench/spconv_peer.py``) needs spconv, staged on the GPU box.
 """
@@ -12,12 +13,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import resource
 import statistics
 import time
 
 import torch
 
 from bench.timing import AMP_DTYPES, autocast, print_profile
+from kernels.runtime import retain_freed_memory
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
 from tun3d.model import tun3d as tun3d_module
@@ -99,6 +102,10 @@ def main(argv=None):
     parser.add_argument("--amp", choices=tuple(AMP_DTYPES), default=None,
                         help="run every predict under torch.autocast in this dtype (the counts of "
                              "--ops and --host-profile too)")
+    parser.add_argument("--retain-freed-memory", action="store_true",
+                        help="have glibc keep the memory freed tensors leave for the next ones "
+                             "(kernels.runtime.retain_freed_memory, as eval.run does on CPU): "
+                             "no page faults after the first predicts")
     parser.add_argument("--no-plan", action="store_true",
                         help="build each kernel map when a conv first asks for it "
                              "(tun3d.model.tun3d.BUILD_MAPS_FIRST off; e.g. with --ops: where the "
@@ -109,6 +116,8 @@ def main(argv=None):
     if args.train_layouts and not args.convs:
         parser.error("--train-layouts needs --convs")
     device = torch.device(args.device)
+    if args.retain_freed_memory and not retain_freed_memory():
+        parser.error("--retain-freed-memory: this C library is not glibc")
     plan_before, tun3d_module.BUILD_MAPS_FIRST = tun3d_module.BUILD_MAPS_FIRST, not args.no_plan
     try:
         with _choices_as(args.choices_of, device.type), autocast(args.amp, device.type):
@@ -126,17 +135,18 @@ def _run(args, device):
           f"scene {scene['name']}: {len(scene['points']):,} points; device {device}; "
           f"torch threads {torch.get_num_threads()}")
 
-    rows, totals = [], []
+    rows, totals, faults = [], [], []
     with torch.no_grad():
         for i in range(args.repeats + 1):  # the first run compiles kernels and is dropped
             times, sizes, manager = _stages(model, scene, device)
             _sync(device)
-            t = time.perf_counter()
+            t, usage = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
             model.predict_batch([scene])
             _sync(device)
             if i:
                 rows.append(times)
                 totals.append(time.perf_counter() - t)
+                faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - usage.ru_minflt)
     print("voxels: input {} | stages {} | head levels {}".format(
         sizes[0], " / ".join(map(str, sizes[1:5])), " / ".join(map(str, sizes[5:]))))
     # how full each kernel map's K x centres table is, and the rows of its active tile blocks
@@ -149,6 +159,7 @@ def _run(args, device):
     for name in rows[0]:
         print(f"{name:<12}{1e3 * statistics.median(r[name] for r in rows):>12.1f}")
     print(f"{'predict':<12}{1e3 * statistics.median(totals):>12.1f}")
+    print(f"page faults per predict (median): {statistics.median(faults):,.0f}")
     if args.profile:
         with torch.no_grad():
             print_profile(lambda: model.predict_batch([scene]), device, args.profile, "predict")

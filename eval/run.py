@@ -28,6 +28,7 @@ import torch
 from tqdm import tqdm
 
 from eval.metrics import detection_map, layout_f1
+from kernels.runtime import retain_freed_memory
 from tun3d.predict import DEMO_CHECKPOINT, load_model, resolve_device  # noqa: F401 (re-exported)
 
 MODALITIES = ("points", "posed", "unposed")
@@ -178,6 +179,8 @@ def main(argv=None):
     if len(scenes) == 0:
         sys.exit(f"error: no scenes to evaluate ({args.dataset}, split {args.split!r})")
     model = load_model(args.checkpoint, device)
+    if device.type == "cpu":  # many predicts: reuse freed memory rather than fault pages in again
+        retain_freed_memory()
     os.makedirs(os.path.join(args.out, "predictions"), exist_ok=True)
     from tun3d.io.export import to_json
 

@@ -10,6 +10,7 @@ Rules (see DESIGN.md):
 """
 from __future__ import annotations
 
+import ctypes
 import functools
 import os
 import tempfile
@@ -23,7 +24,7 @@ import torch
 
 __all__ = [
     "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "supported_cuda_archs", "check_cuda_archs",
-    "writable_dir",
+    "writable_dir", "retain_freed_memory",
     "check_tensor", "check_finite", "check_same_device", "check_positive", "small_matrix",
 ]
 
@@ -262,6 +263,23 @@ def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathL
         if progress is not None:
             progress(done, len(modules))
     return written
+
+
+def retain_freed_memory() -> bool:
+    """Have glibc's malloc keep the memory freed tensors leave for later allocations instead of
+    handing it back to the OS, process-wide and for good. By default every fresh tensor of more
+    than a few MiB is new pages, one page fault per 4 KiB: a 100k-point CPU predict took ~30,000
+    of them, ~0.1 s of kernel time on a 2-core box, each time. Worth it in a process that runs
+    many CPU forwards (an evaluation, a server); the process then holds its peak heap until it
+    exits. Returns whether it took effect (False where the C library is not glibc)."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mmap_threshold, trim_threshold = -3, -1  # glibc's M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
+    # blocks up to 1 GiB come from the heap (not their own mapping), and its top is never trimmed
+    return bool(mallopt(mmap_threshold, 1 << 30)) and bool(mallopt(trim_threshold, (1 << 31) - 1))
 
 
 # --------------------------------------------------------------------------------------------

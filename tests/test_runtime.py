@@ -1,5 +1,8 @@
 """kernels.runtime: lazy, once-per-process initialisation and argument checks."""
 import os
+import resource
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -130,3 +133,33 @@ def test_launch_replays_the_recorded_command_with_new_arguments(device):
         mask = torch.zeros(2, 1, dtype=torch.int64, device=device)
         runtime.launch(_suppression_mask, (2, 1), [extent, 0, threshold, first_word, ends, mask], device)
         assert mask[:, 0].tolist() == bits, threshold
+
+
+_FAULTS_PER_PASS = """
+import resource, sys, torch
+from kernels import runtime
+if sys.argv[1] == "retain":
+    assert runtime.retain_freed_memory()
+faults = []
+for _ in range(8):  # a forward's pattern: tensors of several sizes written, then all freed
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    tensors = [torch.empty(mib << 18).fill_(1.0) for mib in (24, 8, 40, 16)]
+    del tensors
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(*faults)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_retained_freed_memory_serves_later_tensors_without_page_faults():
+    # by default glibc hands large freed blocks back to the OS, and later passes fault pages in
+    # again (fewer as its dynamic threshold rises); after retain_freed_memory() the memory freed
+    # by earlier passes serves the later ones (here from the fifth or sixth pass on)
+    counts = {}
+    for mode in ("default", "retain"):
+        proc = subprocess.run([sys.executable, "-c", _FAULTS_PER_PASS, mode], capture_output=True,
+                              text=True, check=True)
+        counts[mode] = [int(v) for v in proc.stdout.split()]
+    page = resource.getpagesize()
+    assert sum(counts["default"][5:]) > (40 << 20) // page, counts
+    assert all(f < (88 << 20) // page // 100 for f in counts["retain"][5:]), counts
