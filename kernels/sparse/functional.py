@@ -539,11 +539,26 @@ def max_pool(x: SparseTensor, kernel_size: int, stride: int = 1) -> SparseTensor
     if _layout(kernel_map, channels, channels, feats.dtype, needs_grad) == "padded":
         out = _padded_max(feats, kernel_map)
     else:
-        in_idx, out_idx = kernel_map.all_pairs()
-        out = feats.new_zeros(kernel_map.n_out, channels).scatter_reduce(
-            0, out_idx.unsqueeze(1).expand(-1, channels), feats.index_select(0, in_idx), "amax",
-            include_self=False)
+        out = _pairs_max(feats, kernel_map, windows_overlap=kernel_size > stride)
     return SparseTensor._derived(out, manager, out_key)
+
+
+def _pairs_max(feats: torch.Tensor, kernel_map: KernelMap, windows_overlap: bool) -> torch.Tensor:
+    """Max over each output's window from the pair lists (an empty window gives 0). Windows
+    that do not overlap hold each input at most once: the inputs are reduced where they lie,
+    each sent to its window's output (those in no window to a dropped extra row), without
+    gathering a copy of them."""
+    in_idx, out_idx = kernel_map.all_pairs()
+    channels, n_out = feats.shape[1], kernel_map.n_out
+    if windows_overlap:
+        src, dst, rows = feats.index_select(0, in_idx), out_idx, n_out
+    else:
+        dst = torch.full((kernel_map.n_in,), n_out, dtype=out_idx.dtype, device=feats.device)
+        src, rows = feats, n_out + 1
+        dst[in_idx] = out_idx
+    out = feats.new_zeros(rows, channels).scatter_reduce(
+        0, dst.unsqueeze(1).expand(-1, channels), src, "amax", include_self=False)
+    return out[:n_out]
 
 
 def _padded_max(feats: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
