@@ -694,6 +694,10 @@ def test_gather_rows_kernel_equals_index_select(device, monkeypatch, dtype, chan
         assert torch.equal(rows.gather_rows(source, 40, index, fill), ref)
         out = torch.empty(300, channels, dtype=dtype, device=device)
         assert rows.gather_rows(source, 40, index, fill, out=out) is out and torch.equal(out, ref)
+    # rows of no channels take the torch way (there are no words to copy)
+    empty = torch.zeros(40, 0, dtype=dtype, device=device)
+    assert rows.source(empty, warp=True) is not empty
+    assert rows.gather_rows(rows.source(empty, warp=True), 40, index).shape == (300, 0)
     # a gather of more threads than one launch takes runs as several launches of whole rows
     monkeypatch.setattr(rows, "_MAX_LAUNCH_THREADS", 7 * max(1, channels // 2))
     assert torch.equal(rows.gather_rows(rows.source(src, warp=True), 40, index),

@@ -72,14 +72,14 @@ def _fill_word(dtype: torch.dtype, value: float, word: torch.dtype) -> int:
 
 def source(src: torch.Tensor, fill: float = 0.0, warp: bool = False) -> torch.Tensor:
     """What :func:`gather_rows` reads for ``src`` [n, C]: src itself where the Warp kernel gathers
-    (``warp`` asked for it; 16- or 32-bit floats in rows of whole 32-bit words; no gradient for
+    (``warp`` asked for it; 16- or 32-bit floats in non-empty rows of whole 32-bit words; no gradient for
     autograd to record, which the kernel has not), else src with a row of ``fill`` appended (the
     row misses index). Made once, it serves every gather from src (e.g. one per block of output
     rows)."""
     if (warp
             and not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
-            and src.element_size() <= 4 and src.shape[1] * src.element_size() % 4 == 0
-            and src.data_ptr() % 4 == 0):
+            and src.element_size() <= 4 and src.shape[1] > 0
+            and src.shape[1] * src.element_size() % 4 == 0 and src.data_ptr() % 4 == 0):
         return src
     return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, fill)])
 
