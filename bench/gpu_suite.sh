@@ -9,17 +9,19 @@
 #             with and without the coordinate plan, TF32, fp16 autocast
 #   profile   every layout's row gathers on the Warp kernel; per-stage forward, torch profiler, the
 #             lines where predict waits
+#   gathers   the row gathers of one submanifold map: the Warp kernel (1D launch, 64- and 32-bit
+#             words), its 2D launch, index_select, a contiguous copy
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8 in fp32 and fp16, the fp16 one also
 #             with the earlier gather layout: 2^25-element blocks, index_select; ours alone in
 #             bf16, the training loop's dtype; synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
-[ ${#groups[@]} -gt 0 ] || { sed -n 2,15p "$0"; exit 2; }
+[ ${#groups[@]} -gt 0 ] || { sed -n 2,17p "$0"; exit 2; }
 for group in "${groups[@]}"; do  # every name checked before the first (long) command runs
   case $group in
-    predict|profile|tests|train) ;;
-    *) echo "unknown group '$group' (predict, profile, tests, train)" >&2; exit 2 ;;
+    predict|profile|gathers|tests|train) ;;
+    *) echo "unknown group '$group' (predict, profile, gathers, tests, train)" >&2; exit 2 ;;
   esac
 done
 cd "$(dirname "$0")/.."
@@ -53,6 +55,8 @@ for group in "${groups[@]}"; do
     profile)
       run 60 profile $speed --config scannet --repeats 9 --no-train --warp-gather padded,gather
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
+    gathers)
+      run 120 gathers python -m bench.row_gather --sizes 1e5 1e6 --repeats 5 ;;
     tests)
       net="tests/test_sparse.py tests/test_sparse_network.py tests/test_model_tun3d.py tests/test_nms.py tests/test_runtime.py"
       run 200 tests python -m pytest -q -m gpu $net
