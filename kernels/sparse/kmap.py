@@ -74,7 +74,7 @@ class KernelMap:
         """Number of (input, output, offset) pairs, the identity offset's included."""
         if self._n_pairs is None:
             self._n_pairs = (self.n_in if self.padded is None
-                             else int((self.padded < self.n_partner).sum()))
+                             else int(torch.count_nonzero(self.padded < self.n_partner)))
         return self._n_pairs
 
     @property
