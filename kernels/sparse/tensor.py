@@ -379,7 +379,8 @@ class SparseTensor:
         n_out = self.manager.coords(key).shape[0]
         feats = torch.cat([self.feats.to(dtype), self.feats.new_zeros(
             n_out - self.feats.shape[0], self.feats.shape[1], dtype=dtype)])
-        return SparseTensor._derived(feats.index_add(0, b_to_out, other.feats.to(dtype)),
+        # in place: the cat is a fresh tensor, and no backward reads it
+        return SparseTensor._derived(feats.index_add_(0, b_to_out, other.feats.to(dtype)),
                                      self.manager, key)
 
     def to_bev(self) -> "SparseTensor":
