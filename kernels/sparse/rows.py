@@ -3,7 +3,7 @@
 ``gather_rows(src, index, fill)`` is ``[src; fill row][index]``: row r of the result is
 ``src[index[r]]``, or a row of ``fill`` where ``index[r] == len(src)`` (a kernel map's miss). With
 ``source(src, fill, warp=True)`` one Warp kernel copies the rows in 64-bit words (32-bit where a
-row is not a whole number of those) and writes the fill itself; else ``index_select`` reads src
+row is not a whole number of those), a word per thread of a 1D launch, and writes the fill itself; else ``index_select`` reads src
 with a fill row appended, which costs a copy of src (a launch and its bytes) per source. The Warp
 kernel needs rows of whole 32-bit words of 16- or 32-bit floats (every fp32 row; fp16 / bf16 rows
 of an even channel count) and a source whose gradient autograd does not record (a conv's gathers
