@@ -3,12 +3,12 @@
 ``gather_rows(src, index, fill)`` is ``[src; fill row][index]``: row r of the result is
 ``src[index[r]]``, or a row of ``fill`` where ``index[r] == len(src)`` (a kernel map's miss). With
 ``source(src, fill, warp=True)`` one Warp kernel copies the rows in 64-bit words (32-bit where a
-row is not a whole number of those), a word per thread of a 1D launch, and writes the fill itself; else ``index_select`` reads src
-with a fill row appended, which costs a copy of src (a launch and its bytes) per source. The Warp
-kernel needs rows of whole 32-bit words of 16- or 32-bit floats (every fp32 row; fp16 / bf16 rows
-of an even channel count) and a source whose gradient autograd does not record (a conv's gathers
-run inside its autograd Function; a max pool's in training do not); other gathers (fp64 among
-them) take the other way. Which layouts ask for the kernel is ``functional.WARP_GATHER_LAYOUTS``.
+row is not a whole number of those), a word per thread of a 1D launch, and writes the fill
+itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src (a
+launch and its bytes) per source. The Warp kernel needs rows of whole 32-bit words of 16- or
+32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count) and a source whose
+gradient autograd does not record (a conv's gathers run inside its autograd Function; a max
+pool's in training do not); other gathers (fp64 among them) take the other way. Which layouts ask for the kernel is ``functional.WARP_GATHER_LAYOUTS``.
 """
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # a variable of the enclosing factory)
@@ -72,10 +72,10 @@ def _fill_word(dtype: torch.dtype, value: float, word: torch.dtype) -> int:
 
 def source(src: torch.Tensor, fill: float = 0.0, warp: bool = False) -> torch.Tensor:
     """What :func:`gather_rows` reads for ``src`` [n, C]: src itself where the Warp kernel gathers
-    (``warp`` asked for it; 16- or 32-bit floats in non-empty rows of whole 32-bit words; no gradient for
-    autograd to record, which the kernel has not), else src with a row of ``fill`` appended (the
-    row misses index). Made once, it serves every gather from src (e.g. one per block of output
-    rows)."""
+    (``warp`` asked for it; 16- or 32-bit floats in non-empty rows of whole 32-bit words; no
+    gradient for autograd to record, which the kernel has not), else src with a row of ``fill``
+    appended (the row misses index). Made once, it serves every gather from src (e.g. one per
+    block of output rows)."""
     if (warp
             and not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
             and src.element_size() <= 4 and src.shape[1] > 0
