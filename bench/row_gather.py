@@ -36,30 +36,32 @@ def _gather_2d(src: wp.array2d(dtype=wp.int64), index: wp.array(dtype=wp.int32),
     out[r, w] = value
 
 
+def _block_ranges(n: int, block_rows: int):
+    """(first, last) row of each block of ``block_rows`` rows of an n-row table."""
+    return [(a, min(n, a + block_rows)) for a in range(0, n, block_rows)]
+
+
+def _gathers(feats: torch.Tensor, table: torch.Tensor, word_types, warp: bool):
+    """One pass of the gather layout's own block loop (``functional._gather_blocks``) with the Warp
+    kernel (in ``word_types``) or index_select."""
+    saved = rows._WORDS, functional.WARP_GATHER_LAYOUTS.get(feats.device.type)
+    rows._WORDS = word_types
+    functional.WARP_GATHER_LAYOUTS[feats.device.type] = ("gather",) if warp else ()
+    try:
+        for _ in functional._gather_blocks(feats, table):
+            pass
+    finally:
+        rows._WORDS, functional.WARP_GATHER_LAYOUTS[feats.device.type] = saved
+
+
 def _gathers_2d(feats: torch.Tensor, table: torch.Tensor, block_rows: int):
-    """:func:`_gathers` in 64-bit words with the 2D-launched peer kernel."""
-    n, k = table.shape
+    """The same pass in 64-bit words with the 2D-launched peer kernel."""
+    k = table.shape[1]
     words = feats.view(torch.int64)
-    buf = words.new_empty(min(block_rows, n) * k, words.shape[1])
-    for a in range(0, n, block_rows):
-        b = min(n, a + block_rows)
+    buf = words.new_empty(min(block_rows, table.shape[0]) * k, words.shape[1])
+    for a, b in _block_ranges(table.shape[0], block_rows):
         launch(_gather_2d, ((b - a) * k, words.shape[1]), [words, table[a:b].reshape(-1), 0,
                buf[: (b - a) * k]], feats.device)
-
-
-def _gathers(feats: torch.Tensor, table: torch.Tensor, block_rows: int, word_types, warp: bool):
-    """One pass over ``table``'s blocks of ``block_rows`` rows into one reused buffer."""
-    n, k = table.shape
-    saved = rows._WORDS
-    rows._WORDS = word_types
-    try:
-        source = rows.source(feats, warp=warp)
-        buf = feats.new_empty(min(block_rows, n) * k, feats.shape[1])
-        for a in range(0, n, block_rows):
-            b = min(n, a + block_rows)
-            rows.gather_rows(source, n, table[a:b].reshape(-1), out=buf[: (b - a) * k])
-    finally:
-        rows._WORDS = saved
 
 
 def main(argv=None):
@@ -90,13 +92,13 @@ def main(argv=None):
                     dst_copy = torch.empty_like(src_copy)
 
                     def copies():  # the same bytes, block by block, contiguously
-                        for a in range(0, n, block_rows):
-                            m = (min(n, a + block_rows) - a) * k * c
+                        for a, b in _block_ranges(n, block_rows):
+                            m = (b - a) * k * c
                             dst_copy[:m].copy_(src_copy[:m])
-                    ms = [timed(lambda: _gathers(feats, table, block_rows, rows._WORDS, True), device, args.repeats),
-                          timed(lambda: _gathers(feats, table, block_rows, rows._WORDS[1:], True), device, args.repeats),
+                    ms = [timed(lambda: _gathers(feats, table, rows._WORDS, True), device, args.repeats),
+                          timed(lambda: _gathers(feats, table, rows._WORDS[1:], True), device, args.repeats),
                           timed(lambda: _gathers_2d(feats, table, block_rows), device, args.repeats),
-                          timed(lambda: _gathers(feats, table, block_rows, rows._WORDS, False), device, args.repeats),
+                          timed(lambda: _gathers(feats, table, rows._WORDS, False), device, args.repeats),
                           timed(copies, device, args.repeats)]
                     cells = " | ".join(f"{t:.2f} ({2 * gathered / t / 1e6:.0f})" for t in ms)
                     print(f"| | {n:,} | {c} | {str(dtype)[6:]} | {gathered / 1e6:.0f} | {cells} |")

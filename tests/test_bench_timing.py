@@ -35,13 +35,13 @@ def test_print_profile_sums_named_ranges(capsys):
 
 def test_row_gather_bench_prints_every_way(capsys):
     """bench.row_gather: a row per size, channel count and dtype with the five ways' times; the
-    Warp kernel's word types are restored afterwards."""
+    Warp kernel's word types and the layouts it serves are restored afterwards."""
     from bench.row_gather import main
-    from kernels.sparse import rows
-    words = rows._WORDS
+    from kernels.sparse import functional, rows
+    words, layouts = rows._WORDS, dict(functional.WARP_GATHER_LAYOUTS)
     main(["--devices", "cpu", "--sizes", "2000", "--channels", "8", "--dtypes", "float16", "float32",
           "--repeats", "1"])
-    assert rows._WORDS is words
+    assert rows._WORDS is words and functional.WARP_GATHER_LAYOUTS == layouts
     table = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| |")]
     assert len(table) == 2 and all(len(l.split("|")) == 12 for l in table)
 
