@@ -418,6 +418,48 @@ def test_build_plan_replays_a_forward(device):
     assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0
 
 
+def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device):
+    """The first map asked for its pair counts fills in those of every map its manager built, the
+    same counts a direct count of each table gives; on CUDA, once counts are known, the pair list
+    and a transposed map's output table are built without waiting for the device."""
+    net = _PlanNet().double().to(device)
+    x = sp.SparseTensor(*random_sparse(device, 3, seed=24))
+    net(x)
+    fresh = sp.SparseTensor(*random_sparse(device, 3, seed=25))
+    fresh.manager.build_plan(x.manager.plan)
+    maps = list(fresh.manager.kernel_maps().values())
+    group = maps[0].group  # the generative map (cached with its output set) among them
+    assert len(group) == len(maps) + 1 and all(m.group is group for m in maps)
+    maps = group
+    assert all(m._counts is None for m in maps)
+    assert maps[-1].n_pairs == sum(maps[-1].counts)
+    assert all(m._counts is not None for m in maps)
+    for m in maps:
+        if m.padded is None:
+            assert m.counts == (m.n_in,)
+            continue
+        direct = [int((m.padded[:, k] < m.n_partner).sum()) for k in range(m.volume)]
+        assert list(m.counts) == direct
+        if device.type == "cuda":
+            torch.cuda.set_sync_debug_mode("error")
+        try:
+            in_idx, out_idx, counts = m.pairs
+            table = m.out_table
+        finally:
+            if device.type == "cuda":
+                torch.cuda.set_sync_debug_mode("default")
+        expect = list(direct)
+        if m.identity is not None:
+            expect[m.identity] = 0
+        assert list(counts) == expect and in_idx.shape[0] == out_idx.shape[0] == sum(expect)
+        # every listed pair is a pair of its offset in the table
+        k = torch.repeat_interleave(torch.arange(m.volume, device=device),
+                                    torch.tensor(counts, device=device))
+        centre, partner = (out_idx, in_idx) if m.centre_is_out else (in_idx, out_idx)
+        assert torch.equal(m.padded[centre, k].long(), partner)
+        assert int((table < m.n_in).sum()) == m.n_pairs
+
+
 def test_state_dict_round_trip(device):
     torch.manual_seed(0)
 
@@ -720,12 +762,17 @@ def test_gather_rows_kernel_on_unaligned_rows(device):
 
 
 @pytest.mark.parametrize("layout", ["padded", "gather"])
-def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch, layout):
+def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch, request, layout):
     # a strided conv, a submanifold conv and a max pool through the padded / gather layouts give
     # the same outputs, and the convs the same gradients, whether their gathers run the Warp
-    # kernel or index_select
+    # kernel or index_select. The gradients' scatters (index_add_) sum in a different order on
+    # each CUDA run unless torch is told to use its deterministic algorithms (two index_select
+    # runs differ by ~1e-6 on an H100), so both runs use them.
     monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (1 << 30, 1 << 30))
     monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0,) * 3 if layout == "gather" else (None,) * 3)
+    deterministic = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    request.addfinalizer(lambda: torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1]))
     feats, coords = random_sparse(device, 4, dtype=torch.float32, seed=9)
     down, sub = sp.Conv3d(4, 6, 3, stride=2).to(device), sp.Conv3d(6, 6, 3).to(device)
     params = [*down.parameters(), *sub.parameters()]

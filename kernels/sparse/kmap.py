@@ -23,6 +23,9 @@ from .tile_conv import TILE_ROWS, TileTable
 HALF_LOOKUP = {"cpu": True, "cuda": False}
 STRIDED_FROM_INPUTS = {"cpu": True, "cuda": False}
 
+# torch's nonzero_static, which takes the count instead of reading it back, runs on CUDA from 2.6
+_NONZERO_STATIC_ON_CUDA = tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (2, 6)
+
 
 class KernelMap:
     """The voxel pairs of one sparse conv, from a table of partners.
@@ -34,7 +37,8 @@ class KernelMap:
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
     Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`nbr` and
-    :attr:`tile`.
+    :attr:`tile`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
+    from the device together, or None for this one alone (a coordinate manager groups its maps).
     """
 
     def __init__(self, padded: torch.Tensor | None, centre_is_out: bool, identity: int | None,
@@ -50,7 +54,8 @@ class KernelMap:
         self._out_table = None
         self._tile = None
         self._tile_fill = None
-        self._n_pairs = None
+        self._counts = None
+        self.group: list[KernelMap] | None = None
 
     @property
     def n_centres(self) -> int:
@@ -70,12 +75,19 @@ class KernelMap:
                 and self.volume % 2 == 1 and self.identity == self.volume // 2)
 
     @property
+    def counts(self) -> tuple:
+        """Pairs per kernel offset (python ints, length K; the identity offset's included). The
+        first call reads back those of every map of :attr:`group` that lacks them, in one copy:
+        one wait for the device for all of a network's maps where they are built before its
+        first conv."""
+        if self._counts is None:
+            read_counts(self.group if self.group is not None else [self])
+        return self._counts
+
+    @property
     def n_pairs(self) -> int:
         """Number of (input, output, offset) pairs, the identity offset's included."""
-        if self._n_pairs is None:
-            self._n_pairs = (self.n_in if self.padded is None
-                             else int(torch.count_nonzero(self.padded < self.n_partner)))
-        return self._n_pairs
+        return sum(self.counts)
 
     @property
     def pairs(self) -> tuple[torch.Tensor, torch.Tensor, tuple]:
@@ -87,11 +99,13 @@ class KernelMap:
                 self._pairs = (empty, empty, (0,))
             else:
                 valid = self.padded.t() < self.n_partner  # [K, M]
+                counts = list(self.counts)
                 if self.identity is not None:
                     valid[self.identity] = False
-                k, m = valid.nonzero(as_tuple=True)  # sorted by offset, then centre
+                    counts[self.identity] = 0
+                k, m = _nonzero(valid, sum(counts))  # sorted by offset, then centre
                 partner = self.padded[m, k].long()
-                counts = tuple(torch.bincount(k, minlength=self.volume).tolist())
+                counts = tuple(counts)
                 self._pairs = (partner, m, counts) if self.centre_is_out else (m, partner, counts)
         return self._pairs
 
@@ -113,7 +127,7 @@ class KernelMap:
         if self._out_table is None:
             table = torch.full((self.n_out * self.volume,), self.n_in, dtype=torch.int32,
                                device=self.device)
-            m, k = (self.padded < self.n_partner).nonzero(as_tuple=True)
+            m, k = _nonzero(self.padded < self.n_partner, self.n_pairs)
             table[self.padded[m, k].long() * self.volume + k] = m.int()
             self._out_table = table.view(self.n_out, self.volume)
         return self._out_table
@@ -151,6 +165,33 @@ class KernelMap:
             return in_idx, out_idx
         eye = torch.arange(self.n_in, device=self.device)
         return torch.cat([in_idx, eye]), torch.cat([out_idx, eye])
+
+
+def read_counts(maps: list[KernelMap]) -> None:
+    """Set :attr:`KernelMap.counts` of each of ``maps`` (on one device) that lacks them: the
+    pairs per offset of all of them in one device-to-host copy."""
+    todo = [m for m in maps if m._counts is None]
+    for m in todo:
+        if m.padded is None:
+            m._counts = (m.n_in,)
+    tables = [m for m in todo if m.padded is not None]
+    if not tables:
+        return
+    flat = torch.cat([(m.padded < m.n_partner).sum(0) for m in tables]).tolist()
+    start = 0
+    for m in tables:
+        m._counts = tuple(flat[start:start + m.volume])
+        start += m.volume
+
+
+def _nonzero(mask: torch.Tensor, count: int) -> tuple[torch.Tensor, ...]:
+    """``mask.nonzero(as_tuple=True)`` of a mask with ``count`` True entries (known on the host):
+    without a wait for the device where torch has nonzero_static."""
+    if count == 0:
+        return tuple(mask.new_empty(0, dtype=torch.int64) for _ in range(mask.dim()))
+    if mask.is_cuda and not _NONZERO_STATIC_ON_CUDA:
+        return mask.nonzero(as_tuple=True)
+    return torch.nonzero_static(mask, size=count).unbind(1)
 
 
 def kernel_offsets(kernel_size: int, dim: int, scale: int, device) -> torch.Tensor:

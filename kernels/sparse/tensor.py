@@ -60,6 +60,7 @@ class CoordinateManager:
         self.hits = 0
         self.misses = 0
         self.plan: list[tuple[tuple, tuple]] = []  # (cache name, (stride, dimension) of its sets)
+        self._maps: list[_kmap.KernelMap] = []  # every kernel map built: one group for their counts
 
     # ---- coordinate sets
     def register(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None = None,
@@ -117,6 +118,10 @@ class CoordinateManager:
             sets = tuple(self._signature(key) for key in name[1:1 + _BUILDERS[name[0]][1]])
             value = build()
             self._cache[name] = value
+            for part in value if isinstance(value, tuple) else (value,):
+                if isinstance(part, _kmap.KernelMap):
+                    part.group = self._maps
+                    self._maps.append(part)
             self.plan.append((name, sets))
         else:
             self.hits += 1
