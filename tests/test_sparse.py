@@ -809,6 +809,22 @@ def test_max_pool_gradient_with_the_row_gather_kernel(device, monkeypatch):
     assert grads[0].abs().sum() > 0 and torch.equal(grads[0], grads[1])
 
 
+def test_gather_fill_weighs_the_channels_each_layout_moves(monkeypatch):
+    # the gather layout's fill is the map's fill for equal channel counts and scales with
+    # (C_in + C_out) / (2 C_in): a 3 -> 64 conv takes the gather layout at a fill where a
+    # 64 -> 64 one keeps the pair path
+    feats, coords = random_sparse("cpu", 4, dtype=torch.float32, seed=5)
+    x = sp.SparseTensor(feats, coords)
+    kernel_map = x.manager.submanifold_map(x.coord_key, 3)
+    fill = kernel_map.n_pairs / (kernel_map.volume * kernel_map.n_out)
+    assert spf.gather_fill(kernel_map, 64, 64) == pytest.approx(fill)
+    assert spf.gather_fill(kernel_map, 3, 64) == pytest.approx(fill * 67 / 6)
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, "cpu", (None, None, fill * 2))
+    monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, "cpu", (0, 0))
+    assert spf._layout(kernel_map, 64, 64, torch.float32, False) == "pairs"
+    assert spf._layout(kernel_map, 3, 64, torch.float32, False) == "gather"
+
+
 def test_gather_layout_fill_follows_the_training_dtype(monkeypatch):
     # GATHER_MIN_FILL holds one training threshold for fp32 and one for 16-bit feats (whose GEMMs
     # run on tensor cores on CUDA), and one for inference: a map between them takes the gather

@@ -50,7 +50,10 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # Gather layout (per device type: (convs that need a gradient in fp32, the same in fp16 / bf16,
 # inference convs); None: never): used when the pairs fill at least this fraction of the output
 # table (pairs / (K * outputs)), i.e. when at most 1 - fill of its GEMM FLOPs multiply padding
-# zeros. On CPU inference it then beats the pair path (no scatter, one GEMM over K*C per block:
+# zeros, with the fill weighed by the channels each layout moves (:func:`gather_fill`: the
+# 3-channel stem, fill 0.06, counts 0.67 and takes the gather layout; H200, 2026-12-22, scannet
+# batch-8 step against the unweighed fill: fp16 56.8 / 58.6 vs 58.8 / 58.6 ms, fp32 165.8 vs
+# 167.9; on CPU inference only a 1x1 strided conv of `synthetic_small` changes). On CPU inference it then beats the pair path (no scatter, one GEMM over K*C per block:
 # the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair
 # path wins. Its backward on a submanifold map gathers the output gradient through the same table
 # once, for the input gradient (the forward with the kernel mirrored) and the weight gradient (one
@@ -98,6 +101,15 @@ _GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 27}
 WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
 
 
+def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:
+    """The elements the pair path moves (a pair gathers C_in and scatters C_out) over twice those
+    the gather layout gathers (K x n_out rows of C_in): the map's fill (pairs / (K x n_out)) where
+    C_in = C_out, more where the inputs are narrower (the 3-channel stem: a pair moves 67
+    elements, a gathered row 3)."""
+    gathered = kernel_map.volume * kernel_map.n_out * c_in
+    return kernel_map.n_pairs * (c_in + c_out) / (2 * gathered) if gathered else 0.0
+
+
 def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
             needs_grad: bool) -> str:
     """"pairs", "padded", "gather" or "tile" for one conv through ``kernel_map``."""
@@ -112,7 +124,7 @@ def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
     fill = GATHER_MIN_FILL.get(device_type, (None, None, None))[
         (1 if dtype.itemsize == 2 else 0) if needs_grad else 2]
     if fill is not None and kernel_map.n_out and kernel_map.n_in:
-        if kernel_map.n_pairs >= fill * kernel_map.volume * kernel_map.n_out:
+        if gather_fill(kernel_map, c_in, c_out) >= fill:
             return "gather"
     limit = PADDED_MAX_ELEMENTS.get(device_type, (0, 0))[0 if needs_grad else 1]
     if limit > 0 and kernel_map.volume * kernel_map.n_centres * channels <= limit:
