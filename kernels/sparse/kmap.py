@@ -104,6 +104,7 @@ class KernelMap:
                     valid[self.identity] = False
                     counts[self.identity] = 0
                 k, m = _nonzero(valid, sum(counts))  # sorted by offset, then centre
+                m = m.contiguous()  # (a column of nonzero's [P, 2]: each use would copy it)
                 partner = self.padded[m, k].long()
                 counts = tuple(counts)
                 self._pairs = (partner, m, counts) if self.centre_is_out else (m, partner, counts)
