@@ -280,6 +280,27 @@ def test_collate_orients_walls_and_accepts_data_collate(scene):
                                mine.coords[:, 1:])
 
 
+def test_collate_copies_host_arrays_to_the_device_without_waiting(scene, device):
+    # the host arrays reach the device through a pinned buffer and asynchronous copies (no wait
+    # for the GPU), equal to the scene's own arrays; device points are taken as they are
+    from tun3d.model.batch import _to_device
+    parts = [torch.from_numpy(scene["points"]).double(), torch.from_numpy(scene["points"][:7])]
+    if device.type == "cuda":
+        torch.cuda.set_sync_debug_mode("error")
+    try:
+        out = _to_device(parts, torch.float32, device)
+    finally:
+        if device.type == "cuda":
+            torch.cuda.set_sync_debug_mode("default")
+    assert out.dtype == torch.float32 and out.device.type == device.type
+    assert torch.equal(out.cpu(), torch.cat(parts).float())
+    on_device = _to_device([out[:5], parts[1]], torch.float32, device)
+    assert torch.equal(on_device.cpu(), torch.cat([out[:5].cpu(), parts[1].float()]))
+    batch = collate([scene, scene], 0.02, device=device)
+    assert torch.equal(batch.boxes[1].cpu(), torch.from_numpy(scene["boxes"]).float())
+    assert torch.equal(batch.labels[0].cpu(), torch.from_numpy(scene["labels"]).long())
+
+
 @pytest.mark.parametrize("name", ["pq", "4x3d", "2x3d_height"])
 def test_3d_wall_parameterizations_train(scene, name):
     model = _tiny(wall_param=name)

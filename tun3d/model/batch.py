@@ -55,10 +55,21 @@ def _host_tensor(value, dtype, shape_tail):
     return torch.as_tensor(value).to(device="cpu", dtype=dtype).reshape((-1,) + shape_tail)
 
 
-def _to_device_split(parts: list, device) -> list:
-    """Host tensors -> the same tensors on ``device`` through one copy (each copy of pageable host
-    memory to a GPU waits for the device)."""
-    return list(torch.cat(parts).to(device).split([len(p) for p in parts]))
+def _to_device(parts: list, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Tensors [n_i, ...] of one shape tail (host or ``device``) -> one [sum n_i, ...] ``dtype``
+    tensor on ``device``, filled part by part (a host-side concatenation would make a fresh host
+    buffer each call: 16 scenes of 100k points, 38 MB, ~9.4k page faults and 14 ms on the CPU
+    box). Host parts bound for a GPU go through one pinned buffer, which torch's caching host
+    allocator reuses, and one asynchronous copy: a copy of pageable memory waits for the device."""
+    sizes = [len(p) for p in parts]
+    out = torch.empty((sum(sizes),) + tuple(parts[0].shape[1:]), dtype=dtype, device=device)
+    staged = device.type == "cuda" and all(p.device.type == "cpu" for p in parts)
+    fill = torch.empty(out.shape, dtype=dtype, pin_memory=True) if staged else out
+    for dst, part in zip(fill.split(sizes), parts):
+        dst.copy_(part)
+    if staged:
+        out.copy_(fill, non_blocking=True)
+    return out
 
 
 def _as_scene_list(scenes) -> list:
@@ -104,13 +115,10 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
         walls.append(scene_walls)
         if boxes[-1].shape[0] != labels[-1].shape[0]:
             raise ValueError(f"scene {b}: {boxes[-1].shape[0]} boxes but {labels[-1].shape[0]} labels")
-    # the points go straight into one device tensor, scene by scene: a host-side concatenation
-    # would make a fresh host buffer of the whole batch every step (16 scenes of 100k points: 38 MB,
-    # ~9.4k page faults and 14 ms on the CPU box); the small arrays go in one copy per kind of data
-    points_all = torch.empty((sum(sizes), 6), dtype=torch.float32, device=device)
-    for part, cloud in zip(points_all.split(sizes), clouds):
-        part.copy_(cloud)
-    boxes, labels, walls = (_to_device_split(parts, device) for parts in (boxes, labels, walls))
+    points_all = _to_device(clouds, torch.float32, device)
+    boxes, labels, walls = (
+        list(_to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
+        for parts in (boxes, labels, walls))
     xyz = points_all[:, :3].contiguous()
     rgb = (points_all[:, 3:6] - color_mean) / 255.0
     points = list(xyz.split(sizes))
