@@ -77,7 +77,7 @@ def main(argv=None):
     for device in map(torch.device, args.devices):
         card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
         print(f"\n| {card} | voxels | C | dtype | MB gathered | Warp 64-bit | Warp 32-bit | "
-              f"index_select | copy_ |\n|---|---|---|---|---|---|---|---|---|")
+              f"Warp 64-bit, 2D launch | index_select | copy_ |\n|---|---|---|---|---|---|---|---|---|---|")
         for size in args.sizes:
             coords = shell_cloud(int(size), torch.Generator().manual_seed(0)).to(device)
             x = sp.SparseTensor(torch.zeros(len(coords), 1, device=device), coords)

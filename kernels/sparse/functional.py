@@ -93,8 +93,10 @@ _GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 27}
 # (CUDA training's large gathers, bound by the device): on an H200 (2026-12-20, ``bench.row_gather``)
 # the kernel's 64-bit words gathered a 1M-voxel map's rows 1.6-3.4x faster than index_select
 # (e.g. 64 fp16 channels 4.96 vs 16.89 ms), and with 2^27-element blocks the `scannet` batch-8 fp16
-# step took 151.0 / 143.0 ms with it against 188.4 without (figures of its 2D launch; the 1D
-# launch that replaced it is not yet timed on a GPU). Not the padded layout's (inference's
+# step took 151.0 / 143.0 ms with it against 188.4 without (figures of its 2D launch). Its 1D
+# launch on an H100 (2026-12-22, ``bench.row_gather``): 64 fp16 channels of 1M voxels in 2.26 ms
+# against 2.51 in 2D, 16.39 with index_select (the fill-row copy included) and 2.37 for a
+# contiguous copy of the same bytes. Not the padded layout's (inference's
 # many small gathers, bound by the host, where a Warp launch costs more host time than
 # ``index_select``: the 32-bit kernel made the H200 predict 31.6 ms against 25.6). CPU: none
 # (Warp runs one thread, torch's index_select two).
