@@ -8,7 +8,7 @@
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
 #             with and without the coordinate plan, TF32, fp16 autocast
 #   profile   every layout's row gathers on the Warp kernel; per-stage forward, torch profiler, the
-#             lines where predict waits
+#             lines where predict waits; the fp16 training step's profile and the lines where it waits
 #   gathers   the row gathers of one submanifold map: the Warp kernel (1D launch, 64- and 32-bit
 #             words), its 2D launch, index_select, a contiguous copy
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
@@ -54,7 +54,8 @@ for group in "${groups[@]}"; do
       run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
     profile)
       run 60 profile $speed --config scannet --repeats 9 --no-train --warp-gather padded,gather
-      run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs ;;
+      run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs
+      run 150 profile $speed --config scannet --repeats 3 --batch 8 --amp fp16 --profile 1 --syncs ;;
     gathers)
       run 120 gathers python -m bench.row_gather --sizes 1e5 1e6 --repeats 5 ;;
     tests)

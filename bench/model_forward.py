@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from bench.timing import AMP_DTYPES, autocast, print_profile
+from bench.timing import AMP_DTYPES, autocast, print_profile, print_syncs
 from kernels.runtime import retain_freed_memory
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
@@ -168,7 +168,10 @@ def _run(args, device):
     if args.ops:
         _op_counts(model, scene)
     if args.syncs and device.type == "cuda":
-        _syncs(model, scene, device)
+        def predict():
+            with torch.no_grad():
+                model.predict_batch([scene])
+        print_syncs(predict, "predict")
     if args.convs:
         scenes = [scene] + [generate_scene(args.seed + i, max_points=args.points, points_spacing=0.01)
                             for i in range(1, args.convs)]
@@ -394,24 +397,6 @@ def _op_counts(model, scene, top=25):
               + ", ".join(f"{k} {v}" for k, v in by_name.most_common(top)))
         for line, n in by_line.most_common(top):
             print(f"{n:5d}  {line}")
-
-
-def _syncs(model, scene, device):
-    """Print each source line of one predict that synchronises with the device, with its count."""
-    import collections
-    import warnings
-    with torch.no_grad(), warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            model.predict_batch([scene])
-        finally:
-            torch.cuda.set_sync_debug_mode("default")
-    lines = collections.Counter(f"{w.filename}:{w.lineno}" for w in caught
-                                if "synchroniz" in str(w.message))
-    print(f"host synchronisations in one predict: {sum(lines.values())}")
-    for line, count in lines.most_common():
-        print(f"{count:5d}  {line}")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import copy
 
 import torch
 
-from bench.timing import AMP_DTYPES, autocast, median_p90, print_profile, times_ms
+from bench.timing import AMP_DTYPES, autocast, median_p90, print_profile, print_syncs, times_ms
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import modules as sparse_modules
 from tun3d.data.synthetic import generate_scene
@@ -111,6 +111,9 @@ def main():
                      "last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)",
         "--tf32": "fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
                   "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike",
+        "--syncs": "CUDA: after the timings, list the lines of one predict, forward and training "
+                   "step of ours that make the host wait for the device (torch's sync debug "
+                   "mode), with their counts",
     }
     for flag, text in switches.items():
         p.add_argument(flag, action="store_true", help=text)
@@ -236,6 +239,9 @@ def main():
         peer_s = f"{peer_t[0]:.2f}" if peer_t else "-"
         ratio = f"{peer_t[0] / med:.2f}x" if peer_t else "-"
         print(f"| {name} | {med:.2f} | {p90:.2f} | {peer_s} | {ratio} |")
+    if args.syncs and device.type == "cuda":
+        for what, fn in [("predict", predict)] + [entry for entry in profiled if entry[0].endswith("(ours)")]:
+            print_syncs(fn, what)
     if args.profile:
         _name_layout_ranges()
     for what, fn in profiled if args.profile else ():

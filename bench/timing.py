@@ -2,8 +2,10 @@
 their ``--amp`` choice."""
 from __future__ import annotations
 
+import collections
 import statistics
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -79,3 +81,20 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
                 "cudaDeviceSynchronize"):
         if key in calls:
             print(f"{key}: {calls[key] / n:.0f} per {what}")
+
+
+def print_syncs(fn, what: str) -> None:
+    """Run ``fn`` once on CUDA under torch's sync debug mode and print each source line that made
+    the host wait for the device, with its count. ``what`` names the call in the printout."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            fn()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    lines = collections.Counter(f"{w.filename}:{w.lineno}" for w in caught
+                                if "synchroniz" in str(w.message))
+    print(f"host synchronisations in one {what}: {sum(lines.values())}")
+    for line, count in lines.most_common():
+        print(f"{count:5d}  {line}")

@@ -1,8 +1,9 @@
 """bench.timing: the wall-clock helpers, the profiler printout and the --amp autocast the bench
 scripts share."""
+import pytest
 import torch
 
-from bench.timing import autocast, median_p90, print_profile, times_ms
+from bench.timing import autocast, median_p90, print_profile, print_syncs, times_ms
 
 
 def test_times_ms_runs_warmup_then_repeats():
@@ -31,6 +32,21 @@ def test_print_profile_sums_named_ranges(capsys):
     print_profile(twice, "cpu", 3, "call", ranges="step ")
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("step doubling:"))
     assert line.endswith("in 2 calls per call") and float(line.split()[2]) > 0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_print_syncs_counts_the_lines_that_wait(capsys):
+    x = torch.arange(10.0, device="cuda")
+
+    def read_back_twice():
+        for _ in range(2):
+            x.sum().item()  # this line waits for the device, twice
+    print_syncs(read_back_twice, "double read-back")
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "host synchronisations in one double read-back: 2"
+    assert out[1].split()[0] == "2" and out[1].endswith("test_bench_timing.py:" + str(
+        read_back_twice.__code__.co_firstlineno + 2))
 
 
 def test_row_gather_bench_prints_every_way(capsys):
