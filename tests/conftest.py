@@ -1,3 +1,4 @@
+import contextlib
 import os
 import tempfile
 
@@ -23,6 +24,23 @@ def _devices():
 def device(request):
     """Runs a test once on CPU and, with `pytest -m gpu` on a GPU machine, once on CUDA."""
     return torch.device(request.param)
+
+
+@pytest.fixture
+def no_device_waits(device):
+    """A context manager factory: on CUDA, a wait of the host for the device inside the block
+    raises (torch's sync debug mode); on CPU the block runs as it is."""
+    @contextlib.contextmanager
+    def guard():
+        if device.type != "cuda":
+            yield
+            return
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            yield
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    return guard
 
 
 @pytest.fixture

@@ -280,18 +280,13 @@ def test_collate_orients_walls_and_accepts_data_collate(scene):
                                mine.coords[:, 1:])
 
 
-def test_collate_copies_host_arrays_to_the_device_without_waiting(scene, device):
+def test_collate_copies_host_arrays_to_the_device_without_waiting(scene, device, no_device_waits):
     # the host arrays reach the device through a pinned buffer and asynchronous copies (no wait
     # for the GPU), equal to the scene's own arrays; device points are taken as they are
     from tun3d.model.batch import _to_device
     parts = [torch.from_numpy(scene["points"]).double(), torch.from_numpy(scene["points"][:7])]
-    if device.type == "cuda":
-        torch.cuda.set_sync_debug_mode("error")
-    try:
+    with no_device_waits():
         out = _to_device(parts, torch.float32, device)
-    finally:
-        if device.type == "cuda":
-            torch.cuda.set_sync_debug_mode("default")
     assert out.dtype == torch.float32 and out.device.type == device.type
     assert torch.equal(out.cpu(), torch.cat(parts).float())
     on_device = _to_device([out[:5], parts[1]], torch.float32, device)

@@ -418,7 +418,7 @@ def test_build_plan_replays_a_forward(device):
     assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0
 
 
-def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device):
+def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device, no_device_waits):
     """The first map asked for its pair counts fills in those of every map its manager built, the
     same counts a direct count of each table gives; on CUDA, once counts are known, the pair list
     and a transposed map's output table are built without waiting for the device."""
@@ -440,14 +440,9 @@ def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device):
             continue
         direct = [int((m.padded[:, k] < m.n_partner).sum()) for k in range(m.volume)]
         assert list(m.counts) == direct
-        if device.type == "cuda":
-            torch.cuda.set_sync_debug_mode("error")
-        try:
+        with no_device_waits():
             in_idx, out_idx, counts = m.pairs
             table = m.out_table
-        finally:
-            if device.type == "cuda":
-                torch.cuda.set_sync_debug_mode("default")
         expect = list(direct)
         if m.identity is not None:
             expect[m.identity] = 0
