@@ -418,6 +418,24 @@ def test_build_plan_replays_a_forward(device):
     assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0
 
 
+def test_kernel_maps_are_freed_with_their_manager():
+    # no reference cycle between a manager's maps and their count group: the maps (and their
+    # tables, on the device) go the moment the last tensor of the manager does, without waiting
+    # for Python's cycle collector
+    import gc
+    import weakref
+    x = sp.SparseTensor(*random_sparse("cpu", 3, seed=24))
+    y = _PlanNet().double()(x)
+    maps = [weakref.ref(m) for m in x.manager.kernel_maps().values()]
+    assert maps and maps[0]().n_pairs > 0
+    gc.disable()
+    try:
+        del x, y
+        assert all(ref() is None for ref in maps)
+    finally:
+        gc.enable()
+
+
 def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device, no_device_waits):
     """The first map asked for its pair counts fills in those of every map its manager built, the
     same counts a direct count of each table gives; on CUDA, once counts are known, the pair list
@@ -430,7 +448,7 @@ def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device, no_devi
     maps = list(fresh.manager.kernel_maps().values())
     group = maps[0].group  # the generative map (cached with its output set) among them
     assert len(group) == len(maps) + 1 and all(m.group is group for m in maps)
-    maps = group
+    maps = list(group)
     assert all(m._counts is None for m in maps)
     assert maps[-1].n_pairs == sum(maps[-1].counts)
     assert all(m._counts is not None for m in maps)

@@ -10,6 +10,7 @@ transposed conv ``coord_out = coord_in + offset_j``.
 from __future__ import annotations
 
 import functools
+import weakref
 
 import torch
 
@@ -38,7 +39,9 @@ class KernelMap:
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
     Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`nbr` and
     :attr:`tile`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
-    from the device together, or None for this one alone (a coordinate manager groups its maps).
+    from the device together, or None for this one alone (a coordinate manager groups its maps;
+    a ``weakref.WeakSet``, so that a map and its group make no reference cycle, which would keep
+    the map's tables on the device until Python's cycle collector ran).
     """
 
     def __init__(self, padded: torch.Tensor | None, centre_is_out: bool, identity: int | None,
@@ -55,7 +58,7 @@ class KernelMap:
         self._tile = None
         self._tile_fill = None
         self._counts = None
-        self.group: list[KernelMap] | None = None
+        self.group: weakref.WeakSet | None = None
 
     @property
     def n_centres(self) -> int:
@@ -81,7 +84,7 @@ class KernelMap:
         one wait for the device for all of a network's maps where they are built before its
         first conv."""
         if self._counts is None:
-            read_counts(self.group if self.group is not None else [self])
+            read_counts(list(self.group) if self.group is not None else [self])
         return self._counts
 
     @property

@@ -14,6 +14,7 @@ convs queue back to back.
 from __future__ import annotations
 
 import numbers
+import weakref
 
 import torch
 
@@ -60,7 +61,7 @@ class CoordinateManager:
         self.hits = 0
         self.misses = 0
         self.plan: list[tuple[tuple, tuple]] = []  # (cache name, (stride, dimension) of its sets)
-        self._maps: list[_kmap.KernelMap] = []  # every kernel map built: one group for their counts
+        self._maps = weakref.WeakSet()  # every kernel map built: one group for their counts
 
     # ---- coordinate sets
     def register(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None = None,
@@ -121,7 +122,7 @@ class CoordinateManager:
             for part in value if isinstance(value, tuple) else (value,):
                 if isinstance(part, _kmap.KernelMap):
                     part.group = self._maps
-                    self._maps.append(part)
+                    self._maps.add(part)
             self.plan.append((name, sets))
         else:
             self.hits += 1
