@@ -154,12 +154,17 @@ print(*faults)
 def test_retained_freed_memory_serves_later_tensors_without_page_faults():
     # by default glibc hands large freed blocks back to the OS, and later passes fault pages in
     # again (fewer as its dynamic threshold rises); after retain_freed_memory() the memory freed
-    # by earlier passes serves the later ones (here from the fifth or sixth pass on)
+    # by earlier passes serves the later ones: from the fourth or fifth pass on most passes fault
+    # nothing, though the heap may still grow once more later (a small allocation of the
+    # interpreter's between two freed blocks: once, in a CI run, the sixth pass faulted the 16 MiB
+    # tensor in again)
     counts = {}
     for mode in ("default", "retain"):
         proc = subprocess.run([sys.executable, "-c", _FAULTS_PER_PASS, mode], capture_output=True,
                               text=True, check=True)
         counts[mode] = [int(v) for v in proc.stdout.split()]
     page = resource.getpagesize()
-    assert sum(counts["default"][5:]) > (40 << 20) // page, counts
-    assert all(f < (88 << 20) // page // 100 for f in counts["retain"][5:]), counts
+    assert sum(counts["default"][3:]) > (40 << 20) // page, counts
+    later = counts["retain"][3:]
+    assert sum(f < (88 << 20) // page // 100 for f in later) >= 2, counts
+    assert 4 * sum(later) < sum(counts["default"][3:]), counts
