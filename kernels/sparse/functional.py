@@ -53,11 +53,12 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # zeros, with the fill weighed by the channels each layout moves (:func:`gather_fill`: the
 # 3-channel stem, fill 0.06, counts 0.67 and takes the gather layout; H200, 2026-12-22, scannet
 # batch-8 step against the unweighed fill: fp16 56.8 / 58.6 vs 58.8 / 58.6 ms, fp32 165.8 vs
-# 167.9; on CPU inference only a 1x1 strided conv of `synthetic_small` changes). On CPU inference it then beats the pair path (no scatter, one GEMM over K*C per block:
-# the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5 the pair
-# path wins. Its backward on a submanifold map gathers the output gradient through the same table
-# once, for the input gradient (the forward with the kernel mirrored) and the weight gradient (one
-# GEMM per block with feats' own rows); other maps: the pair path's input gradient and a second
+# 167.9; on CPU inference only a 1x1 strided conv of `synthetic_small` changes). From fill 0.8
+# the gather layout beats the pair path in CPU inference (no scatter, one GEMM over K*C per
+# block: the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5
+# the pair path wins. Its backward on a submanifold map gathers the output gradient through the
+# same table once, for the input gradient (the forward with the kernel mirrored) and the weight
+# gradient (one GEMM per block with feats' own rows); other maps: the pair path's input gradient and a second
 # gather of feats. It moves about 1 / fill times the gathered rows' bytes per pass (two passes
 # in a training step), against ~4x per pass on the pair path, with no atomics. CUDA training
 # (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8 --gather-min-fill F``): in
