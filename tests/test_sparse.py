@@ -471,6 +471,13 @@ def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device, no_devi
         centre, partner = (out_idx, in_idx) if m.centre_is_out else (in_idx, out_idx)
         assert torch.equal(m.padded[centre, k].long(), partner)
         assert int((table < m.n_in).sum()) == m.n_pairs
+    # a map of no manager reads its own counts; a table without pairs gives empty pair lists
+    from kernels.sparse.kmap import KernelMap
+    alone = KernelMap(torch.tensor([[0, 2], [2, 2]], dtype=torch.int32, device=device), True, None,
+                      2, 2, device)
+    assert alone.group is None and alone.counts == (1, 0) and alone.n_pairs == 1
+    empty = KernelMap(torch.full((3, 2), 2, dtype=torch.int32, device=device), True, None, 2, 3, device)
+    assert empty.counts == (0, 0) and [p.numel() for p in empty.pairs[:2]] == [0, 0]
 
 
 def test_state_dict_round_trip(device):
