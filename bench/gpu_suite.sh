@@ -12,9 +12,9 @@
 #   gathers   the row gathers of one submanifold map: the Warp kernel (1D launch, 64- and 32-bit
 #             words), its 2D launch, index_select, a contiguous copy
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
-#   train     training steps against spconv (scannet batch 8 in fp32 and fp16, the fp16 one also
-#             with the earlier gather layout: 2^25-element blocks, index_select; ours alone in
-#             bf16, the training loop's dtype; synthetic_small batch 16)
+#   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16,
+#             batch 8 fp16 also with the earlier gather layout: 2^25-element blocks, index_select;
+#             ours alone in bf16, the training loop's dtype; synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
 [ ${#groups[@]} -gt 0 ] || { sed -n 2,17p "$0"; exit 2; }
@@ -66,6 +66,7 @@ for group in "${groups[@]}"; do
     train)
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
+      run 200 train $speed --config scannet --repeats 3 --batch 16 --amp fp16  # the issue's batch
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
       run 120 train $speed --config scannet --repeats 3 --batch 8 --amp bf16
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
