@@ -190,12 +190,13 @@ def read_counts(maps: list[KernelMap]) -> None:
 
 def _nonzero(mask: torch.Tensor, count: int) -> tuple[torch.Tensor, ...]:
     """``mask.nonzero(as_tuple=True)`` of a mask with ``count`` True entries (known on the host):
-    without a wait for the device where torch has nonzero_static."""
+    on CUDA without a wait for the device where torch has nonzero_static (on CPU, where there is
+    no wait to save, nonzero_static took twice nonzero's time: a CPU predict's 16, 12.1 vs 5.2 ms)."""
     if count == 0:
         return tuple(mask.new_empty(0, dtype=torch.int64) for _ in range(mask.dim()))
-    if mask.is_cuda and not _NONZERO_STATIC_ON_CUDA:
-        return mask.nonzero(as_tuple=True)
-    return torch.nonzero_static(mask, size=count).unbind(1)
+    if mask.is_cuda and _NONZERO_STATIC_ON_CUDA:
+        return torch.nonzero_static(mask, size=count).unbind(1)
+    return mask.nonzero(as_tuple=True)
 
 
 def kernel_offsets(kernel_size: int, dim: int, scale: int, device) -> torch.Tensor:
