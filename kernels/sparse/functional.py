@@ -58,8 +58,8 @@ PADDED_MAX_ELEMENTS = {"cuda": (1 << 25, 1 << 28), "cpu": (0, 0)}
 # block: the neck's level-0 3x3x3 convs, fill 0.91, 181-193 -> 153 ms, 2 threads); at fill ~0.5
 # the pair path wins. Its backward on a submanifold map gathers the output gradient through the
 # same table once, for the input gradient (the forward with the kernel mirrored) and the weight
-# gradient (one GEMM per block with feats' own rows); other maps: the pair path's input gradient and a second
-# gather of feats. It moves about 1 / fill times the gathered rows' bytes per pass (two passes
+# gradient (one GEMM per block with feats' own rows); other maps: the pair path's input gradient
+# and a second gather of feats. It moves about 1 / fill times the gathered rows' bytes per pass (two passes
 # in a training step), against ~4x per pass on the pair path, with no atomics. CUDA training
 # (H200, 2026-12-20, ``bench.model_speed --config scannet --batch 8 --gather-min-fill F``): in
 # fp32 from fill 0.5, the step took 226.9 ms from fill 0.5, 260.2 from 0.3 and 256.2 without it
