@@ -123,6 +123,9 @@ def main():
                      "last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)",
         "--tf32": "fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
                   "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike",
+        "--mma": "run our gather layout's 16-bit GEMMs on the tensor-core kernels of "
+                 "kernels.sparse.mma_conv, not as a row gather and torch.mm "
+                 "(functional.MMA_GATHER = True)",
         "--syncs": "CUDA: after the timings, list the lines of one predict, forward and training "
                    "step of ours that make the host wait for the device (torch's sync debug "
                    "mode), with their counts",
@@ -147,6 +150,8 @@ def main():
         sparse_functional._GATHER_BLOCK_ELEMENTS[device.type] = args.gather_block_elements
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
+    if args.mma:
+        sparse_functional.MMA_GATHER[device.type] = True
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
@@ -156,7 +161,8 @@ def main():
           f"{sparse_functional._GATHER_BLOCK_ELEMENTS.get(device.type)} elements; tile layout from "
           f"fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; BatchNorm folded in inference: "
           f"{sparse_modules.FOLD_BATCHNORM}; Warp row gathers in layouts "
-          f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; maps built first: "
+          f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; gather layout on the mma "
+          f"kernels: {sparse_functional.MMA_GATHER.get(device.type, False)}; maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one

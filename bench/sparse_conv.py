@@ -1,14 +1,16 @@
 """Time one 3x3x3 submanifold kernels.sparse conv on surface-like clouds, CPU and (if present) GPU.
 
     python -m bench.sparse_conv [--sizes 1e4 1e5 1e6] [--channels 64 128] [--devices cpu cuda]
-                                [--paths pairs padded gather tile] [--repeats 5] [--threads N]
+                                [--paths pairs padded gather mma tile] [--repeats 5] [--threads N]
 
 Cloud: two 1-voxel-thick sphere shells (one per batch item), ~10 neighbours per voxel in 3x3x3.
 Columns: kernel-map build (fresh manager: hash table + lookups + the path's layout), conv forward and
 forward+backward given the cached map, fp32, fp16 and (CPU) bf16, for each feature path ("pairs":
 one GEMM per offset; "padded": one gather + one GEMM over all 27 offsets, skipped above 2^27
 gathered elements; "gather": blocks of output rows gathered through the output-side table, one
-GEMM each, and in the backward the mirrored forward and one weight-gradient GEMM each; "tile": one Warp tile
+GEMM each, and in the backward the mirrored forward and one weight-gradient GEMM each; "mma": the
+gather layout's GEMMs on the tensor-core kernels of ``kernels.sparse.mma_conv`` (fp16; "gather" runs
+them as a row gather and ``mm``); "tile": one Warp tile
 kernel per direction and one for the weight gradient, ``kernels.sparse.tile_conv``; the library
 picks by ``functional.PADDED_MAX_ELEMENTS``, ``functional.GATHER_MIN_FILL`` and ``functional.TILE_MIN_FILL``). Peers measured in the same run:
 ``map/torch`` = kernel map with torch only (sort + searchsorted of the 27 shifted keys);
@@ -72,7 +74,8 @@ def torch_kernel_map(coords: torch.Tensor) -> torch.Tensor:
 
 def bench_one(coords, channels, device, dtype, path, repeats):
     limit = _PADDED_CAP if path == "padded" else 0
-    fill = 0.0 if path == "gather" else None
+    fill = 0.0 if path in ("gather", "mma") else None
+    spf.MMA_GATHER = {"cpu": path == "mma", "cuda": path == "mma"}
     spf.PADDED_MAX_ELEMENTS = {"cpu": (limit, limit), "cuda": (limit, limit)}
     spf.GATHER_MIN_FILL = {"cpu": (fill,) * 3, "cuda": (fill,) * 3}
     tile_fill = 0.0 if path == "tile" else None
@@ -126,7 +129,7 @@ def main():
     parser.add_argument("--devices", nargs="+",
                         default=["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     parser.add_argument("--paths", nargs="+", default=["pairs", "padded"],
-                        choices=["pairs", "padded", "gather", "tile"])
+                        choices=["pairs", "padded", "gather", "mma", "tile"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float16", "bfloat16"],

@@ -24,7 +24,7 @@ import contextlib
 import torch
 
 from ..runtime import check_tensor
-from . import rows, tile_conv
+from . import mma_conv, rows, tile_conv
 from .kmap import KernelMap
 from .tensor import SparseTensor, sum_dtype
 
@@ -126,6 +126,12 @@ _GATHER_BLOCK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 27}
 # ``index_select``: the 32-bit kernel made the H200 predict 31.6 ms against 25.6). CPU: none
 # (Warp runs one thread, torch's index_select two).
 WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
+
+# per device type, whether the gather layout's GEMMs run on the tensor-core kernels of
+# :mod:`kernels.sparse.mma_conv` (fp16 / bf16, channels multiples of 64): the partner rows are read
+# into shared memory, not gathered into a buffer for ``mm``. Its forward, a submanifold map's input
+# gradient and every weight gradient; a strided map's input gradient stays on the pair path.
+MMA_GATHER = {"cuda": False, "cpu": False}
 
 
 def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:
@@ -349,12 +355,25 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
         yield a, b, block.view(b - a, k * c)
 
 
+def _mma(*tensors: torch.Tensor) -> bool:
+    """Whether the gather layout's GEMMs on these rows run on :mod:`kernels.sparse.mma_conv`
+    (:data:`MMA_GATHER`; the kernels take them: dtype, channels, 16-byte aligned rows)."""
+    first = tensors[0]
+    return (MMA_GATHER.get(first.device.type, False)
+            and all(mma_conv.supports(t.shape[1], mma_conv.CHANNEL_MULTIPLE, t.dtype, t.device)
+                    and t.dtype == first.dtype and t.is_contiguous() and t.data_ptr() % 16 == 0
+                    for t in tensors))
+
+
 def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
                bias=None, relu: bool = False) -> torch.Tensor:
     """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``, then ReLU if ``relu``) over
     blocks of output rows: each block's partners gathered into one reused buffer
-    [rows, K*C_in], then one GEMM into its rows."""
+    [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
     table = kernel_map.out_table
+    if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0:
+        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2))
+        return _relu_if(_add_bias(out, bias), relu)
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, table):
@@ -373,6 +392,8 @@ def _add_product(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
 def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
     """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out], summed in
     :func:`~kernels.sparse.tensor.sum_dtype`."""
+    if _mma(feats, grad_out):
+        return mma_conv.weight_grad(feats, grad_out, kernel_map.out_table, gather_a=True)
     grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2], dtype=sum_dtype(w.dtype))
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
         _add_product(grad_w, gathered.t(), grad_out[a:b])
@@ -392,6 +413,12 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     if not kernel_map.mirrored or not want_input:
         return (_pairs_forward(grad_out, w, kernel_map, transpose=True) if want_input else None,
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
+    if _mma(feats, grad_out):  # weight_t[k] of the mirrored forward: W[K-1-k]
+        table = kernel_map.out_table
+        grad_w = None
+        if want_weight:
+            grad_w = mma_conv.weight_grad(feats, grad_out, table, gather_a=False).flip(0)
+        return mma_conv.gather_gemm(grad_out, table, w.flip(0)), grad_w
     k, c_in, c_out = w.shape
     w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
     grad_in = grad_out.new_empty(kernel_map.n_in, c_in)

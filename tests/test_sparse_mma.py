@@ -1,0 +1,142 @@
+"""The tensor-core kernels of kernels.sparse.mma_conv against torch: the gathered GEMM, the
+weight gradient through a table, and the gather layout's convs with and without them."""
+import pytest
+import torch
+
+import kernels.sparse as sp
+import kernels.sparse.functional as spf
+from kernels.sparse import mma_conv
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+# a 16-bit output rounds once (fp32 sums inside): bf16 keeps 8 bits of mantissa, fp16 11
+ROUNDING = {torch.float16: 1e-3, torch.bfloat16: 8e-3}
+
+
+def _table(m_rows: int, volume: int, n_src: int, gen: torch.Generator) -> torch.Tensor:
+    """int32 [m_rows, volume] of partners in [0, n_src), 40 % misses (n_src or -1)."""
+    table = torch.randint(0, n_src, (m_rows, volume), generator=gen, dtype=torch.int32)
+    miss = torch.rand(m_rows, volume, generator=gen) < 0.4
+    table[miss] = torch.where(torch.rand(int(miss.sum()), generator=gen) < 0.5, n_src, -1).int()
+    return table
+
+
+def _gathered(src: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """float32 [M, K, C]: src's rows through table, zero rows for misses."""
+    valid = (table >= 0) & (table < src.shape[0])
+    rows = src.float()[table.clamp(0, src.shape[0] - 1).long()]
+    return rows * valid.unsqueeze(-1)
+
+
+def _assert_close(got: torch.Tensor, want: torch.Tensor, rtol: float) -> None:
+    torch.testing.assert_close(got.float().cpu(), want, rtol=rtol, atol=rtol * want.abs().max().item())
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("c_src,c_dst", [(64, 64), (128, 64), (64, 128)])
+def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst):
+    gen = torch.Generator().manual_seed(0)
+    n_src, m_rows, volume = 3000, 1000, 27  # 1000 rows: 7 whole blocks of 128 and a partial one
+    src = torch.randn(n_src, c_src, generator=gen).to(dtype)
+    table = _table(m_rows, volume, n_src, gen)
+    weight_t = (torch.randn(volume, c_dst, c_src, generator=gen) / 8).to(dtype)
+    want = torch.einsum("mkc,knc->mn", _gathered(src, table), weight_t.float())
+    got = mma_conv.gather_gemm(src.cuda(), table.cuda(), weight_t.cuda())
+    assert got.dtype == dtype and got.shape == (m_rows, c_dst)
+    _assert_close(got, want, ROUNDING[dtype])
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("gather_a", [True, False])
+@pytest.mark.parametrize("c_a,c_b", [(64, 128), (128, 64)])
+def test_weight_grad_sums_the_products_of_every_row(gather_a, c_a, c_b):
+    gen = torch.Generator().manual_seed(1)
+    m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000  # three chunks of rows
+    table = _table(m_rows, volume, n_other, gen)
+    a = torch.randn(n_other if gather_a else m_rows, c_a, generator=gen).half()
+    b = torch.randn(m_rows if gather_a else n_other, c_b, generator=gen).half()
+    if gather_a:
+        want = torch.einsum("mka,mb->kab", _gathered(a, table), b.float())
+    else:
+        want = torch.einsum("ma,mkb->kab", a.float(), _gathered(b, table))
+    got = mma_conv.weight_grad(a.cuda(), b.cuda(), table.cuda(), gather_a)
+    assert got.dtype == torch.float32 and got.shape == (volume, c_a, c_b)
+    _assert_close(got, want, 1e-5)  # the same fp32 products, summed in another order
+
+
+def _voxels(device, channels: int, seed: int = 0) -> sp.SparseTensor:
+    """~1000 voxels of 2 batch items on a 12^3 grid at tensor stride 2."""
+    gen = torch.Generator().manual_seed(seed)
+    coords = (torch.rand(2, 12, 12, 12, generator=gen) < 0.3).nonzero().int()
+    coords[:, 1:] *= 2
+    feats = torch.randn(len(coords), channels, generator=gen)
+    return sp.SparseTensor(feats.to(device), coords.to(device), 2)
+
+
+def _conv_grads(x: sp.SparseTensor, weight: torch.Tensor, kernel_size: int, stride: int,
+                mma: bool, monkeypatch):
+    """Output and the gradients of a fixed linear loss of one fp16 conv on the gather layout,
+    its GEMMs on the mma kernels or not."""
+    monkeypatch.setitem(spf.MMA_GATHER, x.device.type, mma)
+    feats = x.feats.half().requires_grad_(True)
+    w = weight.clone().requires_grad_(True)
+    out = sp.conv(x.replace(feats), w, kernel_size, stride=stride).feats
+    probe = torch.linspace(-1, 1, out.numel(), device=out.device).view_as(out).half()
+    (out * probe).sum().backward()
+    return out.detach(), feats.grad, w.grad
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("kernel_size,stride", [(3, 1), (3, 2), (2, 2)])
+def test_gather_layout_on_the_mma_kernels_matches_torch_gemms(kernel_size, stride, monkeypatch):
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, "cuda", (0.0, 0.0, 0.0))
+    monkeypatch.setitem(spf.PADDED_MIN_INPUT_FILL, "cuda", (None, None))
+    x = _voxels("cuda", 64)
+    weight = torch.randn(kernel_size ** 3, 64, 128, device="cuda") / 16
+    calls = []
+    monkeypatch.setattr(mma_conv, "gather_gemm", _counted(mma_conv.gather_gemm, calls))
+    fused = _conv_grads(x, weight, kernel_size, stride, True, monkeypatch)
+    assert calls, "the conv did not run on the mma kernels"
+    torch_gemms = _conv_grads(x, weight, kernel_size, stride, False, monkeypatch)
+    for got, want in zip(fused, torch_gemms):
+        # the torch path rounds each block's 16-bit weight-gradient product before its fp32 sum
+        _assert_close(got, want.float().cpu(), 4 * ROUNDING[torch.float16])
+
+
+def _counted(fn, calls: list):
+    def wrapper(*args, **kwargs):
+        calls.append(fn.__name__)
+        return fn(*args, **kwargs)
+    return wrapper
+
+
+def test_mma_kernels_take_16_bit_cuda_rows_of_whole_64_channel_blocks():
+    cuda = torch.device("cuda")
+    assert mma_conv.supports(64, 128, torch.float16, cuda)
+    assert mma_conv.supports(128, 64, torch.bfloat16, cuda)
+    assert not mma_conv.supports(64, 64, torch.float32, cuda)
+    assert not mma_conv.supports(96, 64, torch.float16, cuda)
+    assert not mma_conv.supports(3, 64, torch.float16, cuda)
+    assert not mma_conv.supports(64, 64, torch.float16, torch.device("cpu"))
+    assert not spf.MMA_GATHER["cpu"]
+
+
+def test_mma_kernels_reject_what_they_cannot_run():
+    table = torch.zeros(10, 27, dtype=torch.int32)
+    with pytest.raises(ValueError, match="fp16 / bf16 CUDA rows"):
+        mma_conv.gather_gemm(torch.zeros(5, 64).half(), table, torch.zeros(27, 64, 64).half())
+    with pytest.raises(ValueError, match="contiguous int32"):
+        mma_conv.weight_grad(torch.zeros(5, 64).half(), torch.zeros(10, 64).half(),
+                             table.long(), gather_a=True)
+
+
+def test_gather_layout_keeps_torch_gemms_on_cpu(monkeypatch):
+    """On CPU the gather layout never asks for the mma kernels (they are CUDA-only)."""
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, "cpu", (0.0, 0.0, 0.0))
+    monkeypatch.setattr(mma_conv, "gather_gemm", _counted(mma_conv.gather_gemm, calls := []))
+    x = _voxels("cpu", 64)
+    out = sp.conv(x, torch.randn(27, 64, 64), 3).feats
+    assert out.shape == (x.feats.shape[0], 64) and not calls
