@@ -50,7 +50,7 @@ def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst):
 @pytest.mark.gpu
 @needs_cuda
 @pytest.mark.parametrize("gather_a", [True, False])
-@pytest.mark.parametrize("c_a,c_b", [(64, 128), (128, 64)])
+@pytest.mark.parametrize("c_a,c_b", [(64, 64), (64, 128), (128, 64), (128, 128)])
 def test_weight_grad_sums_the_products_of_every_row(gather_a, c_a, c_b):
     gen = torch.Generator().manual_seed(1)
     m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000  # three chunks of rows

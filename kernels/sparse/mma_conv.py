@@ -29,113 +29,121 @@ import warp as wp  # kernels are only defined here; runtime.launch initialises W
 from ..runtime import launch
 
 CHANNEL_MULTIPLE = 64   # C_src, C_dst of every GEMM here are multiples of this
-GEMM_ROWS, GEMM_COLS, GEMM_THREADS = 128, 64, 256  # gather_gemm's block: rows x output channels
-GRAD_TILE, GRAD_THREADS = 64, 128                  # weight_grad's block: 64 x 64 of grad[k]
+THREADS = 256           # per CUDA block, both kernels: 8 warps
+GEMM_ROWS = 128         # gather_gemm's block: 128 rows x 64 or 128 output channels
 GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums (its partial sums: M / this x K x C x C fp32)
 
 _TYPES = {torch.float16: (wp.float16, "f16"), torch.bfloat16: (wp.bfloat16, "bf16")}
 
-# The shared pieces of both snippets. Tiles in shared memory are stored [row][32 + 8 halves]
-# (the 8 of padding put the fragment loads of a warp on 32 distinct banks). A warp multiplies a
-# 32 x 32 part of its block's product: 2 x 4 mma tiles of 16 x 8, ``acc[i][j][0..3]`` holding
-# rows (i * 16 + gid, + 8) and columns (j * 8 + 2 * tig, + 1) of it.
+# The pieces both snippets share. A warp multiplies an (MI x 16) x (NJ x 8) part of its block's
+# product in mma tiles of 16 x 8: ``acc[i][j][0..3]`` holds rows (i * 16 + gid, + 8) and columns
+# (j * 8 + 2 * tig, + 1) of it. ``MMA(i, j)`` adds fragment af[i] (16 x 16) times bf[j] (16 x 8).
 _MMA = """
-#define TILE_LD 40
-#define MMA_TILE(a_tile, b_tile, wm, wn, acc)                                                    \\
-    _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {                                      \\
-        unsigned af[2][4], bf[4][2];                                                             \\
-        _Pragma("unroll") for (int i = 0; i < 2; ++i) {                                          \\
-            const unsigned short* p = a_tile + ((wm) + i * 16 + gid) * TILE_LD + ks + tig * 2;   \\
-            af[i][0] = *(const unsigned*)(p);                                                    \\
-            af[i][1] = *(const unsigned*)(p + 8 * TILE_LD);                                      \\
-            af[i][2] = *(const unsigned*)(p + 8);                                                \\
-            af[i][3] = *(const unsigned*)(p + 8 * TILE_LD + 8);                                  \\
-        }                                                                                        \\
-        _Pragma("unroll") for (int j = 0; j < 4; ++j) {                                          \\
-            const unsigned short* q = b_tile + ((wn) + j * 8 + gid) * TILE_LD + ks + tig * 2;    \\
-            bf[j][0] = *(const unsigned*)(q);                                                    \\
-            bf[j][1] = *(const unsigned*)(q + 8);                                                \\
-        }                                                                                        \\
-        _Pragma("unroll") for (int i = 0; i < 2; ++i)                                            \\
-        _Pragma("unroll") for (int j = 0; j < 4; ++j)                                            \\
-            asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.{t}.{t}.f32 "                    \\
-                         "{%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};"         \\
-                         : "+f"(acc[i][j][0]), "+f"(acc[i][j][1]), "+f"(acc[i][j][2]),           \\
-                           "+f"(acc[i][j][3])                                                    \\
-                         : "r"(af[i][0]), "r"(af[i][1]), "r"(af[i][2]), "r"(af[i][3]),           \\
-                           "r"(bf[j][0]), "r"(bf[j][1]));                                        \\
-    }
+#define MMA(i, j)                                                                                \\
+    asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.{t}.{t}.f32 "                            \\
+                 "{%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};"                         \\
+                 : "+f"(acc[i][j][0]), "+f"(acc[i][j][1]), "+f"(acc[i][j][2]), "+f"(acc[i][j][3]) \\
+                 : "r"(af[i][0]), "r"(af[i][1]), "r"(af[i][2]), "r"(af[i][3]),                   \\
+                   "r"(bf[j][0]), "r"(bf[j][1]))
 const int lane = threadIdx.x & 31, warp_id = threadIdx.x >> 5;
 const int gid = lane >> 2, tig = lane & 3;
-float acc[2][4][4];
-_Pragma("unroll") for (int i = 0; i < 2; ++i)
-_Pragma("unroll") for (int j = 0; j < 4; ++j)
+float acc[MI][NJ][4];
+unsigned af[MI][4], bf[NJ][2];
+_Pragma("unroll") for (int i = 0; i < MI; ++i)
+_Pragma("unroll") for (int j = 0; j < NJ; ++j)
 _Pragma("unroll") for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.0f;
 const uint4 zero4 = make_uint4(0u, 0u, 0u, 0u);
 """
 
 # out[m] = sum_k src[table[m, k]] @ weight_t[k].T for the block (mb, nb): rows mb * 128 ..,
-# output channels nb * 64 ..; thread t loads vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64
-# of each step's 32 channels, and of output channel t / 4's weights.
+# output channels nb * BN ..; 8 warps as 4 (rows) x 2 (channels). Per step 32 channels of one
+# offset: thread t loads vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64, and of output
+# channel t / 4's (and t / 4 + 64's) weights. Tiles stored [row][32 + 8 halves]: the 8 of padding
+# put a warp's 32-bit fragment loads on 32 distinct banks.
 _GATHER_GEMM = _MMA + """
-__shared__ __align__(16) unsigned short a_tiles[2][128 * TILE_LD];
-__shared__ __align__(16) unsigned short b_tiles[2][64 * TILE_LD];
+#define LD 40
+__shared__ __align__(16) unsigned short a_tiles[2][128 * LD];
+__shared__ __align__(16) unsigned short b_tiles[2][BN * LD];
 const int n_src = src.shape[0], c_src = src.shape[1];
 const int m_rows = table.shape[0], volume = table.shape[1], c_dst = out.shape[1];
-const int wm = (warp_id >> 1) * 32, wn = (warp_id & 1) * 32;
+const int wm = (warp_id >> 1) * 32, wn = (warp_id & 1) * (BN / 2);
 const int row = threadIdx.x >> 2, vec = threadIdx.x & 3;
 const int m0 = mb * 128 + row, m1 = m0 + 64;
-const int n_col = nb * 64 + row;
 const int row_vecs = c_src >> 3, chunks = c_src >> 5, steps = volume * chunks;
 const uint4* src_v = reinterpret_cast<const uint4*>(src.data);
 const uint4* w_v = reinterpret_cast<const uint4*>(weight_t.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
-uint4 r0 = zero4, r1 = zero4, rw = zero4;
+uint4 ra[2], rw[BN / 64];
 for (int s = 0; s <= steps; ++s) {
     if (s < steps) {
         const int k = s / chunks, v = (s - k * chunks) * 4 + vec;
         const int i0 = m0 < m_rows ? tab[(size_t)m0 * volume + k] : -1;
         const int i1 = m1 < m_rows ? tab[(size_t)m1 * volume + k] : -1;
-        r0 = (i0 >= 0 && i0 < n_src) ? src_v[(size_t)i0 * row_vecs + v] : zero4;
-        r1 = (i1 >= 0 && i1 < n_src) ? src_v[(size_t)i1 * row_vecs + v] : zero4;
-        rw = w_v[((size_t)k * c_dst + n_col) * row_vecs + v];
+        ra[0] = (i0 >= 0 && i0 < n_src) ? src_v[(size_t)i0 * row_vecs + v] : zero4;
+        ra[1] = (i1 >= 0 && i1 < n_src) ? src_v[(size_t)i1 * row_vecs + v] : zero4;
+        _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
+            rw[h] = w_v[((size_t)k * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
     }
     if (s > 0) {
-        MMA_TILE(a_tiles[(s - 1) & 1], b_tiles[(s - 1) & 1], wm, wn, acc)
+        const unsigned short* a_tile = a_tiles[(s - 1) & 1];
+        const unsigned short* b_tile = b_tiles[(s - 1) & 1];
+        _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
+            _Pragma("unroll") for (int i = 0; i < MI; ++i) {
+                const unsigned short* p = a_tile + (wm + i * 16 + gid) * LD + ks + tig * 2;
+                af[i][0] = *(const unsigned*)(p);
+                af[i][1] = *(const unsigned*)(p + 8 * LD);
+                af[i][2] = *(const unsigned*)(p + 8);
+                af[i][3] = *(const unsigned*)(p + 8 * LD + 8);
+            }
+            _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
+                const unsigned short* q = b_tile + (wn + j * 8 + gid) * LD + ks + tig * 2;
+                bf[j][0] = *(const unsigned*)(q);
+                bf[j][1] = *(const unsigned*)(q + 8);
+            }
+            _Pragma("unroll") for (int i = 0; i < MI; ++i)
+            _Pragma("unroll") for (int j = 0; j < NJ; ++j) MMA(i, j);
+        }
     }
     if (s < steps) {
-        *reinterpret_cast<uint4*>(&a_tiles[s & 1][row * TILE_LD + vec * 8]) = r0;
-        *reinterpret_cast<uint4*>(&a_tiles[s & 1][(row + 64) * TILE_LD + vec * 8]) = r1;
-        *reinterpret_cast<uint4*>(&b_tiles[s & 1][row * TILE_LD + vec * 8]) = rw;
+        _Pragma("unroll") for (int h = 0; h < 2; ++h)
+            *reinterpret_cast<uint4*>(&a_tiles[s & 1][(row + 64 * h) * LD + vec * 8]) = ra[h];
+        _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
+            *reinterpret_cast<uint4*>(&b_tiles[s & 1][(row + 64 * h) * LD + vec * 8]) = rw[h];
     }
     __syncthreads();
 }
 unsigned* out_u = reinterpret_cast<unsigned*>(out.data);
-_Pragma("unroll") for (int i = 0; i < 2; ++i)
-_Pragma("unroll") for (int j = 0; j < 4; ++j)
+_Pragma("unroll") for (int i = 0; i < MI; ++i)
+_Pragma("unroll") for (int j = 0; j < NJ; ++j)
 _Pragma("unroll") for (int h = 0; h < 2; ++h) {
     const int m = mb * 128 + wm + i * 16 + gid + h * 8;
-    const int n = nb * 64 + wn + j * 8 + tig * 2;
+    const int n = nb * BN + wn + j * 8 + tig * 2;
     if (m < m_rows) {
         unsigned packed;
         asm("cvt.rn.{t}x2.f32 %0, %1, %2;" : "=r"(packed) : "f"(acc[i][j][2 * h + 1]), "f"(acc[i][j][2 * h]));
         out_u[((size_t)m * c_dst + n) >> 1] = packed;
     }
 }
+#undef LD
 """
 
-# partial[chunk, k] (64 x 64 block tile of C_a x C_b) = sum over the chunk's rows m of
-# a_row(m)^T b_row(m), one of them read through table[m, k]; per step 32 rows, thread t loads
-# vector (t / 32, + 4) (8 channels) of row t % 32 of both operands and stores them transposed
-# ([channel][row]), the layout the mma fragments read.
+# partial[chunk, k] (the TA x TB block tile (ta, tb) of C_a x C_b) = sum over the chunk's rows m
+# of a_row(m)^T b_row(m), one of them read through table[m, k]; 8 warps as 2 (C_a) x 4 (C_b).
+# Per step 32 rows of both, stored as they are ([row][channel], padded by 8 halves), and read
+# into mma fragments transposed by ldmatrix (.trans): the rows are the sum's dimension.
 _WEIGHT_GRAD = _MMA + """
-__shared__ __align__(16) unsigned short a_tiles[2][64 * TILE_LD];
-__shared__ __align__(16) unsigned short b_tiles[2][64 * TILE_LD];
+#define LA (TA + 8)
+#define LB (TB + 8)
+#define SHARED_ADDRESS(p) static_cast<unsigned>(__cvta_generic_to_shared(p))
+#define LDMATRIX_T(d, p)                                                                         \\
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];"            \\
+                 : "=r"(d[0]), "=r"(d[1]), "=r"(d[2]), "=r"(d[3]) : "r"(SHARED_ADDRESS(p)))
+__shared__ __align__(16) unsigned short a_tiles[2][32 * LA];
+__shared__ __align__(16) unsigned short b_tiles[2][32 * LB];
 const int n_a = a.shape[0], c_a = a.shape[1], n_b = b.shape[0], c_b = b.shape[1];
 const int m_rows = table.shape[0], volume = table.shape[1];
-const int tiles_b = c_b >> 6, ta = tile / tiles_b, tb = tile - ta * tiles_b;
-const int wm = (warp_id >> 1) * 32, wn = (warp_id & 1) * 32;
-const int row = lane, vec = warp_id;  // this thread's row of a step, its vectors vec and vec + 4
+const int tiles_b = c_b / TB, ta = tile / tiles_b, tb = tile - ta * tiles_b;
+const int wm = (warp_id >> 2) * (TA / 2), wn = (warp_id & 3) * (TB / 4);
 const int a_vecs = c_a >> 3, b_vecs = c_b >> 3;
 const uint4* a_v = reinterpret_cast<const uint4*>(a.data);
 const uint4* b_v = reinterpret_cast<const uint4*>(b.data);
@@ -143,74 +151,95 @@ const int* tab = reinterpret_cast<const int*>(table.data);
 const int first = chunk * chunk_rows;
 const int last = min(m_rows, first + chunk_rows);
 const int steps = last > first ? (last - first + 31) >> 5 : 0;
-uint4 ra[2], rb[2];
+uint4 ra[TA / 64], rb[TB / 64];
 for (int s = 0; s <= steps; ++s) {
     if (s < steps) {
-        const int m = first + s * 32 + row;
-        int ia = -1, ib = -1;
-        if (m < last) {
-            const int partner = tab[(size_t)m * volume + k];
-            ia = gather_a ? partner : m;
-            ib = gather_a ? m : partner;
+        _Pragma("unroll") for (int h = 0; h < TA / 64; ++h) {
+            const int q = threadIdx.x + 256 * h, m = first + s * 32 + q / (TA / 8);
+            const int i = m < last ? (gather_a ? tab[(size_t)m * volume + k] : m) : -1;
+            ra[h] = (i >= 0 && i < n_a) ? a_v[(size_t)i * a_vecs + ta * (TA / 8) + q % (TA / 8)] : zero4;
         }
-        _Pragma("unroll") for (int h = 0; h < 2; ++h) {
-            const int v = vec + 4 * h;
-            ra[h] = (ia >= 0 && ia < n_a) ? a_v[(size_t)ia * a_vecs + ta * 8 + v] : zero4;
-            rb[h] = (ib >= 0 && ib < n_b) ? b_v[(size_t)ib * b_vecs + tb * 8 + v] : zero4;
+        _Pragma("unroll") for (int h = 0; h < TB / 64; ++h) {
+            const int q = threadIdx.x + 256 * h, m = first + s * 32 + q / (TB / 8);
+            const int i = m < last ? (gather_a ? m : tab[(size_t)m * volume + k]) : -1;
+            rb[h] = (i >= 0 && i < n_b) ? b_v[(size_t)i * b_vecs + tb * (TB / 8) + q % (TB / 8)] : zero4;
         }
     }
     if (s > 0) {
-        MMA_TILE(a_tiles[(s - 1) & 1], b_tiles[(s - 1) & 1], wm, wn, acc)
+        const unsigned short* a_tile = a_tiles[(s - 1) & 1];
+        const unsigned short* b_tile = b_tiles[(s - 1) & 1];
+        _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
+            // lanes 8 q .. 8 q + 7 address the rows of 8 x 8 matrix q: a: (rows + 8 (q / 2),
+            // channels + 8 (q % 2)) -> af[i][q]; b: (rows + 8 (q % 2), channels + 8 (q / 2)) ->
+            // bf[j + q / 2][q % 2]
+            _Pragma("unroll") for (int i = 0; i < MI; ++i)
+                LDMATRIX_T(af[i], a_tile + (ks + (lane & 7) + ((lane >> 4) << 3)) * LA
+                                  + wm + i * 16 + ((lane >> 3) & 1) * 8);
+            _Pragma("unroll") for (int j = 0; j < NJ; j += 2) {
+                unsigned d[4];
+                LDMATRIX_T(d, b_tile + (ks + (lane & 7) + ((lane >> 3) & 1) * 8) * LB
+                              + wn + j * 8 + (lane >> 4) * 8);
+                bf[j][0] = d[0]; bf[j][1] = d[1]; bf[j + 1][0] = d[2]; bf[j + 1][1] = d[3];
+            }
+            _Pragma("unroll") for (int i = 0; i < MI; ++i)
+            _Pragma("unroll") for (int j = 0; j < NJ; ++j) MMA(i, j);
+        }
     }
     if (s < steps) {
-        _Pragma("unroll") for (int h = 0; h < 2; ++h) {
-            const unsigned short* ha = reinterpret_cast<const unsigned short*>(&ra[h]);
-            const unsigned short* hb = reinterpret_cast<const unsigned short*>(&rb[h]);
-            const int c0 = (vec + 4 * h) * 8;
-            _Pragma("unroll") for (int e = 0; e < 8; ++e) {
-                a_tiles[s & 1][(c0 + e) * TILE_LD + row] = ha[e];
-                b_tiles[s & 1][(c0 + e) * TILE_LD + row] = hb[e];
-            }
+        _Pragma("unroll") for (int h = 0; h < TA / 64; ++h) {
+            const int q = threadIdx.x + 256 * h;
+            *reinterpret_cast<uint4*>(&a_tiles[s & 1][(q / (TA / 8)) * LA + (q % (TA / 8)) * 8]) = ra[h];
+        }
+        _Pragma("unroll") for (int h = 0; h < TB / 64; ++h) {
+            const int q = threadIdx.x + 256 * h;
+            *reinterpret_cast<uint4*>(&b_tiles[s & 1][(q / (TB / 8)) * LB + (q % (TB / 8)) * 8]) = rb[h];
         }
     }
     __syncthreads();
 }
 float* part = reinterpret_cast<float*>(partial.data) + ((size_t)chunk * volume + k) * c_a * c_b;
-_Pragma("unroll") for (int i = 0; i < 2; ++i)
-_Pragma("unroll") for (int j = 0; j < 4; ++j)
+_Pragma("unroll") for (int i = 0; i < MI; ++i)
+_Pragma("unroll") for (int j = 0; j < NJ; ++j)
 _Pragma("unroll") for (int h = 0; h < 2; ++h) {
-    const int ca = ta * 64 + wm + i * 16 + gid + h * 8;
-    const int cb = tb * 64 + wn + j * 8 + tig * 2;
+    const int ca = ta * TA + wm + i * 16 + gid + h * 8;
+    const int cb = tb * TB + wn + j * 8 + tig * 2;
     *reinterpret_cast<float2*>(&part[(size_t)ca * c_b + cb]) =
         make_float2(acc[i][j][2 * h], acc[i][j][2 * h + 1]);
 }
+#undef LDMATRIX_T
+#undef SHARED_ADDRESS
+#undef LB
+#undef LA
 """
 
-_MMA_END = """
-#undef MMA_TILE
-#undef TILE_LD
-"""
-
-_MODULE_OPTIONS = {"enable_backward": False}
+_MODULE_OPTIONS = {"enable_backward": False, "block_dim": THREADS}
 
 
-def _native(snippet: str, mma_type: str, stub):
+def _native(snippet: str, mma_type: str, constants: dict, stub):
     """``stub`` (a typed Warp function signature) as a native function running ``snippet`` with
-    the mma / cvt type ``mma_type`` ("f16", "bf16") filled in."""
-    stub.__name__ = stub.__qualname__ = f"{stub.__name__}_{mma_type}"
-    return wp.func_native(snippet.replace("{t}", mma_type) + _MMA_END)(stub)
+    the mma / cvt type ``mma_type`` ("f16", "bf16") filled in and ``constants`` defined."""
+    name = "_".join([stub.__name__, mma_type] + [f"{k}{v}" for k, v in constants.items()])
+    stub.__name__ = stub.__qualname__ = name
+    defines = "".join(f"#define {k} {v}\n" for k, v in constants.items())
+    undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA"))
+    return wp.func_native(defines + snippet.replace("{t}", mma_type) + undefs)(stub)
+
+
+def _tile(channels: int) -> int:
+    """A block's tile of these channels: 128 where they divide, else 64."""
+    return 128 if channels % 128 == 0 else 64
 
 
 @functools.cache
-def _gather_gemm_kernel(dtype: torch.dtype):
+def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
     t, mma_type = _TYPES[dtype]
 
     def gather_gemm_block(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                           weight_t: wp.array3d(dtype=t), out: wp.array2d(dtype=t), mb: int, nb: int): ...
 
-    block = _native(_GATHER_GEMM, mma_type, gather_gemm_block)
+    block = _native(_GATHER_GEMM, mma_type, {"BN": cols, "MI": 2, "NJ": cols // 16}, gather_gemm_block)
 
-    @wp.kernel(module="unique", module_options={**_MODULE_OPTIONS, "block_dim": GEMM_THREADS})
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     weight_t: wp.array3d(dtype=t), out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
@@ -219,16 +248,17 @@ def _gather_gemm_kernel(dtype: torch.dtype):
 
 
 @functools.cache
-def _weight_grad_kernel(dtype: torch.dtype):
+def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
     t, mma_type = _TYPES[dtype]
 
     def weight_grad_block(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t),
                           table: wp.array2d(dtype=wp.int32), gather_a: int, chunk_rows: int,
                           partial: wp.array4d(dtype=wp.float32), k: int, tile: int, chunk: int): ...
 
-    block = _native(_WEIGHT_GRAD, mma_type, weight_grad_block)
+    constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32}
+    block = _native(_WEIGHT_GRAD, mma_type, constants, weight_grad_block)
 
-    @wp.kernel(module="unique", module_options={**_MODULE_OPTIONS, "block_dim": GRAD_THREADS})
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
     def weight_grad(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     gather_a: int, chunk_rows: int, partial: wp.array4d(dtype=wp.float32)):
         k, tile, chunk = wp.tid()
@@ -265,13 +295,14 @@ def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor) 
     volume, c_dst, c_src = weight_t.shape
     weight_t = weight_t.contiguous()
     _check(table, src, weight_t.view(volume * c_dst, c_src))
-    if table.shape[1] != volume or src.shape[1] != c_src or c_dst % GEMM_COLS:
+    if table.shape[1] != volume or src.shape[1] != c_src or c_dst % CHANNEL_MULTIPLE:
         raise ValueError(f"mma conv: table {tuple(table.shape)}, src {tuple(src.shape)} and weight_t "
                          f"{tuple(weight_t.shape)} do not agree")
     out = src.new_empty(table.shape[0], c_dst)
-    grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // GEMM_COLS)
-    launch(_gather_gemm_kernel(src.dtype), grid, [src, table, weight_t, out], src.device,
-           block_dim=GEMM_THREADS)
+    cols = _tile(c_dst)
+    grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // cols)
+    launch(_gather_gemm_kernel(src.dtype, cols), grid, [src, table, weight_t, out], src.device,
+           block_dim=THREADS)
     return out
 
 
@@ -283,7 +314,8 @@ def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, gather_a:
     m_rows, volume = table.shape
     chunks = max(1, -(-m_rows // GRAD_CHUNK_ROWS))
     partial = torch.empty(chunks, volume, a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
-    tiles = (a.shape[1] // GRAD_TILE) * (b.shape[1] // GRAD_TILE)
-    launch(_weight_grad_kernel(a.dtype), (volume, tiles, chunks),
-           [a, b, table, int(gather_a), GRAD_CHUNK_ROWS, partial], a.device, block_dim=GRAD_THREADS)
+    tile_a, tile_b = _tile(a.shape[1]), _tile(b.shape[1])
+    tiles = (a.shape[1] // tile_a) * (b.shape[1] // tile_b)
+    launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (volume, tiles, chunks),
+           [a, b, table, int(gather_a), GRAD_CHUNK_ROWS, partial], a.device, block_dim=THREADS)
     return partial.sum(0)
