@@ -108,6 +108,10 @@ def main():
                    help="run our convs whose kernel maps fill at least F of their K x centres table "
                         "on the tile layout (kernels.sparse.tile_conv, functional.TILE_MIN_FILL; "
                         "experimental; 0: every conv it takes)")
+    p.add_argument("--mma", choices=("on", "off"), default=None,
+                   help="run our gather layout's 16-bit GEMMs on the tensor-core kernels of "
+                        "kernels.sparse.mma_conv (on) or as a row gather and torch.mm (off) "
+                        "(functional.MMA_GATHER on the device)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
@@ -123,9 +127,6 @@ def main():
                      "last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)",
         "--tf32": "fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
                   "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike",
-        "--mma": "run our gather layout's 16-bit GEMMs on the tensor-core kernels of "
-                 "kernels.sparse.mma_conv, not as a row gather and torch.mm "
-                 "(functional.MMA_GATHER = True)",
         "--syncs": "CUDA: after the timings, list the lines of one predict, forward and training "
                    "step of ours that make the host wait for the device (torch's sync debug "
                    "mode), with their counts",
@@ -150,8 +151,8 @@ def main():
         sparse_functional._GATHER_BLOCK_ELEMENTS[device.type] = args.gather_block_elements
     if args.tile_min_fill is not None:
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
-    if args.mma:
-        sparse_functional.MMA_GATHER[device.type] = True
+    if args.mma is not None:
+        sparse_functional.MMA_GATHER[device.type] = args.mma == "on"
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "

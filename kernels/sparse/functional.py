@@ -131,7 +131,7 @@ WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
 # :mod:`kernels.sparse.mma_conv` (fp16 / bf16, channels multiples of 64): the partner rows are read
 # into shared memory, not gathered into a buffer for ``mm``. Its forward, a submanifold map's input
 # gradient and every weight gradient; a strided map's input gradient stays on the pair path.
-MMA_GATHER = {"cuda": False, "cpu": False}
+MMA_GATHER = {"cuda": True, "cpu": False}
 
 
 def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:

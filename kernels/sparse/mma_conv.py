@@ -239,7 +239,7 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
 
     block = _native(_GATHER_GEMM, mma_type, {"BN": cols, "MI": 2, "NJ": cols // 16}, gather_gemm_block)
 
-    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     weight_t: wp.array3d(dtype=t), out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
@@ -258,10 +258,10 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
     constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32}
     block = _native(_WEIGHT_GRAD, mma_type, constants, weight_grad_block)
 
-    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
+    @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def weight_grad(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     gather_a: int, chunk_rows: int, partial: wp.array4d(dtype=wp.float32)):
-        k, tile, chunk = wp.tid()
+        chunk, tile, k = wp.tid()  # consecutive blocks: the offsets of one chunk, whose rows they share
         block(a, b, table, gather_a, chunk_rows, partial, k, tile, chunk)
     return weight_grad
 
@@ -316,6 +316,6 @@ def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, gather_a:
     partial = torch.empty(chunks, volume, a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
     tile_a, tile_b = _tile(a.shape[1]), _tile(b.shape[1])
     tiles = (a.shape[1] // tile_a) * (b.shape[1] // tile_b)
-    launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (volume, tiles, chunks),
+    launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (chunks, tiles, volume),
            [a, b, table, int(gather_a), GRAD_CHUNK_ROWS, partial], a.device, block_dim=THREADS)
     return partial.sum(0)

@@ -1,0 +1,73 @@
+"""The tensor-core kernels of ``kernels.sparse.mma_conv`` against the gather layout's torch way
+(Warp row gather into a buffer, then ``mm``), on one submanifold 3x3x3 map, fp16.
+
+    python -m bench.mma_conv [--sizes 1e5 1e6] [--channels 64 128] [--clouds shell solid] [--repeats 5]
+
+Clouds: ``shell`` (two 1-voxel-thick sphere shells, ~11 of 27 partners a voxel, like the
+backbone's maps) and ``solid`` (a solid cube of voxels, nearly every partner there, like the
+neck's generated levels). Columns (best of ``--repeats``, ms, and TFLOP/s of the K x M x C x C
+multiply-adds the GEMMs run, zeros included): the forward (``gather_gemm`` against
+``functional._gather_mm`` with the kernels off) and the weight gradient through the table
+(``weight_grad`` with the inputs gathered, against ``functional._gather_weight_grad``).
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import kernels.sparse as sp
+from bench.sparse_conv import shell_cloud, timed
+from kernels.sparse import functional, mma_conv
+
+
+def solid_cloud(n: int) -> torch.Tensor:
+    """int32 [~n, 4]: one batch item's solid cube of ~n voxels."""
+    side = round(n ** (1 / 3))
+    grid = torch.stack(torch.meshgrid(*[torch.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return torch.cat([torch.zeros(len(grid), 1, dtype=torch.long), grid], 1).int()
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", nargs="+", type=float, default=[1e5, 1e6], help="voxels of the cloud")
+    p.add_argument("--channels", nargs="+", type=int, default=[64, 128])
+    p.add_argument("--clouds", nargs="+", choices=("shell", "solid"), default=["shell", "solid"])
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args(argv)
+    if not torch.cuda.is_available():
+        p.error("the mma kernels run on CUDA only, and there is no CUDA device here")
+    bad = [c for c in args.channels if c % mma_conv.CHANNEL_MULTIPLE]
+    if bad:
+        p.error(f"--channels {bad}: the kernels take multiples of {mma_conv.CHANNEL_MULTIPLE}")
+    device = torch.device("cuda")
+    print(f"\n| {torch.cuda.get_device_name(device)} | cloud | voxels | fill | C | forward mma | "
+          f"forward gather + mm | weight grad mma | weight grad gather + mm |\n|---|---|---|---|---|---|---|---|---|")
+    for cloud in args.clouds:
+        for size in args.sizes:
+            coords = (shell_cloud(int(size), torch.Generator().manual_seed(0)) if cloud == "shell"
+                      else solid_cloud(int(size))).to(device)
+            x = sp.SparseTensor(torch.zeros(len(coords), 1, device=device), coords)
+            kernel_map = x.manager.submanifold_map(x.coord_key, 3)
+            table = kernel_map.out_table
+            n, k = table.shape
+            fill = kernel_map.n_pairs / (n * k)
+            for c in args.channels:
+                feats = torch.randn(n, c, device=device).half()
+                grad_out = torch.randn(n, c, device=device).half()
+                w = (torch.randn(k, c, c, device=device) / c).half()
+                w_t = w.transpose(1, 2).contiguous()
+                was_on, functional.MMA_GATHER["cuda"] = functional.MMA_GATHER["cuda"], False
+                ms = [timed(lambda: mma_conv.gather_gemm(feats, table, w_t), device, args.repeats),
+                      timed(lambda: functional._gather_mm(feats, w, kernel_map), device, args.repeats),
+                      timed(lambda: mma_conv.weight_grad(feats, grad_out, table, True), device, args.repeats),
+                      timed(lambda: functional._gather_weight_grad(feats, grad_out, w, kernel_map),
+                            device, args.repeats)]
+                functional.MMA_GATHER["cuda"] = was_on
+                flops = 2 * n * k * c * c
+                cells = " | ".join(f"{t:.2f} ({flops / t / 1e9:.0f})" for t in ms)
+                print(f"| | {cloud} | {n:,} | {fill:.2f} | {c} | {cells} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
