@@ -58,9 +58,11 @@ def main(argv=None):
                 w = (torch.randn(k, c, c, device=device) / c).half()
                 w_t = w.transpose(1, 2).contiguous()
                 was_on, functional.MMA_GATHER["cuda"] = functional.MMA_GATHER["cuda"], False
-                ms = [timed(lambda: mma_conv.gather_gemm(feats, table, w_t), device, args.repeats),
+                order = kernel_map.out_order
+                ms = [timed(lambda: mma_conv.gather_gemm(feats, table, w_t, order), device, args.repeats),
                       timed(lambda: functional._gather_mm(feats, w, kernel_map), device, args.repeats),
-                      timed(lambda: mma_conv.weight_grad(feats, grad_out, table, True), device, args.repeats),
+                      timed(lambda: mma_conv.weight_grad(feats, grad_out, table, order, True),
+                            device, args.repeats),
                       timed(lambda: functional._gather_weight_grad(feats, grad_out, w, kernel_map),
                             device, args.repeats)]
                 functional.MMA_GATHER["cuda"] = was_on

@@ -31,37 +31,50 @@ def _assert_close(got: torch.Tensor, want: torch.Tensor, rtol: float) -> None:
     torch.testing.assert_close(got.float().cpu(), want, rtol=rtol, atol=rtol * want.abs().max().item())
 
 
+def _order(table: torch.Tensor, grouped: bool, gen: torch.Generator) -> torch.Tensor:
+    """int32 [M]: the table's rows in their order, or (``grouped``) shuffled with the first 300
+    first, their partners at the odd offsets dropped: the kernels' first blocks of rows then skip
+    those offsets."""
+    if not grouped:
+        return torch.arange(table.shape[0], dtype=torch.int32)
+    table[:300, 1::2] = -1
+    rest = 300 + torch.randperm(table.shape[0] - 300, generator=gen)
+    return torch.cat([torch.randperm(300, generator=gen), rest]).int()
+
+
 @pytest.mark.gpu
 @needs_cuda
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("c_src,c_dst", [(64, 64), (128, 64), (64, 128)])
-def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst):
+@pytest.mark.parametrize("c_src,c_dst,grouped", [(64, 64, False), (128, 64, True), (64, 128, True)])
+def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped):
     gen = torch.Generator().manual_seed(0)
     n_src, m_rows, volume = 3000, 1000, 27  # 1000 rows: 7 whole blocks of 128 and a partial one
     src = torch.randn(n_src, c_src, generator=gen).to(dtype)
     table = _table(m_rows, volume, n_src, gen)
+    order = _order(table, grouped, gen)
     weight_t = (torch.randn(volume, c_dst, c_src, generator=gen) / 8).to(dtype)
     want = torch.einsum("mkc,knc->mn", _gathered(src, table), weight_t.float())
-    got = mma_conv.gather_gemm(src.cuda(), table.cuda(), weight_t.cuda())
+    got = mma_conv.gather_gemm(src.cuda(), table.cuda(), weight_t.cuda(), order.cuda())
     assert got.dtype == dtype and got.shape == (m_rows, c_dst)
     _assert_close(got, want, ROUNDING[dtype])
 
 
 @pytest.mark.gpu
 @needs_cuda
-@pytest.mark.parametrize("gather_a", [True, False])
+@pytest.mark.parametrize("gather_a,grouped", [(True, False), (False, True)])
 @pytest.mark.parametrize("c_a,c_b", [(64, 64), (64, 128), (128, 64), (128, 128)])
-def test_weight_grad_sums_the_products_of_every_row(gather_a, c_a, c_b):
+def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, c_a, c_b):
     gen = torch.Generator().manual_seed(1)
     m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000  # three chunks of rows
     table = _table(m_rows, volume, n_other, gen)
+    order = _order(table, grouped, gen)
     a = torch.randn(n_other if gather_a else m_rows, c_a, generator=gen).half()
     b = torch.randn(m_rows if gather_a else n_other, c_b, generator=gen).half()
     if gather_a:
         want = torch.einsum("mka,mb->kab", _gathered(a, table), b.float())
     else:
         want = torch.einsum("ma,mkb->kab", a.float(), _gathered(b, table))
-    got = mma_conv.weight_grad(a.cuda(), b.cuda(), table.cuda(), gather_a)
+    got = mma_conv.weight_grad(a.cuda(), b.cuda(), table.cuda(), order.cuda(), gather_a)
     assert got.dtype == torch.float32 and got.shape == (volume, c_a, c_b)
     _assert_close(got, want, 1e-5)  # the same fp32 products, summed in another order
 
@@ -125,12 +138,15 @@ def test_mma_kernels_take_16_bit_cuda_rows_of_whole_64_channel_blocks():
 
 
 def test_mma_kernels_reject_what_they_cannot_run():
-    table = torch.zeros(10, 27, dtype=torch.int32)
+    table, order = torch.zeros(10, 27, dtype=torch.int32), torch.arange(10, dtype=torch.int32)
     with pytest.raises(ValueError, match="fp16 / bf16 CUDA rows"):
-        mma_conv.gather_gemm(torch.zeros(5, 64).half(), table, torch.zeros(27, 64, 64).half())
+        mma_conv.gather_gemm(torch.zeros(5, 64).half(), table, torch.zeros(27, 64, 64).half(), order)
     with pytest.raises(ValueError, match="contiguous int32"):
         mma_conv.weight_grad(torch.zeros(5, 64).half(), torch.zeros(10, 64).half(),
-                             table.long(), gather_a=True)
+                             table.long(), order, gather_a=True)
+    with pytest.raises(ValueError, match=r"order must be a contiguous int32 \[10\]"):
+        mma_conv.weight_grad(torch.zeros(5, 64).half(), torch.zeros(10, 64).half(),
+                             table, order[:5], gather_a=True)
 
 
 def test_gather_layout_keeps_torch_gemms_on_cpu(monkeypatch):
@@ -140,3 +156,15 @@ def test_gather_layout_keeps_torch_gemms_on_cpu(monkeypatch):
     x = _voxels("cpu", 64)
     out = sp.conv(x, torch.randn(27, 64, 64), 3).feats
     assert out.shape == (x.feats.shape[0], 64) and not calls
+
+
+def test_out_order_groups_the_outputs_by_their_offsets_with_a_partner():
+    x = _voxels("cpu", 8)
+    kernel_map = x.manager.submanifold_map(x.coord_key, 3)
+    order = kernel_map.out_order
+    assert order.dtype == torch.int32
+    assert torch.equal(order.sort().values, torch.arange(kernel_map.n_out, dtype=torch.int32))
+    masks = (kernel_map.out_table < kernel_map.n_in).long() @ (1 << torch.arange(27))
+    sorted_masks = masks[order.long()]
+    assert bool((sorted_masks[1:] >= sorted_masks[:-1]).all())
+    assert len(torch.unique(masks)) > 1  # a real sort, not the identity on equal masks

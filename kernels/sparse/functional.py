@@ -372,7 +372,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
     table = kernel_map.out_table
     if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0:
-        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2))
+        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2), kernel_map.out_order)
         return _relu_if(_add_bias(out, bias), relu)
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
@@ -393,7 +393,8 @@ def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out], summed in
     :func:`~kernels.sparse.tensor.sum_dtype`."""
     if _mma(feats, grad_out):
-        return mma_conv.weight_grad(feats, grad_out, kernel_map.out_table, gather_a=True)
+        return mma_conv.weight_grad(feats, grad_out, kernel_map.out_table, kernel_map.out_order,
+                                    gather_a=True)
     grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2], dtype=sum_dtype(w.dtype))
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
         _add_product(grad_w, gathered.t(), grad_out[a:b])
@@ -414,11 +415,11 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
         return (_pairs_forward(grad_out, w, kernel_map, transpose=True) if want_input else None,
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
     if _mma(feats, grad_out):  # weight_t[k] of the mirrored forward: W[K-1-k]
-        table = kernel_map.out_table
+        table, order = kernel_map.out_table, kernel_map.out_order
         grad_w = None
         if want_weight:
-            grad_w = mma_conv.weight_grad(feats, grad_out, table, gather_a=False).flip(0)
-        return mma_conv.gather_gemm(grad_out, table, w.flip(0)), grad_w
+            grad_w = mma_conv.weight_grad(feats, grad_out, table, order, gather_a=False).flip(0)
+        return mma_conv.gather_gemm(grad_out, table, w.flip(0), order), grad_w
     k, c_in, c_out = w.shape
     w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
     grad_in = grad_out.new_empty(kernel_map.n_in, c_in)

@@ -37,8 +37,8 @@ class KernelMap:
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`nbr` and
-    :attr:`tile`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
+    Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`nbr`,
+    :attr:`tile` and :attr:`out_order`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
     from the device together, or None for this one alone (a coordinate manager groups its maps;
     a ``weakref.WeakSet``, so that a map and its group make no reference cycle, which would keep
     the map's tables on the device until Python's cycle collector ran).
@@ -57,6 +57,7 @@ class KernelMap:
         self._out_table = None
         self._tile = None
         self._tile_fill = None
+        self._out_order = None
         self._counts = None
         self.group: weakref.WeakSet | None = None
 
@@ -137,15 +138,21 @@ class KernelMap:
         return self._out_table
 
     @property
+    def out_order(self) -> torch.Tensor:
+        """int32 [n_out]: the outputs sorted by which offsets have a partner (:attr:`out_table`),
+        so that runs of outputs share their offsets: the mma kernels (:mod:`kernels.sparse.mma_conv`)
+        skip the offsets none of a block of them has."""
+        if self._out_order is None:
+            self._out_order = _sorted_by_offsets(self.out_table < self.n_in)
+        return self._out_order
+
+    @property
     def tile(self) -> TileTable:
         """The tile kernels' table (:mod:`kernels.sparse.tile_conv`): the centres sorted by which
         offsets have a partner, so most blocks of ``TILE_ROWS`` share a few offsets and skip the
         rest, padded with -1 to whole blocks."""
         if self._tile is None:
-            offsets = torch.arange(self.volume, device=self.device)
-            bits = torch.where(offsets < 62, 1 << offsets.clamp(max=61), 0)  # the first 62 offsets sort
-            masks = ((self.nbr >= 0).long() * bits.view(-1, 1)).sum(0)
-            order = torch.argsort(masks, stable=True).int()
+            order = _sorted_by_offsets((self.nbr >= 0).t())
             pad = -self.nbr.shape[1] % TILE_ROWS
             nbr = self.nbr.index_select(1, order)
             nbr = torch.cat([nbr, nbr.new_full((self.volume, pad), -1)], 1)
@@ -169,6 +176,15 @@ class KernelMap:
             return in_idx, out_idx
         eye = torch.arange(self.n_in, device=self.device)
         return torch.cat([in_idx, eye]), torch.cat([out_idx, eye])
+
+
+def _sorted_by_offsets(has_partner: torch.Tensor) -> torch.Tensor:
+    """int32 [M]: the rows of ``has_partner`` (bool [M, K]) in the order of their offsets with a
+    partner, read as a binary number (the first 62 offsets sort; stable: rows keep their order
+    within a set of offsets)."""
+    offsets = torch.arange(has_partner.shape[1], device=has_partner.device)
+    bits = torch.where(offsets < 62, 1 << offsets.clamp(max=61), 0)
+    return torch.argsort((has_partner.long() * bits).sum(1), stable=True).int()
 
 
 def read_counts(maps: list[KernelMap]) -> None:

@@ -64,27 +64,37 @@ _GATHER_GEMM = _MMA + """
 #define LD 40
 __shared__ __align__(16) unsigned short a_tiles[2][128 * LD];
 __shared__ __align__(16) unsigned short b_tiles[2][BN * LD];
+__shared__ int block_rows[128];
+if (threadIdx.x < 128) {
+    const int r = mb * 128 + threadIdx.x;
+    block_rows[threadIdx.x] = r < table.shape[0] ? order.data[r] : -1;
+}
+__syncthreads();
 const int n_src = src.shape[0], c_src = src.shape[1];
 const int m_rows = table.shape[0], volume = table.shape[1], c_dst = out.shape[1];
 const int wm = (warp_id >> 1) * 32, wn = (warp_id & 1) * (BN / 2);
 const int row = threadIdx.x >> 2, vec = threadIdx.x & 3;
-const int m0 = mb * 128 + row, m1 = m0 + 64;
+const int m0 = block_rows[row], m1 = block_rows[row + 64];
 const int row_vecs = c_src >> 3, chunks = c_src >> 5, steps = volume * chunks;
 const uint4* src_v = reinterpret_cast<const uint4*>(src.data);
 const uint4* w_v = reinterpret_cast<const uint4*>(weight_t.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
 uint4 ra[2], rw[BN / 64];
+int busy = 0;  // whether a row of the block had a partner in the step loaded last
 for (int s = 0; s <= steps; ++s) {
+    int has = 0;
     if (s < steps) {
         const int k = s / chunks, v = (s - k * chunks) * 4 + vec;
-        const int i0 = m0 < m_rows ? tab[(size_t)m0 * volume + k] : -1;
-        const int i1 = m1 < m_rows ? tab[(size_t)m1 * volume + k] : -1;
-        ra[0] = (i0 >= 0 && i0 < n_src) ? src_v[(size_t)i0 * row_vecs + v] : zero4;
-        ra[1] = (i1 >= 0 && i1 < n_src) ? src_v[(size_t)i1 * row_vecs + v] : zero4;
+        const int i0 = m0 >= 0 ? tab[(size_t)m0 * volume + k] : -1;
+        const int i1 = m1 >= 0 ? tab[(size_t)m1 * volume + k] : -1;
+        const bool p0 = i0 >= 0 && i0 < n_src, p1 = i1 >= 0 && i1 < n_src;
+        has = p0 || p1;
+        ra[0] = p0 ? src_v[(size_t)i0 * row_vecs + v] : zero4;
+        ra[1] = p1 ? src_v[(size_t)i1 * row_vecs + v] : zero4;
         _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
             rw[h] = w_v[((size_t)k * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
     }
-    if (s > 0) {
+    if (busy) {
         const unsigned short* a_tile = a_tiles[(s - 1) & 1];
         const unsigned short* b_tile = b_tiles[(s - 1) & 1];
         _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
@@ -110,15 +120,15 @@ for (int s = 0; s <= steps; ++s) {
         _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
             *reinterpret_cast<uint4*>(&b_tiles[s & 1][(row + 64 * h) * LD + vec * 8]) = rw[h];
     }
-    __syncthreads();
+    busy = __syncthreads_or(has);
 }
 unsigned* out_u = reinterpret_cast<unsigned*>(out.data);
 _Pragma("unroll") for (int i = 0; i < MI; ++i)
 _Pragma("unroll") for (int j = 0; j < NJ; ++j)
 _Pragma("unroll") for (int h = 0; h < 2; ++h) {
-    const int m = mb * 128 + wm + i * 16 + gid + h * 8;
+    const int m = block_rows[wm + i * 16 + gid + h * 8];
     const int n = nb * BN + wn + j * 8 + tig * 2;
-    if (m < m_rows) {
+    if (m >= 0) {
         unsigned packed;
         asm("cvt.rn.{t}x2.f32 %0, %1, %2;" : "=r"(packed) : "f"(acc[i][j][2 * h + 1]), "f"(acc[i][j][2 * h]));
         out_u[((size_t)m * c_dst + n) >> 1] = packed;
@@ -152,20 +162,31 @@ const int first = chunk * chunk_rows;
 const int last = min(m_rows, first + chunk_rows);
 const int steps = last > first ? (last - first + 31) >> 5 : 0;
 uint4 ra[TA / 64], rb[TB / 64];
+int busy = 0;  // whether a row of the block had a partner in the step loaded last
 for (int s = 0; s <= steps; ++s) {
+    int has = 0;
     if (s < steps) {
+        // a row without a partner at offset k adds nothing: both of its operands read as zeros
         _Pragma("unroll") for (int h = 0; h < TA / 64; ++h) {
-            const int q = threadIdx.x + 256 * h, m = first + s * 32 + q / (TA / 8);
-            const int i = m < last ? (gather_a ? tab[(size_t)m * volume + k] : m) : -1;
-            ra[h] = (i >= 0 && i < n_a) ? a_v[(size_t)i * a_vecs + ta * (TA / 8) + q % (TA / 8)] : zero4;
+            const int q = threadIdx.x + 256 * h, r = first + s * 32 + q / (TA / 8);
+            const int m = r < last ? order.data[r] : -1;
+            const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;
+            const bool paired = partner >= 0 && partner < (gather_a ? n_a : n_b);
+            has |= paired;
+            const int i = gather_a ? partner : m;
+            ra[h] = paired ? a_v[(size_t)i * a_vecs + ta * (TA / 8) + q % (TA / 8)] : zero4;
         }
         _Pragma("unroll") for (int h = 0; h < TB / 64; ++h) {
-            const int q = threadIdx.x + 256 * h, m = first + s * 32 + q / (TB / 8);
-            const int i = m < last ? (gather_a ? m : tab[(size_t)m * volume + k]) : -1;
-            rb[h] = (i >= 0 && i < n_b) ? b_v[(size_t)i * b_vecs + tb * (TB / 8) + q % (TB / 8)] : zero4;
+            const int q = threadIdx.x + 256 * h, r = first + s * 32 + q / (TB / 8);
+            const int m = r < last ? order.data[r] : -1;
+            const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;
+            const bool paired = partner >= 0 && partner < (gather_a ? n_a : n_b);
+            has |= paired;
+            const int i = gather_a ? m : partner;
+            rb[h] = paired ? b_v[(size_t)i * b_vecs + tb * (TB / 8) + q % (TB / 8)] : zero4;
         }
     }
-    if (s > 0) {
+    if (busy) {
         const unsigned short* a_tile = a_tiles[(s - 1) & 1];
         const unsigned short* b_tile = b_tiles[(s - 1) & 1];
         _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
@@ -195,7 +216,7 @@ for (int s = 0; s <= steps; ++s) {
             *reinterpret_cast<uint4*>(&b_tiles[s & 1][(q / (TB / 8)) * LB + (q % (TB / 8)) * 8]) = rb[h];
         }
     }
-    __syncthreads();
+    busy = __syncthreads_or(has);
 }
 float* part = reinterpret_cast<float*>(partial.data) + ((size_t)chunk * volume + k) * c_a * c_b;
 _Pragma("unroll") for (int i = 0; i < MI; ++i)
@@ -235,15 +256,17 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
     t, mma_type = _TYPES[dtype]
 
     def gather_gemm_block(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
-                          weight_t: wp.array3d(dtype=t), out: wp.array2d(dtype=t), mb: int, nb: int): ...
+                          order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
+                          out: wp.array2d(dtype=t), mb: int, nb: int): ...
 
     block = _native(_GATHER_GEMM, mma_type, {"BN": cols, "MI": 2, "NJ": cols // 16}, gather_gemm_block)
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
-                    weight_t: wp.array3d(dtype=t), out: wp.array2d(dtype=t)):
+                    order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
+                    out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
-        block(src, table, weight_t, out, mb, nb)
+        block(src, table, order, weight_t, out, mb, nb)
     return gather_gemm
 
 
@@ -252,7 +275,8 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
     t, mma_type = _TYPES[dtype]
 
     def weight_grad_block(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t),
-                          table: wp.array2d(dtype=wp.int32), gather_a: int, chunk_rows: int,
+                          table: wp.array2d(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+                          gather_a: int, chunk_rows: int,
                           partial: wp.array4d(dtype=wp.float32), k: int, tile: int, chunk: int): ...
 
     constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32}
@@ -260,9 +284,10 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def weight_grad(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
-                    gather_a: int, chunk_rows: int, partial: wp.array4d(dtype=wp.float32)):
+                    order: wp.array(dtype=wp.int32), gather_a: int, chunk_rows: int,
+                    partial: wp.array4d(dtype=wp.float32)):
         chunk, tile, k = wp.tid()  # consecutive blocks: the offsets of one chunk, whose rows they share
-        block(a, b, table, gather_a, chunk_rows, partial, k, tile, chunk)
+        block(a, b, table, order, gather_a, chunk_rows, partial, k, tile, chunk)
     return weight_grad
 
 
@@ -272,12 +297,17 @@ def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) ->
             and c_in % CHANNEL_MULTIPLE == 0 and c_out % CHANNEL_MULTIPLE == 0)
 
 
-def _check(table: torch.Tensor, *feats: torch.Tensor) -> None:
+def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> None:
     """Raise ValueError unless the kernels take these tensors (same CUDA device and 16-bit dtype,
-    channels multiples of 64, 16-byte aligned rows, an int32 [M, K] table)."""
+    channels multiples of 64, 16-byte aligned rows, an int32 [M, K] table and its int32 [M]
+    order)."""
     if table.dtype != torch.int32 or table.dim() != 2 or not table.is_contiguous():
         raise ValueError(f"mma conv: the table must be a contiguous int32 [M, K], got "
                          f"{table.dtype} {tuple(table.shape)}")
+    if order.dtype != torch.int32 or tuple(order.shape) != table.shape[:1] or not order.is_contiguous() \
+            or order.device != table.device:
+        raise ValueError(f"mma conv: the order must be a contiguous int32 [{table.shape[0]}] on the "
+                         f"table's device, got {order.dtype} {tuple(order.shape)} on {order.device}")
     for x in feats:
         if not supports(x.shape[1], CHANNEL_MULTIPLE, x.dtype, x.device) or x.device != table.device:
             raise ValueError(f"mma conv takes fp16 / bf16 CUDA rows of a multiple of "
@@ -287,35 +317,40 @@ def _check(table: torch.Tensor, *feats: torch.Tensor) -> None:
             raise ValueError("mma conv: the rows must share one dtype, be contiguous and 16-byte aligned")
 
 
-def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor) -> torch.Tensor:
+def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
+                order: torch.Tensor) -> torch.Tensor:
     """[M, C_dst] in src's dtype: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (fp32 sums).
 
     src [N, C_src], table int32 [M, K] (entries outside [0, N) are misses), weight_t [K, C_dst,
-    C_src] (each offset's weight transposed; contiguous copy made here)."""
+    C_src] (each offset's weight transposed; contiguous copy made here), order int32 [M]: a
+    permutation of the rows, taken in blocks of 128 (a block skips the offsets none of its rows
+    has a partner at: ``KernelMap.out_order`` groups rows that share them)."""
     volume, c_dst, c_src = weight_t.shape
     weight_t = weight_t.contiguous()
-    _check(table, src, weight_t.view(volume * c_dst, c_src))
+    _check(table, order, src, weight_t.view(volume * c_dst, c_src))
     if table.shape[1] != volume or src.shape[1] != c_src or c_dst % CHANNEL_MULTIPLE:
         raise ValueError(f"mma conv: table {tuple(table.shape)}, src {tuple(src.shape)} and weight_t "
                          f"{tuple(weight_t.shape)} do not agree")
     out = src.new_empty(table.shape[0], c_dst)
     cols = _tile(c_dst)
     grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // cols)
-    launch(_gather_gemm_kernel(src.dtype, cols), grid, [src, table, weight_t, out], src.device,
+    launch(_gather_gemm_kernel(src.dtype, cols), grid, [src, table, order, weight_t, out], src.device,
            block_dim=THREADS)
     return out
 
 
-def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, gather_a: bool) -> torch.Tensor:
+def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, order: torch.Tensor,
+                gather_a: bool) -> torch.Tensor:
     """float32 [K, C_a, C_b]: ``grad[k] = sum_m a_m^T b_m`` over the table's rows m, with
     ``a_m = a[table[m, k]]``, ``b_m = b[m]`` when ``gather_a``, else ``a_m = a[m]``, ``b_m =
-    b[table[m, k]]`` (misses: zero rows). a [N_a, C_a], b [N_b, C_b], table int32 [M, K]."""
-    _check(table, a, b)
+    b[table[m, k]]`` (misses: zero rows). a [N_a, C_a], b [N_b, C_b], table int32 [M, K];
+    order as in :func:`gather_gemm` (steps of 32 of its rows without a partner are skipped)."""
+    _check(table, order, a, b)
     m_rows, volume = table.shape
     chunks = max(1, -(-m_rows // GRAD_CHUNK_ROWS))
     partial = torch.empty(chunks, volume, a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
     tile_a, tile_b = _tile(a.shape[1]), _tile(b.shape[1])
     tiles = (a.shape[1] // tile_a) * (b.shape[1] // tile_b)
     launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (chunks, tiles, volume),
-           [a, b, table, int(gather_a), GRAD_CHUNK_ROWS, partial], a.device, block_dim=THREADS)
+           [a, b, table, order, int(gather_a), GRAD_CHUNK_ROWS, partial], a.device, block_dim=THREADS)
     return partial.sum(0)
