@@ -6,9 +6,10 @@
 Clouds: ``shell`` (two 1-voxel-thick sphere shells, ~11 of 27 partners a voxel, like the
 backbone's maps) and ``solid`` (a solid cube of voxels, nearly every partner there, like the
 neck's generated levels). Columns (best of ``--repeats``, ms, and TFLOP/s of the K x M x C x C
-multiply-adds the GEMMs run, zeros included): the forward (``gather_gemm`` against
-``functional._gather_mm`` with the kernels off) and the weight gradient through the table
-(``weight_grad`` with the inputs gathered, against ``functional._gather_weight_grad``).
+multiply-adds of the table, zeros included): the forward (``gather_gemm``, the map's outputs in
+``KernelMap.out_order`` and in voxel order, against ``functional._gather_mm`` with the kernels
+off) and the weight gradient through the table (``weight_grad`` with the inputs gathered, both
+orders, against ``functional._gather_weight_grad``).
 """
 from __future__ import annotations
 
@@ -41,8 +42,9 @@ def main(argv=None):
     if bad:
         p.error(f"--channels {bad}: the kernels take multiples of {mma_conv.CHANNEL_MULTIPLE}")
     device = torch.device("cuda")
-    print(f"\n| {torch.cuda.get_device_name(device)} | cloud | voxels | fill | C | forward mma | "
-          f"forward gather + mm | weight grad mma | weight grad gather + mm |\n|---|---|---|---|---|---|---|---|---|")
+    print(f"\n| {torch.cuda.get_device_name(device)} | cloud | voxels | fill | C | forward mma, rows "
+          f"sorted | forward mma, voxel order | forward gather + mm | weight grad mma, sorted | weight "
+          f"grad mma, voxel order | weight grad gather + mm |\n|---|---|---|---|---|---|---|---|---|---|---|")
     for cloud in args.clouds:
         for size in args.sizes:
             coords = (shell_cloud(int(size), torch.Generator().manual_seed(0)) if cloud == "shell"
@@ -52,19 +54,21 @@ def main(argv=None):
             table = kernel_map.out_table
             n, k = table.shape
             fill = kernel_map.n_pairs / (n * k)
+            orders = {"sorted": kernel_map.out_order,
+                      "voxel order": torch.arange(n, dtype=torch.int32, device=device)}
             for c in args.channels:
                 feats = torch.randn(n, c, device=device).half()
                 grad_out = torch.randn(n, c, device=device).half()
                 w = (torch.randn(k, c, c, device=device) / c).half()
                 w_t = w.transpose(1, 2).contiguous()
                 was_on, functional.MMA_GATHER["cuda"] = functional.MMA_GATHER["cuda"], False
-                order = kernel_map.out_order
-                ms = [timed(lambda: mma_conv.gather_gemm(feats, table, w_t, order), device, args.repeats),
-                      timed(lambda: functional._gather_mm(feats, w, kernel_map), device, args.repeats),
-                      timed(lambda: mma_conv.weight_grad(feats, grad_out, table, order, True),
-                            device, args.repeats),
-                      timed(lambda: functional._gather_weight_grad(feats, grad_out, w, kernel_map),
-                            device, args.repeats)]
+                ms = [timed(lambda: mma_conv.gather_gemm(feats, table, w_t, order), device, args.repeats)
+                      for order in orders.values()]
+                ms.append(timed(lambda: functional._gather_mm(feats, w, kernel_map), device, args.repeats))
+                ms += [timed(lambda: mma_conv.weight_grad(feats, grad_out, table, order, True),
+                             device, args.repeats) for order in orders.values()]
+                ms.append(timed(lambda: functional._gather_weight_grad(feats, grad_out, w, kernel_map),
+                                device, args.repeats))
                 functional.MMA_GATHER["cuda"] = was_on
                 flops = 2 * n * k * c * c
                 cells = " | ".join(f"{t:.2f} ({flops / t / 1e9:.0f})" for t in ms)

@@ -112,6 +112,10 @@ def main():
                    help="run our gather layout's 16-bit GEMMs on the tensor-core kernels of "
                         "kernels.sparse.mma_conv (on) or as a row gather and torch.mm (off) "
                         "(functional.MMA_GATHER on the device)")
+    p.add_argument("--mma-rows", choices=("sorted", "voxel"), default=None,
+                   help="the order in which those kernels take a map's outputs: grouped by their "
+                        "offsets with a partner (sorted: blocks skip offsets) or voxel order "
+                        "(functional.MMA_SORTED_ROWS)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
@@ -153,6 +157,8 @@ def main():
         sparse_functional.TILE_MIN_FILL[device.type] = args.tile_min_fill
     if args.mma is not None:
         sparse_functional.MMA_GATHER[device.type] = args.mma == "on"
+    if args.mma_rows is not None:
+        sparse_functional.MMA_SORTED_ROWS = args.mma_rows == "sorted"
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
@@ -163,7 +169,8 @@ def main():
           f"fill {sparse_functional.TILE_MIN_FILL.get(device.type)}; BatchNorm folded in inference: "
           f"{sparse_modules.FOLD_BATCHNORM}; Warp row gathers in layouts "
           f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; gather layout on the mma "
-          f"kernels: {sparse_functional.MMA_GATHER.get(device.type, False)}; maps built first: "
+          f"kernels: {sparse_functional.MMA_GATHER.get(device.type, False)} (rows sorted: "
+          f"{sparse_functional.MMA_SORTED_ROWS}); maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one

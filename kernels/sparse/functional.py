@@ -132,6 +132,9 @@ WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
 # into shared memory, not gathered into a buffer for ``mm``. Its forward, a submanifold map's input
 # gradient and every weight gradient; a strided map's input gradient stays on the pair path.
 MMA_GATHER = {"cuda": True, "cpu": False}
+# whether those kernels take the outputs in ``KernelMap.out_order`` (grouped by their offsets with
+# a partner, so that blocks skip the offsets none of their rows has) or in voxel order
+MMA_SORTED_ROWS = True
 
 
 def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:
@@ -365,6 +368,13 @@ def _mma(*tensors: torch.Tensor) -> bool:
                     for t in tensors))
 
 
+def _mma_order(kernel_map: KernelMap) -> torch.Tensor:
+    """The order in which the mma kernels take the outputs of ``kernel_map`` (:data:`MMA_SORTED_ROWS`)."""
+    if MMA_SORTED_ROWS:
+        return kernel_map.out_order
+    return torch.arange(kernel_map.n_out, dtype=torch.int32, device=kernel_map.device)
+
+
 def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
                bias=None, relu: bool = False) -> torch.Tensor:
     """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``, then ReLU if ``relu``) over
@@ -372,7 +382,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
     table = kernel_map.out_table
     if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0:
-        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2), kernel_map.out_order)
+        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2), _mma_order(kernel_map))
         return _relu_if(_add_bias(out, bias), relu)
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
@@ -393,7 +403,7 @@ def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out], summed in
     :func:`~kernels.sparse.tensor.sum_dtype`."""
     if _mma(feats, grad_out):
-        return mma_conv.weight_grad(feats, grad_out, kernel_map.out_table, kernel_map.out_order,
+        return mma_conv.weight_grad(feats, grad_out, kernel_map.out_table, _mma_order(kernel_map),
                                     gather_a=True)
     grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2], dtype=sum_dtype(w.dtype))
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
@@ -415,7 +425,7 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
         return (_pairs_forward(grad_out, w, kernel_map, transpose=True) if want_input else None,
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
     if _mma(feats, grad_out):  # weight_t[k] of the mirrored forward: W[K-1-k]
-        table, order = kernel_map.out_table, kernel_map.out_order
+        table, order = kernel_map.out_table, _mma_order(kernel_map)
         grad_w = None
         if want_weight:
             grad_w = mma_conv.weight_grad(feats, grad_out, table, order, gather_a=False).flip(0)
