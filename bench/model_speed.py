@@ -116,6 +116,10 @@ def main():
                    help="the order in which those kernels take a map's outputs: grouped by their "
                         "offsets with a partner (sorted: blocks skip offsets) or voxel order "
                         "(functional.MMA_SORTED_ROWS)")
+    p.add_argument("--mma-input-grad", choices=("on", "off"), default=None,
+                   help="the input gradient of our strided and transposed convs on the gather layout "
+                        "on those kernels through the inputs' table (on) or on the pair path (off) "
+                        "(functional.MMA_INPUT_SIDE)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
@@ -159,6 +163,8 @@ def main():
         sparse_functional.MMA_GATHER[device.type] = args.mma == "on"
     if args.mma_rows is not None:
         sparse_functional.MMA_SORTED_ROWS = args.mma_rows == "sorted"
+    if args.mma_input_grad is not None:
+        sparse_functional.MMA_INPUT_SIDE = args.mma_input_grad == "on"
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
@@ -170,7 +176,8 @@ def main():
           f"{sparse_modules.FOLD_BATCHNORM}; Warp row gathers in layouts "
           f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; gather layout on the mma "
           f"kernels: {sparse_functional.MMA_GATHER.get(device.type, False)} (rows sorted: "
-          f"{sparse_functional.MMA_SORTED_ROWS}); maps built first: "
+          f"{sparse_functional.MMA_SORTED_ROWS}, input-side gradients: "
+          f"{sparse_functional.MMA_INPUT_SIDE}); maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one

@@ -88,14 +88,21 @@ def _voxels(device, channels: int, seed: int = 0) -> sp.SparseTensor:
     return sp.SparseTensor(feats.to(device), coords.to(device), 2)
 
 
-def _conv_grads(x: sp.SparseTensor, weight: torch.Tensor, kernel_size: int, stride: int,
-                mma: bool, monkeypatch):
+def _conv_of(kind: str, x: sp.SparseTensor):
+    """(input, kernel volume, fn(input, weight) -> SparseTensor) of one conv kind on x's voxels."""
+    if kind == "transposed":  # from x's stride-4 downsampling back onto x's voxels
+        return sp.max_pool(x, 2, 2), 27, lambda a, w: sp.conv_transpose(a, w, 3, 2, target=x)
+    kernel_size, stride = {"submanifold": (3, 1), "strided3": (3, 2), "strided2": (2, 2)}[kind]
+    return x, kernel_size ** 3, lambda a, w: sp.conv(a, w, kernel_size, stride=stride)
+
+
+def _conv_grads(x: sp.SparseTensor, weight: torch.Tensor, fn, mma: bool, monkeypatch):
     """Output and the gradients of a fixed linear loss of one fp16 conv on the gather layout,
     its GEMMs on the mma kernels or not."""
     monkeypatch.setitem(spf.MMA_GATHER, x.device.type, mma)
     feats = x.feats.half().requires_grad_(True)
     w = weight.clone().requires_grad_(True)
-    out = sp.conv(x.replace(feats), w, kernel_size, stride=stride).feats
+    out = fn(x.replace(feats), w).feats
     probe = torch.linspace(-1, 1, out.numel(), device=out.device).view_as(out).half()
     (out * probe).sum().backward()
     return out.detach(), feats.grad, w.grad
@@ -103,17 +110,17 @@ def _conv_grads(x: sp.SparseTensor, weight: torch.Tensor, kernel_size: int, stri
 
 @pytest.mark.gpu
 @needs_cuda
-@pytest.mark.parametrize("kernel_size,stride", [(3, 1), (3, 2), (2, 2)])
-def test_gather_layout_on_the_mma_kernels_matches_torch_gemms(kernel_size, stride, monkeypatch):
+@pytest.mark.parametrize("kind", ["submanifold", "strided3", "strided2", "transposed"])
+def test_gather_layout_on_the_mma_kernels_matches_torch_gemms(kind, monkeypatch):
     monkeypatch.setitem(spf.GATHER_MIN_FILL, "cuda", (0.0, 0.0, 0.0))
     monkeypatch.setitem(spf.PADDED_MIN_INPUT_FILL, "cuda", (None, None))
-    x = _voxels("cuda", 64)
-    weight = torch.randn(kernel_size ** 3, 64, 128, device="cuda") / 16
+    x, volume, fn = _conv_of(kind, _voxels("cuda", 64))
+    weight = torch.randn(volume, 64, 128, device="cuda") / 16
     calls = []
     monkeypatch.setattr(mma_conv, "gather_gemm", _counted(mma_conv.gather_gemm, calls))
-    fused = _conv_grads(x, weight, kernel_size, stride, True, monkeypatch)
-    assert calls, "the conv did not run on the mma kernels"
-    torch_gemms = _conv_grads(x, weight, kernel_size, stride, False, monkeypatch)
+    fused = _conv_grads(x, weight, fn, True, monkeypatch)
+    assert len(calls) == 2, "the forward and the input gradient did not both run on the mma kernels"
+    torch_gemms = _conv_grads(x, weight, fn, False, monkeypatch)
     for got, want in zip(fused, torch_gemms):
         # the torch path rounds each block's 16-bit weight-gradient product before its fp32 sum
         _assert_close(got, want.float().cpu(), 4 * ROUNDING[torch.float16])
@@ -168,3 +175,23 @@ def test_out_order_groups_the_outputs_by_their_offsets_with_a_partner():
     sorted_masks = masks[order.long()]
     assert bool((sorted_masks[1:] >= sorted_masks[:-1]).all())
     assert len(torch.unique(masks)) > 1  # a real sort, not the identity on equal masks
+
+
+@pytest.mark.parametrize("kind", ["strided3", "transposed"])
+def test_in_table_holds_each_inputs_partner_at_each_offset(kind):
+    x = _voxels("cpu", 8)
+    manager = x.manager
+    if kind == "transposed":
+        coarse = sp.max_pool(x, 2, 2)
+        kernel_map = manager.transposed_map(coarse.coord_key, x.coord_key, 3)
+    else:
+        kernel_map = manager.strided_map(x.coord_key, manager.downsample(x.coord_key, 2), 3)
+    in_table, out_table = kernel_map.in_table, kernel_map.out_table
+    assert in_table.shape == (kernel_map.n_in, kernel_map.volume) and in_table.dtype == torch.int32
+    pairs = {(int(o), int(k), int(i)) for (o, k), i in zip((out_table < kernel_map.n_in).nonzero(),
+                                                           out_table[out_table < kernel_map.n_in])}
+    seen = {(int(o), int(k), int(i)) for (i, k), o in zip((in_table < kernel_map.n_out).nonzero(),
+                                                          in_table[in_table < kernel_map.n_out])}
+    assert seen == pairs and len(pairs) == kernel_map.n_pairs > 0
+    order = kernel_map.in_order
+    assert torch.equal(order.sort().values, torch.arange(kernel_map.n_in, dtype=torch.int32))

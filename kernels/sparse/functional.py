@@ -135,6 +135,11 @@ MMA_GATHER = {"cuda": True, "cpu": False}
 # whether those kernels take the outputs in ``KernelMap.out_order`` (grouped by their offsets with
 # a partner, so that blocks skip the offsets none of their rows has) or in voxel order
 MMA_SORTED_ROWS = True
+# whether the input gradient of a map that is not its own mirror (strided and transposed convs on
+# the gather layout) runs on those kernels too, through the map's input-side table
+# (``KernelMap.in_table``: a 2x2x2 stride-2 conv's input has one partner of 8, so its blocks of
+# sorted inputs skip most offsets), else on the pair path (gather, ``mm``, ``index_add_``)
+MMA_INPUT_SIDE = True
 
 
 def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:
@@ -368,11 +373,14 @@ def _mma(*tensors: torch.Tensor) -> bool:
                     for t in tensors))
 
 
-def _mma_order(kernel_map: KernelMap) -> torch.Tensor:
-    """The order in which the mma kernels take the outputs of ``kernel_map`` (:data:`MMA_SORTED_ROWS`)."""
+def _mma_rows(kernel_map: KernelMap, outputs: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """(table, order) through which the mma kernels reach ``kernel_map``'s partners from its
+    outputs (:attr:`~KernelMap.out_table`) or its inputs (:attr:`~KernelMap.in_table`), the rows
+    in the order :data:`MMA_SORTED_ROWS` asks for."""
+    table = kernel_map.out_table if outputs else kernel_map.in_table
     if MMA_SORTED_ROWS:
-        return kernel_map.out_order
-    return torch.arange(kernel_map.n_out, dtype=torch.int32, device=kernel_map.device)
+        return table, kernel_map.out_order if outputs else kernel_map.in_order
+    return table, torch.arange(table.shape[0], dtype=torch.int32, device=table.device)
 
 
 def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
@@ -380,10 +388,11 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``, then ReLU if ``relu``) over
     blocks of output rows: each block's partners gathered into one reused buffer
     [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
-    table = kernel_map.out_table
     if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0:
-        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2), _mma_order(kernel_map))
+        table, order = _mma_rows(kernel_map)
+        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2), order)
         return _relu_if(_add_bias(out, bias), relu)
+    table = kernel_map.out_table
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, table):
@@ -403,8 +412,7 @@ def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     """``grad_W = sum over blocks of gathered.T @ grad_out[rows]``, [K, C_in, C_out], summed in
     :func:`~kernels.sparse.tensor.sum_dtype`."""
     if _mma(feats, grad_out):
-        return mma_conv.weight_grad(feats, grad_out, kernel_map.out_table, _mma_order(kernel_map),
-                                    gather_a=True)
+        return mma_conv.weight_grad(feats, grad_out, *_mma_rows(kernel_map), gather_a=True)
     grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2], dtype=sum_dtype(w.dtype))
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
         _add_product(grad_w, gathered.t(), grad_out[a:b])
@@ -420,12 +428,12 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     @ W[K-1-j].T`` (the forward with the kernel mirrored and transposed) and ``grad_W[K-1-j] =
     sum_i feats[i].T @ G[i, j]``, which reads feats' own rows, no gather of them. Other maps, and
     a weight gradient alone (one gather either way: of feats, the narrower where C_in < C_out):
-    the pair path's input gradient and :func:`_gather_weight_grad`."""
+    the input gradient through the inputs' table (:func:`_input_grad`) and :func:`_gather_weight_grad`."""
     if not kernel_map.mirrored or not want_input:
-        return (_pairs_forward(grad_out, w, kernel_map, transpose=True) if want_input else None,
+        return (_input_grad(feats, grad_out, w, kernel_map) if want_input else None,
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)
     if _mma(feats, grad_out):  # weight_t[k] of the mirrored forward: W[K-1-k]
-        table, order = kernel_map.out_table, _mma_order(kernel_map)
+        table, order = _mma_rows(kernel_map)
         grad_w = None
         if want_weight:
             grad_w = mma_conv.weight_grad(feats, grad_out, table, order, gather_a=False).flip(0)
@@ -444,6 +452,16 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     if grad_w_t is not None:
         grad_w = grad_w_t.view(k, c_out, c_in).flip(0).transpose(1, 2).contiguous()
     return grad_in, grad_w
+
+
+def _input_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:
+    """[N_in, C_in]: ``grad_in[i] = sum_k grad_out[in_table[i, k]] @ W[k].T``, on the mma kernels
+    where :data:`MMA_INPUT_SIDE` and :func:`_mma` allow (their ``weight_t[k]`` is ``W[k]``), else
+    on the pair path."""
+    if MMA_INPUT_SIDE and _mma(feats, grad_out):
+        table, order = _mma_rows(kernel_map, outputs=False)
+        return mma_conv.gather_gemm(grad_out, table, w, order)
+    return _pairs_forward(grad_out, w, kernel_map, transpose=True)
 
 
 def _tile_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tensor:

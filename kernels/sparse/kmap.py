@@ -37,8 +37,8 @@ class KernelMap:
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`nbr`,
-    :attr:`tile` and :attr:`out_order`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
+    Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`in_table`,
+    :attr:`nbr`, :attr:`tile`, :attr:`out_order` and :attr:`in_order`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
     from the device together, or None for this one alone (a coordinate manager groups its maps;
     a ``weakref.WeakSet``, so that a map and its group make no reference cycle, which would keep
     the map's tables on the device until Python's cycle collector ran).
@@ -54,10 +54,11 @@ class KernelMap:
         self.device = torch.device(device)
         self._pairs = None
         self._nbr = None
-        self._out_table = None
+        self._partner_table = None
         self._tile = None
         self._tile_fill = None
         self._out_order = None
+        self._in_order = None
         self._counts = None
         self.group: weakref.WeakSet | None = None
 
@@ -126,16 +127,27 @@ class KernelMap:
         """int32 [n_out, K]: for each output ``o`` and offset k the input ``i`` with ``(i, o)`` a
         pair of offset k, or ``n_in`` where there is none (a translation gives each output at
         most one partner per offset). For a conv it is :attr:`padded`; for a transposed conv
-        (centres = inputs) the inversion of it, built on first use."""
-        if self.centre_is_out:
-            return self.padded
-        if self._out_table is None:
-            table = torch.full((self.n_out * self.volume,), self.n_in, dtype=torch.int32,
+        (centres = inputs) its inversion, built on first use."""
+        return self.padded if self.centre_is_out else self._partners_table()
+
+    @property
+    def in_table(self) -> torch.Tensor:
+        """int32 [n_in, K]: for each input ``i`` and offset k the output ``o`` with ``(i, o)`` a
+        pair of offset k, or ``n_out`` where there is none: :attr:`out_table` seen from the
+        inputs (for a transposed conv :attr:`padded`, for a conv its inversion, built on first
+        use)."""
+        return self._partners_table() if self.centre_is_out else self.padded
+
+    def _partners_table(self) -> torch.Tensor:
+        """int32 [n_partner, K]: :attr:`padded` inverted, for each partner and offset k the centre
+        it pairs with, or ``n_centres`` where none does."""
+        if self._partner_table is None:
+            table = torch.full((self.n_partner * self.volume,), self.n_centres, dtype=torch.int32,
                                device=self.device)
             m, k = _nonzero(self.padded < self.n_partner, self.n_pairs)
             table[self.padded[m, k].long() * self.volume + k] = m.int()
-            self._out_table = table.view(self.n_out, self.volume)
-        return self._out_table
+            self._partner_table = table.view(self.n_partner, self.volume)
+        return self._partner_table
 
     @property
     def out_order(self) -> torch.Tensor:
@@ -145,6 +157,14 @@ class KernelMap:
         if self._out_order is None:
             self._out_order = _sorted_by_offsets(self.out_table < self.n_in)
         return self._out_order
+
+    @property
+    def in_order(self) -> torch.Tensor:
+        """int32 [n_in]: the inputs sorted by which offsets have a partner (:attr:`in_table`), as
+        :attr:`out_order` sorts the outputs."""
+        if self._in_order is None:
+            self._in_order = _sorted_by_offsets(self.in_table < self.n_out)
+        return self._in_order
 
     @property
     def tile(self) -> TileTable:
