@@ -10,16 +10,18 @@
 #   profile   every layout's row gathers on the Warp kernel; per-stage forward, torch profiler, the
 #             lines where predict waits; the fp16 training step's profile and the lines where it waits
 #   gathers   the row gathers of one submanifold map: the Warp kernel (1D launch, 64- and 32-bit
-#             words), its 2D launch, index_select, a contiguous copy
+#             words), its 2D launch, index_select, a contiguous copy; the mma kernels (gather + GEMM
+#             in one) against the row gather + mm
 #   layouts   each conv of the scannet batch-16 training step timed in every layout it can run in,
 #             fp16 and fp32, against the layouts functional's tables choose
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
-#   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16,
+#   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16
+#             with and without the mma kernels,
 #             batch 8 fp16 also with the earlier gather layout: 2^25-element blocks, index_select;
 #             ours alone in bf16, the training loop's dtype; synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
-[ ${#groups[@]} -gt 0 ] || { sed -n 2,19p "$0"; exit 2; }
+[ ${#groups[@]} -gt 0 ] || { sed -n 2,21p "$0"; exit 2; }
 for group in "${groups[@]}"; do  # every name checked before the first (long) command runs
   case $group in
     predict|profile|gathers|layouts|tests|train) ;;
@@ -59,7 +61,8 @@ for group in "${groups[@]}"; do
       run 120 profile python -m bench.model_forward --config scannet --device cuda --repeats 3 --profile 2 --syncs
       run 150 profile $speed --config scannet --repeats 3 --batch 8 --amp fp16 --profile 1 --syncs ;;
     gathers)
-      run 120 gathers python -m bench.row_gather --sizes 1e5 1e6 --repeats 5 ;;
+      run 120 gathers python -m bench.row_gather --sizes 1e5 1e6 --repeats 5
+      run 90 gathers python -m bench.mma_conv --repeats 5 ;;
     layouts)
       layouts="python -m bench.model_forward --config scannet --device cuda --convs 16 --train-layouts --time-layouts --repeats 3"
       run 200 layouts $layouts --amp fp16
@@ -73,6 +76,7 @@ for group in "${groups[@]}"; do
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
       run 200 train $speed --config scannet --repeats 3 --batch 16 --amp fp16  # the issue's batch
+      run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma off
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
       run 120 train $speed --config scannet --repeats 3 --batch 8 --amp bf16
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;

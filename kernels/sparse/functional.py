@@ -10,7 +10,9 @@ CUDA training by default): blocks of output rows, each one gather of its K partn
 output side's table, :attr:`KernelMap.out_table`) into a reused buffer and one GEMM straight into
 the output rows, no scatter (its backward on a submanifold map: the output gradient gathered the
 same way once, for the mirrored forward and a weight-gradient GEMM per block). The padded and
-gather layouts' gathers are :func:`kernels.sparse.rows.gather_rows`. The opt-in tile layout is
+gather layouts' gathers are :func:`kernels.sparse.rows.gather_rows`; on CUDA in fp16 / bf16 the
+gather layout's gathers and GEMMs are instead one tensor-core kernel each
+(:mod:`kernels.sparse.mma_conv`, :data:`MMA_GATHER`), its input gradients included. The opt-in tile layout is
 :mod:`kernels.sparse.tile_conv`. In inference the bias is added inside the GEMM where the layout
 allows. Everything runs on the feats' device in the feats' dtype (under autocast: autocast's
 dtype), with fp32 accumulation inside each ``mm`` and, for 16-bit feats, fp32 scatters and
@@ -129,16 +131,24 @@ WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
 
 # per device type, whether the gather layout's GEMMs run on the tensor-core kernels of
 # :mod:`kernels.sparse.mma_conv` (fp16 / bf16, channels multiples of 64): the partner rows are read
-# into shared memory, not gathered into a buffer for ``mm``. Its forward, a submanifold map's input
-# gradient and every weight gradient; a strided map's input gradient stays on the pair path.
+# into shared memory, not gathered into a buffer for ``mm``; the forward, both gradients. H100,
+# 2026-12-22 (``bench.mma_conv``, one 3x3x3 map of 1M voxels, fill 0.42 / 0.98): forward 1.7 /
+# 1.8 ms against 3.7 / 3.9 with torch at 64 channels, 3.7 / 4.7 against 6.9 / 7.4 at 128; the
+# weight gradient 2.6 / 3.1 against 3.8 / 4.0 and 4.6 / 5.5 against 7.1 / 7.8. The `scannet`
+# batch-16 fp16 step (``bench.model_speed --batch 16 --amp fp16 --mma on|off``, one machine start,
+# alternating): 104.56 / 103.24 ms on against 104.71 / 105.68 off; its device time 93.9 ms, of
+# which these kernels 50.3 (bench/README.md). Off on CPU: the kernels are CUDA code.
 MMA_GATHER = {"cuda": True, "cpu": False}
 # whether those kernels take the outputs in ``KernelMap.out_order`` (grouped by their offsets with
-# a partner, so that blocks skip the offsets none of their rows has) or in voxel order
+# a partner, so that blocks skip the offsets none of their rows has) or in voxel order: same
+# H100 runs, 128 channels at fill 0.42, forward 3.70 against 4.27 ms, weight gradient 4.64 against
+# 5.05 (at fill 0.98 the same); the batch-16 step 104.56 / 103.24 against 104.15 ms
 MMA_SORTED_ROWS = True
 # whether the input gradient of a map that is not its own mirror (strided and transposed convs on
 # the gather layout) runs on those kernels too, through the map's input-side table
 # (``KernelMap.in_table``: a 2x2x2 stride-2 conv's input has one partner of 8, so its blocks of
-# sorted inputs skip most offsets), else on the pair path (gather, ``mm``, ``index_add_``)
+# sorted inputs skip most offsets), else on the pair path (gather, ``mm``, ``index_add_``): H100,
+# 2026-12-22, the `scannet` batch-16 fp16 step 101.69 ms against 105.01 (one pair of runs)
 MMA_INPUT_SIDE = True
 
 
@@ -426,9 +436,10 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
     ``o = i + off_{K-1-k}``), so one pass over blocks of ``G[i, j] = grad_out[table[i, j]]`` (the
     output gradient gathered through the map's own table) gives both: ``grad_in[i] = sum_j G[i, j]
     @ W[K-1-j].T`` (the forward with the kernel mirrored and transposed) and ``grad_W[K-1-j] =
-    sum_i feats[i].T @ G[i, j]``, which reads feats' own rows, no gather of them. Other maps, and
-    a weight gradient alone (one gather either way: of feats, the narrower where C_in < C_out):
-    the input gradient through the inputs' table (:func:`_input_grad`) and :func:`_gather_weight_grad`."""
+    sum_i feats[i].T @ G[i, j]``, which reads feats' own rows, no gather of them (on the mma
+    kernels: the mirrored forward and a weight gradient that reads G's rows through the table).
+    Other maps, and a weight gradient alone (one gather either way: of feats, the narrower where
+    C_in < C_out): :func:`_input_grad` and :func:`_gather_weight_grad`."""
     if not kernel_map.mirrored or not want_input:
         return (_input_grad(feats, grad_out, w, kernel_map) if want_input else None,
                 _gather_weight_grad(feats, grad_out, w, kernel_map) if want_weight else None)

@@ -1,4 +1,4 @@
-"""Gathered GEMMs on tensor cores: the gather layout's conv and weight gradient without gathered rows.
+"""Gathered GEMMs on tensor cores: the gather layout's conv and gradients without gathered rows.
 
 The gather layout (:mod:`kernels.sparse.functional`) multiplies a table's partner rows by the
 kernel: ``out[m] = sum_k src[table[m, k]] @ W[k]`` (table int32 [M, K], a miss: an index outside
@@ -10,14 +10,17 @@ as Warp kernels whose block body is a native CUDA snippet (``wp.func_native``, c
 NVRTC like any Warp kernel):
 
 - :func:`gather_gemm`: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T``, a block of 128 rows x
-  64 output channels per CUDA block (256 threads), the K offsets and C_src channels walked in
-  steps of 32 channels, each step's partner rows and weights loaded into registers while the
+  64 or 128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked
+  in steps of 32 channels, each step's partner rows and weights loaded into registers while the
   previous step's are multiplied (double-buffered shared memory);
 - :func:`weight_grad`: ``grad[k] = sum_m a[m]^T b[m]`` where one of ``a`` / ``b`` is read through
-  ``table[:, k]`` (the other at row m), a 64 x 64 block of ``grad[k]`` per CUDA block (128 threads)
-  over one chunk of rows; the chunks' partial sums are added by torch (deterministic, no atomics).
+  ``table[:, k]`` (the other at row m), a 64 or 128 square block of ``grad[k]`` per CUDA block over
+  one chunk of rows; the chunks' partial sums are added by torch (deterministic, no atomics).
 
-CUDA only, channels multiples of 64 (:func:`supports`), rows 16-byte aligned.
+Both take the rows in a given order (``KernelMap.out_order`` / ``in_order``: grouped by their
+offsets with a partner) and skip the multiply of a step where no row of the block has a partner
+(the step's barrier is a block-wide vote). CUDA only, channels multiples of 64 (:func:`supports`),
+rows 16-byte aligned. ``python -m bench.mma_conv`` times them against the torch way.
 """
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # variables of the enclosing factory)
