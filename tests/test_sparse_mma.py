@@ -133,8 +133,11 @@ def _counted(fn, calls: list):
     return wrapper
 
 
-def test_mma_kernels_take_16_bit_cuda_rows_of_whole_64_channel_blocks():
-    cuda = torch.device("cuda")
+def test_mma_kernels_take_16_bit_rows_of_whole_64_channel_blocks_on_recent_gpus(monkeypatch):
+    cuda = torch.device("cuda", 0)
+    monkeypatch.setattr(mma_conv, "_arch", lambda index: 75)  # a T4: no m16n8k16 mma
+    assert not mma_conv.supports(64, 128, torch.float16, cuda)
+    monkeypatch.setattr(mma_conv, "_arch", lambda index: 90)
     assert mma_conv.supports(64, 128, torch.float16, cuda)
     assert mma_conv.supports(128, 64, torch.bfloat16, cuda)
     assert not mma_conv.supports(64, 64, torch.float32, cuda)

@@ -19,8 +19,9 @@ NVRTC like any Warp kernel):
 
 Both take the rows in a given order (``KernelMap.out_order`` / ``in_order``: grouped by their
 offsets with a partner) and skip the multiply of a step where no row of the block has a partner
-(the step's barrier is a block-wide vote). CUDA only, channels multiples of 64 (:func:`supports`),
-rows 16-byte aligned. ``python -m bench.mma_conv`` times them against the torch way.
+(the step's barrier is a block-wide vote). CUDA GPUs of compute capability 8.0 or newer only,
+channels multiples of 64 (:func:`supports`), rows 16-byte aligned. ``python -m bench.mma_conv``
+times them against the torch way.
 """
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # variables of the enclosing factory)
@@ -294,10 +295,21 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
     return weight_grad
 
 
+MIN_CUDA_ARCH = 80  # mma.sync m16n8k16 and the bf16 conversions need sm_80 (A100) or newer
+
+
+@functools.lru_cache(maxsize=16)
+def _arch(device_index: int) -> int:
+    major, minor = torch.cuda.get_device_capability(device_index)
+    return 10 * major + minor
+
+
 def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) -> bool:
-    """Whether the kernels here take a conv of these channels, dtype and device."""
+    """Whether the kernels here take a conv of these channels and dtype on ``device`` (a CUDA GPU
+    of compute capability 8.0 or newer)."""
     return (device.type == "cuda" and dtype in _TYPES
-            and c_in % CHANNEL_MULTIPLE == 0 and c_out % CHANNEL_MULTIPLE == 0)
+            and c_in % CHANNEL_MULTIPLE == 0 and c_out % CHANNEL_MULTIPLE == 0
+            and _arch(torch.cuda.current_device() if device.index is None else device.index) >= MIN_CUDA_ARCH)
 
 
 def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> None:
@@ -314,8 +326,9 @@ def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> No
     for x in feats:
         if not supports(x.shape[1], CHANNEL_MULTIPLE, x.dtype, x.device) or x.device != table.device:
             raise ValueError(f"mma conv takes fp16 / bf16 CUDA rows of a multiple of "
-                             f"{CHANNEL_MULTIPLE} channels on the table's device, got {x.dtype} "
-                             f"{tuple(x.shape)} on {x.device}")
+                             f"{CHANNEL_MULTIPLE} channels on the table's device (compute "
+                             f"capability {MIN_CUDA_ARCH // 10}.{MIN_CUDA_ARCH % 10} or newer), got "
+                             f"{x.dtype} {tuple(x.shape)} on {x.device}")
         if x.dtype != feats[0].dtype or not x.is_contiguous() or x.data_ptr() % 16:
             raise ValueError("mma conv: the rows must share one dtype, be contiguous and 16-byte aligned")
 
