@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 __all__ = [
-    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "supported_cuda_archs", "check_cuda_archs",
+    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "require_cuda_arch",
+    "supported_cuda_archs", "check_cuda_archs",
     "writable_dir", "retain_freed_memory",
     "check_tensor", "check_finite", "check_same_device", "check_positive", "small_matrix",
 ]
@@ -234,12 +235,24 @@ def check_cuda_archs(cuda_archs: Iterable[int]) -> list[int]:
     return cuda_archs
 
 
+# Warp module name -> the oldest CUDA architecture its kernels compile for (above Warp's own)
+_MODULE_MIN_ARCH: dict[str, int] = {}
+
+
+def require_cuda_arch(kernel, arch: int):
+    """Record that ``kernel``'s module needs CUDA architecture ``arch`` (compute capability x 10)
+    or newer, for :func:`compile_loaded_modules`; returns the kernel."""
+    _MODULE_MIN_ARCH[kernel.module.name] = arch
+    return kernel
+
+
 def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathLike | None = None,
                            progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """Compile every Warp module loaded so far for each CUDA architecture (e.g. 90 for H100 /
     H200), ahead of time and without a GPU (Warp's bundled NVRTC); returns the files written.
 
-    Each architecture gets a CUBIN and a PTX for ``min(arch, Warp's PTX target)``: on a GPU,
+    Each architecture gets a CUBIN and a PTX for ``min(arch, Warp's PTX target)`` (at least the
+    module's :func:`require_cuda_arch`; architectures below that are skipped): on a GPU,
     Warp loads PTX when the driver is at least as new as its CUDA toolkit, else CUBIN. Files go to
     Warp's kernel cache (the layout it loads from) unless ``module_dir`` is given. A module's
     binary is found at launch only if it holds the same kernels (generic kernels: the same
@@ -253,9 +266,11 @@ def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathL
     modules = [m for m in _wp_context.user_modules.values()
                if any(not k.is_generic or k.overloads for k in m.kernels.values())]
     ptx_arch = wp.config.ptx_target_arch or _wp_context.runtime.default_ptx_arch
-    targets = sorted({(a, False) for a in cuda_archs} | {(min(a, ptx_arch), True) for a in cuda_archs})
     written = []
     for done, module in enumerate(modules, 1):
+        need = _MODULE_MIN_ARCH.get(module.name, 0)
+        archs = [a for a in cuda_archs if a >= need]
+        targets = sorted({(a, False) for a in archs} | {(max(min(a, ptx_arch), need), True) for a in archs})
         with warnings.catch_warnings():  # generic kernels never launched are skipped, as they should be
             warnings.filterwarnings("ignore", message="Generic kernels without overloads")
             for arch, use_ptx in targets:

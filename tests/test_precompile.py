@@ -24,6 +24,13 @@ def test_precompile_writes_cubin_and_ptx_of_the_pipelines_modules(tmp_path):
         assert len(cubins) == 1 and len(ptxs) == 1, (name, files)
         assert (tmp_path / cubins[0]).read_bytes()[:4] == b"\x7fELF"
         assert ".target sm_75" in (tmp_path / ptxs[0]).read_text()
+    # the CUDA-only tensor-core kernels (mma.sync: PTX for sm_80 at least), each dtype and block shape
+    for kernel in ("gather_gemm", "weight_grad"):
+        prefix = f"wp__{kernel}_kernel__locals__{kernel}_"
+        cubins = [f for f in files if f.startswith(prefix) and f.endswith(".sm90.cubin")]
+        ptxs = [f for f in files if f.startswith(prefix) and f.endswith(".sm80.ptx")]
+        assert len(cubins) == len(ptxs) == (4 if kernel == "gather_gemm" else 8), (kernel, files)
+        assert not [f for f in files if f.startswith(prefix) and f.endswith(".sm75.ptx")]
     # the name a CUDA launch looks up (the module's default block size) for a module without
     # generic kernels, whose contents do not depend on what ran before
     from warp._src import context

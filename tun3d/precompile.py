@@ -5,8 +5,9 @@
 Warp compiles a kernel module the first time it runs on a device (a few seconds a module, every
 module on a fresh machine, so the first ``predict`` on a new GPU machine or container waits for
 it). This runs the pipeline once on the CPU (one prediction and one training step of the model on a
-small generated room), which creates every kernel variant the pipeline uses, then compiles each of
-those modules for the given CUDA architectures (80 A100, 89 L4 / RTX 40xx, 90 H100 / H200, ...)
+small generated room), which creates every kernel variant the pipeline uses (and the CUDA-only
+tensor-core conv kernels, for architectures 80 and newer), then compiles each of those modules for
+the given CUDA architectures (80 A100, 89 L4 / RTX 40xx, 90 H100 / H200, ...)
 with Warp's bundled NVRTC: no GPU, driver or CUDA toolkit needed. The binaries land in Warp's
 kernel cache (``WARP_CACHE_PATH`` when set): point a GPU machine's ``WARP_CACHE_PATH`` at a copy
 of that folder (e.g. bake it into a container image) and it loads them instead of compiling.
@@ -31,7 +32,10 @@ def run_pipeline_once(config: str, seed: int = 0) -> None:
     """One prediction and one training step (forward + backward) of ``config``'s network on a
     small generated room, on the CPU: creates (and compiles for CPU) the kernels they launch."""
     import kernels.nms, kernels.raycast, kernels.tsdf, kernels.voxelization  # noqa: F401  (their modules)
+    from kernels.sparse import mma_conv
     from tun3d.data.synthetic.generator import generate_scene
+
+    mma_conv.every_kernel()  # CUDA-only (fp16 / bf16 training convs): the CPU run never defines them
 
     scene = generate_scene(seed, max_points=4000)
     model = TUN3D.from_config(config)

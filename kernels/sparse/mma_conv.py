@@ -30,12 +30,13 @@ import functools
 import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
-from ..runtime import launch
+from ..runtime import launch, require_cuda_arch
 
 CHANNEL_MULTIPLE = 64   # C_src, C_dst of every GEMM here are multiples of this
 THREADS = 256           # per CUDA block, both kernels: 8 warps
 GEMM_ROWS = 128         # gather_gemm's block: 128 rows x 64 or 128 output channels
 GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums (its partial sums: M / this x K x C x C fp32)
+MIN_CUDA_ARCH = 80      # mma.sync m16n8k16 and the bf16 conversions need sm_80 (A100) or newer
 
 _TYPES = {torch.float16: (wp.float16, "f16"), torch.bfloat16: (wp.bfloat16, "bf16")}
 
@@ -271,7 +272,7 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
                     out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
         block(src, table, order, weight_t, out, mb, nb)
-    return gather_gemm
+    return require_cuda_arch(gather_gemm, MIN_CUDA_ARCH)
 
 
 @functools.cache
@@ -292,10 +293,16 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
                     partial: wp.array4d(dtype=wp.float32)):
         chunk, tile, k = wp.tid()  # consecutive blocks: the offsets of one chunk, whose rows they share
         block(a, b, table, order, gather_a, chunk_rows, partial, k, tile, chunk)
-    return weight_grad
+    return require_cuda_arch(weight_grad, MIN_CUDA_ARCH)
 
 
-MIN_CUDA_ARCH = 80  # mma.sync m16n8k16 and the bf16 conversions need sm_80 (A100) or newer
+def every_kernel() -> list:
+    """Every kernel of this module (each dtype and block shape): CUDA-only, so a CPU run never
+    defines them; ``python -m tun3d.precompile`` compiles them ahead of time."""
+    tiles = (64, 128)
+    return [kernel for dtype in _TYPES
+            for kernel in ([_gather_gemm_kernel(dtype, cols) for cols in tiles]
+                           + [_weight_grad_kernel(dtype, a, b) for a in tiles for b in tiles])]
 
 
 @functools.lru_cache(maxsize=16)
