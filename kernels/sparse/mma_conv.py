@@ -166,30 +166,27 @@ const int* tab = reinterpret_cast<const int*>(table.data);
 const int first = chunk * chunk_rows;
 const int last = min(m_rows, first + chunk_rows);
 const int steps = last > first ? (last - first + 31) >> 5 : 0;
+const int n_partner = gather_a ? n_a : n_b;
+// this thread's vectors (8 channels) of step s of one operand x, T channels a block, the block's
+// tile t of them, read at row m or (gathered) at m's partner; a row without a partner at offset
+// k adds nothing, so both of its operands read as zeros
+#define LOAD_STEP(dst, T, x_v, x_vecs, t, gathered)                                              \
+    _Pragma("unroll") for (int h = 0; h < T / 64; ++h) {                                         \
+        const int q = threadIdx.x + 256 * h, r = first + s * 32 + q / (T / 8);                   \
+        const int m = r < last ? order.data[r] : -1;                                             \
+        const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;                           \
+        const bool paired = partner >= 0 && partner < n_partner;                                 \
+        has |= paired;                                                                           \
+        const int i = (gathered) ? partner : m;                                                  \
+        dst[h] = paired ? x_v[(size_t)i * x_vecs + t * (T / 8) + q % (T / 8)] : zero4;           \
+    }
 uint4 ra[TA / 64], rb[TB / 64];
 int busy = 0;  // whether a row of the block had a partner in the step loaded last
 for (int s = 0; s <= steps; ++s) {
     int has = 0;
     if (s < steps) {
-        // a row without a partner at offset k adds nothing: both of its operands read as zeros
-        _Pragma("unroll") for (int h = 0; h < TA / 64; ++h) {
-            const int q = threadIdx.x + 256 * h, r = first + s * 32 + q / (TA / 8);
-            const int m = r < last ? order.data[r] : -1;
-            const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;
-            const bool paired = partner >= 0 && partner < (gather_a ? n_a : n_b);
-            has |= paired;
-            const int i = gather_a ? partner : m;
-            ra[h] = paired ? a_v[(size_t)i * a_vecs + ta * (TA / 8) + q % (TA / 8)] : zero4;
-        }
-        _Pragma("unroll") for (int h = 0; h < TB / 64; ++h) {
-            const int q = threadIdx.x + 256 * h, r = first + s * 32 + q / (TB / 8);
-            const int m = r < last ? order.data[r] : -1;
-            const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;
-            const bool paired = partner >= 0 && partner < (gather_a ? n_a : n_b);
-            has |= paired;
-            const int i = gather_a ? m : partner;
-            rb[h] = paired ? b_v[(size_t)i * b_vecs + tb * (TB / 8) + q % (TB / 8)] : zero4;
-        }
+        LOAD_STEP(ra, TA, a_v, a_vecs, ta, gather_a)
+        LOAD_STEP(rb, TB, b_v, b_vecs, tb, !gather_a)
     }
     if (busy) {
         const unsigned short* a_tile = a_tiles[(s - 1) & 1];
@@ -232,6 +229,7 @@ _Pragma("unroll") for (int h = 0; h < 2; ++h) {
     *reinterpret_cast<float2*>(&part[(size_t)ca * c_b + cb]) =
         make_float2(acc[i][j][2 * h], acc[i][j][2 * h + 1]);
 }
+#undef LOAD_STEP
 #undef LDMATRIX_T
 #undef SHARED_ADDRESS
 #undef LB
