@@ -60,11 +60,12 @@ _Pragma("unroll") for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.0f;
 const uint4 zero4 = make_uint4(0u, 0u, 0u, 0u);
 """
 
-# out[m] = sum_k src[table[m, k]] @ weight_t[k].T for the block (mb, nb): rows mb * 128 ..,
+# out[m] = sum_k src[table[m, k]] @ weight_t[k].T for the block (mb, nb): rows order[mb * 128 ..],
 # output channels nb * BN ..; 8 warps as 4 (rows) x 2 (channels). Per step 32 channels of one
 # offset: thread t loads vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64, and of output
-# channel t / 4's (and t / 4 + 64's) weights. Tiles stored [row][32 + 8 halves]: the 8 of padding
-# put a warp's 32-bit fragment loads on 32 distinct banks.
+# channel t / 4's (and t / 4 + 64's) weights; a step none of the rows has a partner in is loaded
+# as zeros and not multiplied. Tiles stored [row][32 + 8 halves]: the 8 of padding put a warp's
+# 32-bit fragment loads on 32 distinct banks.
 _GATHER_GEMM = _MMA + """
 #define LD 40
 __shared__ __align__(16) unsigned short a_tiles[2][128 * LD];
@@ -305,6 +306,7 @@ def every_kernel() -> list:
 
 @functools.lru_cache(maxsize=16)
 def _arch(device_index: int) -> int:
+    """CUDA device ``device_index``'s architecture, compute capability x 10 (read once)."""
     major, minor = torch.cuda.get_device_capability(device_index)
     return 10 * major + minor
 
@@ -312,9 +314,9 @@ def _arch(device_index: int) -> int:
 def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) -> bool:
     """Whether the kernels here take a conv of these channels and dtype on ``device`` (a CUDA GPU
     of compute capability 8.0 or newer)."""
-    return (device.type == "cuda" and dtype in _TYPES
-            and c_in % CHANNEL_MULTIPLE == 0 and c_out % CHANNEL_MULTIPLE == 0
-            and _arch(torch.cuda.current_device() if device.index is None else device.index) >= MIN_CUDA_ARCH)
+    if device.type != "cuda" or dtype not in _TYPES or c_in % CHANNEL_MULTIPLE or c_out % CHANNEL_MULTIPLE:
+        return False
+    return _arch(torch.cuda.current_device() if device.index is None else device.index) >= MIN_CUDA_ARCH
 
 
 def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> None:
