@@ -61,15 +61,17 @@ def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped):
 
 @pytest.mark.gpu
 @needs_cuda
-@pytest.mark.parametrize("gather_a,grouped", [(True, False), (False, True)])
+@pytest.mark.parametrize("gather_a,grouped,dtype", [(True, False, torch.float16),
+                                                   (False, True, torch.float16),
+                                                   (False, True, torch.bfloat16)])
 @pytest.mark.parametrize("c_a,c_b", [(64, 64), (64, 128), (128, 64), (128, 128)])
-def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, c_a, c_b):
+def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, c_a, c_b):
     gen = torch.Generator().manual_seed(1)
     m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000  # three chunks of rows
     table = _table(m_rows, volume, n_other, gen)
     order = _order(table, grouped, gen)
-    a = torch.randn(n_other if gather_a else m_rows, c_a, generator=gen).half()
-    b = torch.randn(m_rows if gather_a else n_other, c_b, generator=gen).half()
+    a = torch.randn(n_other if gather_a else m_rows, c_a, generator=gen).to(dtype)
+    b = torch.randn(m_rows if gather_a else n_other, c_b, generator=gen).to(dtype)
     if gather_a:
         want = torch.einsum("mka,mb->kab", _gathered(a, table), b.float())
     else:
@@ -96,34 +98,37 @@ def _conv_of(kind: str, x: sp.SparseTensor):
     return x, kernel_size ** 3, lambda a, w: sp.conv(a, w, kernel_size, stride=stride)
 
 
-def _conv_grads(x: sp.SparseTensor, weight: torch.Tensor, fn, mma: bool, monkeypatch):
-    """Output and the gradients of a fixed linear loss of one fp16 conv on the gather layout,
+def _conv_grads(x: sp.SparseTensor, weight: torch.Tensor, fn, dtype: torch.dtype, mma: bool,
+                monkeypatch):
+    """Output and the gradients of a fixed linear loss of one 16-bit conv on the gather layout,
     its GEMMs on the mma kernels or not."""
     monkeypatch.setitem(spf.MMA_GATHER, x.device.type, mma)
-    feats = x.feats.half().requires_grad_(True)
+    feats = x.feats.to(dtype).requires_grad_(True)
     w = weight.clone().requires_grad_(True)
     out = fn(x.replace(feats), w).feats
-    probe = torch.linspace(-1, 1, out.numel(), device=out.device).view_as(out).half()
+    probe = torch.linspace(-1, 1, out.numel(), device=out.device).view_as(out).to(dtype)
     (out * probe).sum().backward()
     return out.detach(), feats.grad, w.grad
 
 
 @pytest.mark.gpu
 @needs_cuda
-@pytest.mark.parametrize("kind", ["submanifold", "strided3", "strided2", "transposed"])
-def test_gather_layout_on_the_mma_kernels_matches_torch_gemms(kind, monkeypatch):
+@pytest.mark.parametrize("kind,dtype", [("submanifold", torch.float16), ("strided3", torch.float16),
+                                        ("strided2", torch.float16), ("transposed", torch.float16),
+                                        ("submanifold", torch.bfloat16)])
+def test_gather_layout_on_the_mma_kernels_matches_torch_gemms(kind, dtype, monkeypatch):
     monkeypatch.setitem(spf.GATHER_MIN_FILL, "cuda", (0.0, 0.0, 0.0))
     monkeypatch.setitem(spf.PADDED_MIN_INPUT_FILL, "cuda", (None, None))
     x, volume, fn = _conv_of(kind, _voxels("cuda", 64))
     weight = torch.randn(volume, 64, 128, device="cuda") / 16
     calls = []
     monkeypatch.setattr(mma_conv, "gather_gemm", _counted(mma_conv.gather_gemm, calls))
-    fused = _conv_grads(x, weight, fn, True, monkeypatch)
+    fused = _conv_grads(x, weight, fn, dtype, True, monkeypatch)
     assert len(calls) == 2, "the forward and the input gradient did not both run on the mma kernels"
-    torch_gemms = _conv_grads(x, weight, fn, False, monkeypatch)
+    torch_gemms = _conv_grads(x, weight, fn, dtype, False, monkeypatch)
     for got, want in zip(fused, torch_gemms):
         # the torch path rounds each block's 16-bit weight-gradient product before its fp32 sum
-        _assert_close(got, want.float().cpu(), 4 * ROUNDING[torch.float16])
+        _assert_close(got, want.float().cpu(), 4 * ROUNDING[dtype])
 
 
 def _counted(fn, calls: list):
