@@ -13,11 +13,11 @@ same way once, for the mirrored forward and a weight-gradient GEMM per block). T
 gather layouts' gathers are :func:`kernels.sparse.rows.gather_rows`; on CUDA in fp16 / bf16 the
 gather layout's gathers and GEMMs are instead one tensor-core kernel each
 (:mod:`kernels.sparse.mma_conv`, :data:`MMA_GATHER`), its input gradients included. The opt-in
-tile layout is :mod:`kernels.sparse.tile_conv`. In inference the bias is added inside the GEMM where the layout
-allows. Everything runs on the feats' device in the feats' dtype (under autocast: autocast's
-dtype), with fp32 accumulation inside each ``mm`` and, for 16-bit feats, fp32 scatters and
-weight-gradient sums (:func:`~kernels.sparse.tensor.sum_dtype`). Weights are ``[K, C_in, C_out]``
-with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
+tile layout is :mod:`kernels.sparse.tile_conv`. In inference the bias is added inside the GEMM
+where the layout allows. Everything runs on the feats' device in the feats' dtype (under
+autocast: autocast's dtype), with fp32 accumulation inside each ``mm`` and, for 16-bit feats, fp32
+scatters and weight-gradient sums (:func:`~kernels.sparse.tensor.sum_dtype`). Weights are
+``[K, C_in, C_out]`` with offsets ordered as in :mod:`kernels.sparse.kmap` (x fastest).
 """
 from __future__ import annotations
 
