@@ -38,10 +38,11 @@ class KernelMap:
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
     Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`in_table`,
-    :attr:`nbr`, :attr:`tile`, :attr:`out_order` and :attr:`in_order`. ``group``: the maps (this one among them) whose :attr:`counts` are read back
-    from the device together, or None for this one alone (a coordinate manager groups its maps;
-    a ``weakref.WeakSet``, so that a map and its group make no reference cycle, which would keep
-    the map's tables on the device until Python's cycle collector ran).
+    :attr:`nbr`, :attr:`tile`, :attr:`out_order` and :attr:`in_order`. ``group``: the maps (this
+    one among them) whose :attr:`counts` are read back from the device together, or None for this
+    one alone (a coordinate manager groups its maps; a ``weakref.WeakSet``, so that a map and its
+    group make no reference cycle, which would keep the map's tables on the device until Python's
+    cycle collector ran).
     """
 
     def __init__(self, padded: torch.Tensor | None, centre_is_out: bool, identity: int | None,
