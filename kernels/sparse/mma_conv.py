@@ -237,6 +237,9 @@ _Pragma("unroll") for (int h = 0; h < 2; ++h) {
 #undef LA
 """
 
+# (each CUDA block runs one tile: ``runtime.launch`` never caps Warp's grid, max_blocks 0, so the
+# grid-stride loop Warp wraps around a kernel body runs once and no block rewrites its shared
+# row list while another of its threads still reads it)
 _MODULE_OPTIONS = {"enable_backward": False, "block_dim": THREADS}
 
 
