@@ -252,8 +252,10 @@ def _time_layouts(convs, dtype, for_training: bool, repeats: int, device):
     """Per conv (``(map kind, kernel map, weight shape, fill, chosen layout)``), the median ms of its
     forward (``for_training``: forward + backward of feats and weight) on random feats in
     ``dtype`` in each layout it can run in, plus (after "+") the one-time build of the table that
-    layout reads (the pair lists, a transposed map's output table), timed on a fresh copy of the
-    map; then the sums over all convs: the chosen layouts', and each conv's fastest's."""
+    layout reads (the pair lists, a transposed map's output table, the mma kernels' row orders),
+    timed on a fresh copy of the map; then the sums over all convs: the chosen layouts', and each
+    conv's fastest's. Where the gather layout runs on the mma kernels (CUDA, 16-bit), it is also
+    timed as row gathers + ``mm`` ("gather, mm")."""
     from kernels.sparse import functional
     from kernels.sparse.kmap import KernelMap
 
@@ -262,9 +264,15 @@ def _time_layouts(convs, dtype, for_training: bool, repeats: int, device):
         copy._counts = m.counts
         return copy
 
-    builds = {"pairs": lambda m: m.pairs, "gather": lambda m: m.out_table, "padded": lambda m: None}
+    def mma_tables(m):  # what the mma kernels read: the output side's table and row order, and
+        # for a map that is not its own mirror the input side's (its input gradient)
+        return (m.out_table, m.out_order) + (() if m.mirrored else (m.in_table, m.in_order))
+
+    mma = functional.MMA_GATHER.get(device.type, False) and dtype.itemsize == 2
+    builds = {"pairs": lambda m: m.pairs, "padded": lambda m: None,
+              "gather": mma_tables if mma else (lambda m: m.out_table), "gather, mm": lambda m: m.out_table}
     generator = torch.Generator(device).manual_seed(0)
-    layouts = ("pairs", "padded", "gather")
+    layouts = ("pairs", "padded", "gather") + (("gather, mm",) if mma else ())
     print(f"\nms per conv, {'forward + backward' if for_training else 'forward'} in {dtype} "
           f"(median of {repeats}) + the build of the table it reads; * the tables' choice:")
     print(f"{'kind':<11}{'n_in':>9}{'n_out':>9}{'K':>4}{'C':>8}{'fill':>6}"
@@ -288,12 +296,17 @@ def _time_layouts(convs, dtype, for_training: bool, repeats: int, device):
             def run():
                 if not for_training:
                     with torch.no_grad():
-                        functional._conv_forward(feats, weight, target, layout)
+                        functional._conv_forward(feats, weight, target, layout.split(",")[0])
                     return
-                out = functional._SparseConvFunction.apply(feats, weight, target, layout)
+                out = functional._SparseConvFunction.apply(feats, weight, target, layout.split(",")[0])
                 out.backward(grad)
                 feats.grad = weight.grad = None
-            times[layout] = statistics.median(times_ms(run, device, repeats)), build
+            was_on = functional.MMA_GATHER.get(device.type, False)
+            functional.MMA_GATHER[device.type] = was_on and layout != "gather, mm"
+            try:
+                times[layout] = statistics.median(times_ms(run, device, repeats)), build
+            finally:
+                functional.MMA_GATHER[device.type] = was_on
             cell = f"{times[layout][0]:.2f}+{build:.2f}" + ("*" if layout == chosen else " ")
             cells.append(f"{cell:>16}")
         chosen_total += sum(times[chosen])
