@@ -12,8 +12,9 @@
 #   gathers   the row gathers of one submanifold map: the Warp kernel (1D launch, 64- and 32-bit
 #             words), its 2D launch, index_select, a contiguous copy; the mma kernels (gather + GEMM
 #             in one) against the row gather + mm
-#   layouts   each conv of the scannet batch-16 training step timed in every layout it can run in,
-#             fp16 and fp32, against the layouts functional's tables choose
+#   layouts   each conv of the scannet batch-16 training step timed in every layout it can run in
+#             (in fp16 the gather layout with and without the mma kernels), fp16 and fp32, against
+#             the layouts functional's tables choose
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16
 #             with and without the mma kernels,
@@ -21,7 +22,7 @@
 #             ours alone in bf16, the training loop's dtype; synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
-[ ${#groups[@]} -gt 0 ] || { sed -n 2,21p "$0"; exit 2; }
+[ ${#groups[@]} -gt 0 ] || { sed -n 2,22p "$0"; exit 2; }
 for group in "${groups[@]}"; do  # every name checked before the first (long) command runs
   case $group in
     predict|profile|gathers|layouts|tests|train) ;;
