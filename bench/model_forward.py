@@ -293,16 +293,18 @@ def _time_layouts(convs, dtype, for_training: bool, repeats: int, device):
             target = fresh(m)
             builds[layout](target)
 
+            runs_as = "gather" if layout == "gather, mm" else layout
+
             def run():
                 if not for_training:
                     with torch.no_grad():
-                        functional._conv_forward(feats, weight, target, layout.split(",")[0])
+                        functional._conv_forward(feats, weight, target, runs_as)
                     return
-                out = functional._SparseConvFunction.apply(feats, weight, target, layout.split(",")[0])
+                out = functional._SparseConvFunction.apply(feats, weight, target, runs_as)
                 out.backward(grad)
                 feats.grad = weight.grad = None
             was_on = functional.MMA_GATHER.get(device.type, False)
-            functional.MMA_GATHER[device.type] = was_on and layout != "gather, mm"
+            functional.MMA_GATHER[device.type] = was_on and layout == runs_as
             try:
                 times[layout] = statistics.median(times_ms(run, device, repeats)), build
             finally:
