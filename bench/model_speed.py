@@ -24,7 +24,8 @@ from tun3d.model.batch import collate
 
 
 def _fill_or_none(text: str):
-    """--gather-min-fill's and --padded-min-input-fill's value: a fill fraction, or "none"."""
+    """--gather-min-fill's, --padded-min-input-fill's and --mma-min-fill's values: a fill
+    fraction, or "none"."""
     if text.lower() == "none":
         return "none"
     try:
@@ -120,6 +121,11 @@ def main():
                    help="the input gradient of our strided and transposed convs on the gather layout "
                         "on those kernels through the inputs' table (on) or on the pair path (off) "
                         "(functional.MMA_INPUT_SIDE)")
+    p.add_argument("--mma-min-fill", nargs=2, type=_fill_or_none, default=None, metavar=("TRAIN", "INFER"),
+                   help="our 16-bit convs whose channels those kernels take run on them (the gather "
+                        "layout) from this fill on, ahead of the other rules, for convs that need a "
+                        "gradient and inference convs (onto their outputs only); 'none': by the "
+                        "other rules (functional.MMA_MIN_FILL on the device)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
@@ -165,6 +171,8 @@ def main():
         sparse_functional.MMA_SORTED_ROWS = args.mma_rows == "sorted"
     if args.mma_input_grad is not None:
         sparse_functional.MMA_INPUT_SIDE = args.mma_input_grad == "on"
+    if args.mma_min_fill is not None:
+        sparse_functional.MMA_MIN_FILL[device.type] = tuple(None if f == "none" else f for f in args.mma_min_fill)
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
     print(f"padded layout up to {limits[0]} elements (training convs), {limits[1]} (inference); "
           f"gather layout from fill {sparse_functional.GATHER_MIN_FILL.get(device.type)} "
@@ -177,7 +185,8 @@ def main():
           f"{sparse_functional.WARP_GATHER_LAYOUTS.get(device.type, ())}; gather layout on the mma "
           f"kernels: {sparse_functional.MMA_GATHER.get(device.type, False)} (rows sorted: "
           f"{sparse_functional.MMA_SORTED_ROWS}, input-side gradients: "
-          f"{sparse_functional.MMA_INPUT_SIDE}); maps built first: "
+          f"{sparse_functional.MMA_INPUT_SIDE}, from fill (training, inference): "
+          f"{sparse_functional.MMA_MIN_FILL.get(device.type)}); maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one

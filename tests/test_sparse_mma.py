@@ -61,6 +61,54 @@ def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped):
 
 @pytest.mark.gpu
 @needs_cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_gather_gemm_adds_the_bias_and_applies_the_relu_before_rounding(dtype):
+    gen = torch.Generator().manual_seed(2)
+    n_src, m_rows, volume, c_src, c_dst = 2000, 700, 27, 64, 128
+    src = torch.randn(n_src, c_src, generator=gen).to(dtype)
+    table = _table(m_rows, volume, n_src, gen)
+    order = _order(table, True, gen)
+    weight_t = (torch.randn(volume, c_dst, c_src, generator=gen) / 8).to(dtype)
+    bias = torch.randn(c_dst, generator=gen).to(dtype)
+    sums = torch.einsum("mkc,knc->mn", _gathered(src, table), weight_t.float()) + bias.float()
+    args = (src.cuda(), table.cuda(), weight_t.cuda(), order.cuda(), bias.cuda())
+    _assert_close(mma_conv.gather_gemm(*args), sums, ROUNDING[dtype])
+    relu = mma_conv.gather_gemm(*args, relu=True)
+    assert bool((relu >= 0).all()) and 0.3 < float((relu == 0).float().mean()) < 0.7
+    _assert_close(relu, sums.clamp(min=0), ROUNDING[dtype])
+    with pytest.raises(ValueError, match="bias must hold 128 values"):
+        mma_conv.gather_gemm(*args[:4], bias.cuda().float())
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("kind", ["submanifold", "strided3", "strided2"])
+def test_inference_convs_on_the_mma_kernels_match_the_padded_layout(kind, monkeypatch):
+    """A 16-bit inference conv with bias and ReLU: the mma kernel (the gather layout, bias and
+    ReLU in its epilogue) against the padded layout's gather + GEMM."""
+    x, volume, _ = _conv_of(kind, _voxels("cuda", 64))
+    kernel_size = 2 if kind == "strided2" else 3
+    stride = 1 if kind == "submanifold" else 2
+    gen = torch.Generator().manual_seed(3)
+    weight = (torch.randn(volume, 64, 128, generator=gen) / 16).cuda()
+    bias = torch.randn(128, generator=gen).cuda()
+    calls = []
+    monkeypatch.setattr(mma_conv, "gather_gemm", _counted(mma_conv.gather_gemm, calls))
+    outputs = []
+    for mma in (True, False):
+        calls.clear()
+        monkeypatch.setitem(spf.MMA_MIN_FILL, "cuda", (None, 0.0 if mma else None))
+        with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16):
+            outputs.append(sp.conv(x, weight, kernel_size, stride, bias=bias, relu=True).feats)
+        assert len(calls) == int(mma)
+    fused, padded = outputs
+    assert fused.dtype == torch.float16 and bool((fused >= 0).all())
+    # each rounds its fp32 sums once, the padded layout's bias is added after that rounding
+    _assert_close(fused, padded.float().cpu(), 2 * ROUNDING[torch.float16])
+
+
+@pytest.mark.gpu
+@needs_cuda
 @pytest.mark.parametrize("gather_a,grouped,dtype", [(True, False, torch.float16),
                                                    (False, True, torch.float16),
                                                    (False, True, torch.bfloat16)])
@@ -162,6 +210,31 @@ def test_mma_kernels_reject_what_they_cannot_run():
     with pytest.raises(ValueError, match=r"order must be a contiguous int32 \[10\]"):
         mma_conv.weight_grad(torch.zeros(5, 64).half(), torch.zeros(10, 64).half(),
                              table, order[:5], gather_a=True)
+
+
+def test_mma_rule_takes_the_convs_the_kernels_run(monkeypatch):
+    """The layout rule of :data:`functional.MMA_MIN_FILL`, with a GPU the kernels take faked onto
+    the CPU's tables (whose other rules give the pair path): 16-bit convs of whole 64-channel
+    blocks take the gather layout, in inference only those centred on their outputs."""
+    monkeypatch.setitem(spf.MMA_GATHER, "cpu", True)
+    monkeypatch.setitem(spf.MMA_MIN_FILL, "cpu", (0.0, 0.0))
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, "cpu", (None, None, None))
+    monkeypatch.setattr(mma_conv, "supports",
+                        lambda c_in, c_out, dtype, device: c_in % 64 == c_out % 64 == 0 and dtype.itemsize == 2)
+    x = _voxels("cpu", 8)
+    manager = x.manager
+    conv_map = manager.submanifold_map(x.coord_key, 3)
+    transposed_map = manager.transposed_map(sp.max_pool(x, 2, 2).coord_key, x.coord_key, 3)
+    half = torch.float16
+    for needs_grad in (False, True):
+        assert spf._layout(conv_map, 64, 128, half, needs_grad) == "gather"
+        assert spf._layout(conv_map, 3, 64, half, needs_grad) == "pairs"
+        assert spf._layout(conv_map, 64, 64, torch.float32, needs_grad) == "pairs"
+    assert spf._layout(transposed_map, 64, 64, half, needs_grad=True) == "gather"
+    assert spf._layout(transposed_map, 64, 64, half, needs_grad=False) == "pairs"
+    monkeypatch.setitem(spf.MMA_MIN_FILL, "cpu", (0.99, None))  # above this map's fill
+    assert spf._layout(conv_map, 64, 128, half, needs_grad=True) == "pairs"
+    assert spf._layout(conv_map, 64, 128, half, needs_grad=False) == "pairs"
 
 
 def test_gather_layout_keeps_torch_gemms_on_cpu(monkeypatch):

@@ -150,6 +150,19 @@ MMA_SORTED_ROWS = True
 # sorted inputs skip most offsets), else on the pair path (gather, ``mm``, ``index_add_``): H100,
 # 2026-12-22, the `scannet` batch-16 fp16 step 101.69 ms against 105.01 (one pair of runs)
 MMA_INPUT_SIDE = True
+# Gather layout on those kernels, per device type: (convs that need a gradient, inference convs);
+# None: by the rules below. 16-bit convs whose channels the kernels take (:func:`mma_conv.supports`)
+# run on the gather layout once their :func:`gather_fill` reaches this, ahead of the padded rules:
+# with the rows sorted (:data:`MMA_SORTED_ROWS`) a block of 128 rows multiplies only the offsets
+# one of its rows has a partner at, so a low fill wastes little (a 100k-point room's 2x2x2
+# stride-2 conv fills 0.20 of K x outputs and 0.89 of the blocks' rows, ``bench.model_forward
+# --convs 1``). Inference takes convs centred on their outputs only (a transposed map's output
+# table needs its pair count: a wait for the device). CUDA inference: None; H100, 2026-12-22,
+# `scannet` fp16 (``bench.model_speed --no-train --amp fp16 --mma-min-fill 0.0 0.0``): the same
+# device time per forward as the padded layout (6.13 vs 6.17 ms, torch profiler) but 291 more
+# launches (the row orders' sorts, the weights' transposes) on a forward bound by its host:
+# 22.3 / 22.8 ms against 14.6 / 15.1 (predict 31.9 / 34.1 against 23.8 / 24.5).
+MMA_MIN_FILL = {"cuda": (0.0, None), "cpu": (None, None)}
 
 
 def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:
@@ -171,6 +184,12 @@ def _layout(kernel_map: KernelMap, c_in: int, c_out: int, dtype: torch.dtype,
     if tile_fill is not None and tile_conv.supports(c_in, c_out, dtype) and kernel_map.n_centres:
         if kernel_map.tile_fill >= tile_fill:
             return "tile"
+    mma_fill = MMA_MIN_FILL.get(device_type, (None, None))[0 if needs_grad else 1]
+    if (mma_fill is not None and MMA_GATHER.get(device_type, False) and kernel_map.n_out
+            and kernel_map.n_in and (needs_grad or kernel_map.centre_is_out)
+            and mma_conv.supports(c_in, c_out, dtype, kernel_map.device)
+            and (mma_fill <= 0 or gather_fill(kernel_map, c_in, c_out) >= mma_fill)):
+        return "gather"
     input_fill = PADDED_MIN_INPUT_FILL.get(device_type, (None, None))[0 if needs_grad else 1]
     if input_fill is not None and not kernel_map.centre_is_out and kernel_map.n_in:
         if kernel_map.n_pairs >= input_fill * kernel_map.volume * kernel_map.n_in:
@@ -400,8 +419,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
     if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0:
         table, order = _mma_rows(kernel_map)
-        out = mma_conv.gather_gemm(feats, table, w.transpose(1, 2), order)
-        return _relu_if(_add_bias(out, bias), relu)
+        return mma_conv.gather_gemm(feats, table, w.transpose(1, 2), order, bias, relu)
     table = kernel_map.out_table
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])

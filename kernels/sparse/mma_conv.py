@@ -39,6 +39,9 @@ GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums (its partial sums: M /
 MIN_CUDA_ARCH = 80      # mma.sync m16n8k16 and the bf16 conversions need sm_80 (A100) or newer
 
 _TYPES = {torch.float16: (wp.float16, "f16"), torch.bfloat16: (wp.bfloat16, "bf16")}
+# per mma type: ``TO_F32(f, u)`` sets float f to the 16-bit value whose bits are unsigned short u
+_TO_F32 = {"f16": '#define TO_F32(f, u) asm("cvt.f32.f16 %0, %1;" : "=f"(f) : "h"(u))\n',
+           "bf16": "#define TO_F32(f, u) f = __uint_as_float(((unsigned)(u)) << 16)\n"}
 
 # The pieces both snippets share. A warp multiplies an (MI x 16) x (NJ x 8) part of its block's
 # product in mma tiles of 16 x 8: ``acc[i][j][0..3]`` holds rows (i * 16 + gid, + 8) and columns
@@ -128,16 +131,30 @@ for (int s = 0; s <= steps; ++s) {
     }
     busy = __syncthreads_or(has);
 }
+// the epilogue: + bias (its 16-bit values added to the fp32 sums), ReLU, one rounding to 16 bits
 unsigned* out_u = reinterpret_cast<unsigned*>(out.data);
-_Pragma("unroll") for (int i = 0; i < MI; ++i)
-_Pragma("unroll") for (int j = 0; j < NJ; ++j)
-_Pragma("unroll") for (int h = 0; h < 2; ++h) {
-    const int m = block_rows[wm + i * 16 + gid + h * 8];
+const unsigned short* bias_u = reinterpret_cast<const unsigned short*>(bias.data);
+const bool has_bias = bias.shape[0] > 0;
+_Pragma("unroll") for (int j = 0; j < NJ; ++j) {
     const int n = nb * BN + wn + j * 8 + tig * 2;
-    if (m >= 0) {
-        unsigned packed;
-        asm("cvt.rn.{t}x2.f32 %0, %1, %2;" : "=r"(packed) : "f"(acc[i][j][2 * h + 1]), "f"(acc[i][j][2 * h]));
-        out_u[((size_t)m * c_dst + n) >> 1] = packed;
+    float b0 = 0.0f, b1 = 0.0f;
+    if (has_bias) {
+        TO_F32(b0, bias_u[n]);
+        TO_F32(b1, bias_u[n + 1]);
+    }
+    _Pragma("unroll") for (int i = 0; i < MI; ++i)
+    _Pragma("unroll") for (int h = 0; h < 2; ++h) {
+        const int m = block_rows[wm + i * 16 + gid + h * 8];
+        if (m >= 0) {
+            float v0 = acc[i][j][2 * h] + b0, v1 = acc[i][j][2 * h + 1] + b1;
+            if (relu) {
+                v0 = fmaxf(v0, 0.0f);
+                v1 = fmaxf(v1, 0.0f);
+            }
+            unsigned packed;
+            asm("cvt.rn.{t}x2.f32 %0, %1, %2;" : "=r"(packed) : "f"(v1), "f"(v0));
+            out_u[((size_t)m * c_dst + n) >> 1] = packed;
+        }
     }
 }
 #undef LD
@@ -248,8 +265,8 @@ def _native(snippet: str, mma_type: str, constants: dict, stub):
     the mma / cvt type ``mma_type`` ("f16", "bf16") filled in and ``constants`` defined."""
     name = "_".join([stub.__name__, mma_type] + [f"{k}{v}" for k, v in constants.items()])
     stub.__name__ = stub.__qualname__ = name
-    defines = "".join(f"#define {k} {v}\n" for k, v in constants.items())
-    undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA"))
+    defines = _TO_F32[mma_type] + "".join(f"#define {k} {v}\n" for k, v in constants.items())
+    undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA", "TO_F32"))
     return wp.func_native(defines + snippet.replace("{t}", mma_type) + undefs)(stub)
 
 
@@ -264,16 +281,17 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
 
     def gather_gemm_block(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                           order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
-                          out: wp.array2d(dtype=t), mb: int, nb: int): ...
+                          bias: wp.array(dtype=t), relu: int, out: wp.array2d(dtype=t),
+                          mb: int, nb: int): ...
 
     block = _native(_GATHER_GEMM, mma_type, {"BN": cols, "MI": 2, "NJ": cols // 16}, gather_gemm_block)
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
-                    out: wp.array2d(dtype=t)):
+                    bias: wp.array(dtype=t), relu: int, out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
-        block(src, table, order, weight_t, out, mb, nb)
+        block(src, table, order, weight_t, bias, relu, out, mb, nb)
     return require_cuda_arch(gather_gemm, MIN_CUDA_ARCH)
 
 
@@ -344,23 +362,31 @@ def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> No
 
 
 def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
-                order: torch.Tensor) -> torch.Tensor:
-    """[M, C_dst] in src's dtype: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (fp32 sums).
+                order: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
+    """[M, C_dst] in src's dtype: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (fp32 sums),
+    plus ``bias`` and then a ReLU if given, rounded to src's dtype once.
 
     src [N, C_src], table int32 [M, K] (entries outside [0, N) are misses), weight_t [K, C_dst,
     C_src] (each offset's weight transposed; contiguous copy made here), order int32 [M]: a
     permutation of the rows, taken in blocks of 128 (a block skips the offsets none of its rows
-    has a partner at: ``KernelMap.out_order`` groups rows that share them)."""
+    has a partner at: ``KernelMap.out_order`` groups rows that share them); bias [C_dst] (or
+    [1, C_dst]) in src's dtype, or None."""
     volume, c_dst, c_src = weight_t.shape
     weight_t = weight_t.contiguous()
     _check(table, order, src, weight_t.view(volume * c_dst, c_src))
     if table.shape[1] != volume or src.shape[1] != c_src or c_dst % CHANNEL_MULTIPLE:
         raise ValueError(f"mma conv: table {tuple(table.shape)}, src {tuple(src.shape)} and weight_t "
                          f"{tuple(weight_t.shape)} do not agree")
+    if bias is None:
+        bias = src.new_empty(0)
+    elif bias.numel() != c_dst or bias.dtype != src.dtype or bias.device != src.device:
+        raise ValueError(f"mma conv: the bias must hold {c_dst} values of {src.dtype} on "
+                         f"{src.device}, got {bias.dtype} {tuple(bias.shape)} on {bias.device}")
     out = src.new_empty(table.shape[0], c_dst)
     cols = _tile(c_dst)
     grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // cols)
-    launch(_gather_gemm_kernel(src.dtype, cols), grid, [src, table, order, weight_t, out], src.device,
+    launch(_gather_gemm_kernel(src.dtype, cols), grid,
+           [src, table, order, weight_t, bias.reshape(-1).contiguous(), int(relu), out], src.device,
            block_dim=THREADS)
     return out
 
