@@ -53,6 +53,15 @@ _MMA = """
                  : "+f"(acc[i][j][0]), "+f"(acc[i][j][1]), "+f"(acc[i][j][2]), "+f"(acc[i][j][3]) \\
                  : "r"(af[i][0]), "r"(af[i][1]), "r"(af[i][2]), "r"(af[i][3]),                   \\
                    "r"(bf[j][0]), "r"(bf[j][1]))
+// four 8 x 8 matrices of 16-bit values from shared memory into d[0..3], lanes 8 q .. 8 q + 7
+// addressing the rows of matrix q; _T transposes each
+#define SHARED_ADDRESS(p) static_cast<unsigned>(__cvta_generic_to_shared(p))
+#define LDMATRIX(d, p)                                                                           \\
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];"                  \\
+                 : "=r"(d[0]), "=r"(d[1]), "=r"(d[2]), "=r"(d[3]) : "r"(SHARED_ADDRESS(p)))
+#define LDMATRIX_T(d, p)                                                                         \\
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];"            \\
+                 : "=r"(d[0]), "=r"(d[1]), "=r"(d[2]), "=r"(d[3]) : "r"(SHARED_ADDRESS(p)))
 const int lane = threadIdx.x & 31, warp_id = threadIdx.x >> 5;
 const int gid = lane >> 2, tig = lane & 3;
 float acc[MI][NJ][4];
@@ -67,8 +76,8 @@ const uint4 zero4 = make_uint4(0u, 0u, 0u, 0u);
 # output channels nb * BN ..; 8 warps as 4 (rows) x 2 (channels). Per step 32 channels of one
 # offset: thread t loads vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64, and of output
 # channel t / 4's (and t / 4 + 64's) weights; a step none of the rows has a partner in is loaded
-# as zeros and not multiplied. Tiles stored [row][32 + 8 halves]: the 8 of padding put a warp's
-# 32-bit fragment loads on 32 distinct banks.
+# as zeros and not multiplied. Tiles stored [row][32 + 8 halves] (the 8 of padding put the 8 rows
+# of each ldmatrix on distinct banks), read into fragments by ldmatrix.
 _GATHER_GEMM = _MMA + """
 #define LD 40
 __shared__ __align__(16) unsigned short a_tiles[2][128 * LD];
@@ -89,35 +98,41 @@ const uint4* src_v = reinterpret_cast<const uint4*>(src.data);
 const uint4* w_v = reinterpret_cast<const uint4*>(weight_t.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
 uint4 ra[2], rw[BN / 64];
+// the partners of rows m0, m1 at the offset of the step loaded next, read a step ahead of it so
+// that a step's row loads wait for one memory round trip, not two
+int i0 = m0 >= 0 ? tab[(size_t)m0 * volume] : -1, i1 = m1 >= 0 ? tab[(size_t)m1 * volume] : -1;
 int busy = 0;  // whether a row of the block had a partner in the step loaded last
+int k = 0, chunk = 0;  // the offset and the 32 channels of the step loaded next
 for (int s = 0; s <= steps; ++s) {
     int has = 0;
     if (s < steps) {
-        const int k = s / chunks, v = (s - k * chunks) * 4 + vec;
-        const int i0 = m0 >= 0 ? tab[(size_t)m0 * volume + k] : -1;
-        const int i1 = m1 >= 0 ? tab[(size_t)m1 * volume + k] : -1;
+        const int v = chunk * 4 + vec;
         const bool p0 = i0 >= 0 && i0 < n_src, p1 = i1 >= 0 && i1 < n_src;
         has = p0 || p1;
         ra[0] = p0 ? src_v[(size_t)i0 * row_vecs + v] : zero4;
         ra[1] = p1 ? src_v[(size_t)i1 * row_vecs + v] : zero4;
         _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
             rw[h] = w_v[((size_t)k * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
+        if (++chunk == chunks && ++k < volume) {
+            chunk = 0;
+            i0 = m0 >= 0 ? tab[(size_t)m0 * volume + k] : -1;
+            i1 = m1 >= 0 ? tab[(size_t)m1 * volume + k] : -1;
+        }
     }
     if (busy) {
         const unsigned short* a_tile = a_tiles[(s - 1) & 1];
         const unsigned short* b_tile = b_tiles[(s - 1) & 1];
         _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
-            _Pragma("unroll") for (int i = 0; i < MI; ++i) {
-                const unsigned short* p = a_tile + (wm + i * 16 + gid) * LD + ks + tig * 2;
-                af[i][0] = *(const unsigned*)(p);
-                af[i][1] = *(const unsigned*)(p + 8 * LD);
-                af[i][2] = *(const unsigned*)(p + 8);
-                af[i][3] = *(const unsigned*)(p + 8 * LD + 8);
-            }
-            _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
-                const unsigned short* q = b_tile + (wn + j * 8 + gid) * LD + ks + tig * 2;
-                bf[j][0] = *(const unsigned*)(q);
-                bf[j][1] = *(const unsigned*)(q + 8);
+            // a: matrix q of af[i] holds rows + 8 (q % 2), channels + 8 (q / 2); b (stored
+            // [output channel][channel]): matrix q holds bf[j + q / 2][q % 2]
+            _Pragma("unroll") for (int i = 0; i < MI; ++i)
+                LDMATRIX(af[i], a_tile + (wm + i * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD
+                                + ks + (lane >> 4) * 8);
+            _Pragma("unroll") for (int j = 0; j < NJ; j += 2) {
+                unsigned d[4];
+                LDMATRIX(d, b_tile + (wn + j * 8 + (lane & 7) + (lane >> 4) * 8) * LD
+                            + ks + ((lane >> 3) & 1) * 8);
+                bf[j][0] = d[0]; bf[j][1] = d[1]; bf[j + 1][0] = d[2]; bf[j + 1][1] = d[3];
             }
             _Pragma("unroll") for (int i = 0; i < MI; ++i)
             _Pragma("unroll") for (int j = 0; j < NJ; ++j) MMA(i, j);
@@ -167,10 +182,6 @@ _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
 _WEIGHT_GRAD = _MMA + """
 #define LA (TA + 8)
 #define LB (TB + 8)
-#define SHARED_ADDRESS(p) static_cast<unsigned>(__cvta_generic_to_shared(p))
-#define LDMATRIX_T(d, p)                                                                         \\
-    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];"            \\
-                 : "=r"(d[0]), "=r"(d[1]), "=r"(d[2]), "=r"(d[3]) : "r"(SHARED_ADDRESS(p)))
 __shared__ __align__(16) unsigned short a_tiles[2][32 * LA];
 __shared__ __align__(16) unsigned short b_tiles[2][32 * LB];
 const int n_a = a.shape[0], c_a = a.shape[1], n_b = b.shape[0], c_b = b.shape[1];
@@ -248,8 +259,6 @@ _Pragma("unroll") for (int h = 0; h < 2; ++h) {
         make_float2(acc[i][j][2 * h], acc[i][j][2 * h + 1]);
 }
 #undef LOAD_STEP
-#undef LDMATRIX_T
-#undef SHARED_ADDRESS
 #undef LB
 #undef LA
 """
@@ -266,7 +275,8 @@ def _native(snippet: str, mma_type: str, constants: dict, stub):
     name = "_".join([stub.__name__, mma_type] + [f"{k}{v}" for k, v in constants.items()])
     stub.__name__ = stub.__qualname__ = name
     defines = _TO_F32[mma_type] + "".join(f"#define {k} {v}\n" for k, v in constants.items())
-    undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA", "TO_F32"))
+    undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA", "TO_F32", "SHARED_ADDRESS",
+                                                  "LDMATRIX", "LDMATRIX_T"))
     return wp.func_native(defines + snippet.replace("{t}", mma_type) + undefs)(stub)
 
 
