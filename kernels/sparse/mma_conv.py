@@ -177,13 +177,15 @@ _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
 
 # partial[chunk, k] (the TA x TB block tile (ta, tb) of C_a x C_b) = sum over the chunk's rows m
 # of a_row(m)^T b_row(m), one of them read through table[m, k]; 8 warps as 2 (C_a) x 4 (C_b).
-# Per step 32 rows of both, stored as they are ([row][channel], padded by 8 halves), and read
-# into mma fragments transposed by ldmatrix (.trans): the rows are the sum's dimension.
+# Per step ROWS rows of both (64 for tiles of 64 x 64, whose steps would otherwise hold few
+# multiplies per barrier; 32 for wider tiles, whose shared tiles would not fit), stored as they are ([row][channel], padded by 8
+# halves), and read into mma fragments transposed by ldmatrix (.trans): the rows are the sum's
+# dimension.
 _WEIGHT_GRAD = _MMA + """
 #define LA (TA + 8)
 #define LB (TB + 8)
-__shared__ __align__(16) unsigned short a_tiles[2][32 * LA];
-__shared__ __align__(16) unsigned short b_tiles[2][32 * LB];
+__shared__ __align__(16) unsigned short a_tiles[2][ROWS * LA];
+__shared__ __align__(16) unsigned short b_tiles[2][ROWS * LB];
 const int n_a = a.shape[0], c_a = a.shape[1], n_b = b.shape[0], c_b = b.shape[1];
 const int m_rows = table.shape[0], volume = table.shape[1];
 const int tiles_b = c_b / TB, ta = tile / tiles_b, tb = tile - ta * tiles_b;
@@ -194,14 +196,14 @@ const uint4* b_v = reinterpret_cast<const uint4*>(b.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
 const int first = chunk * chunk_rows;
 const int last = min(m_rows, first + chunk_rows);
-const int steps = last > first ? (last - first + 31) >> 5 : 0;
+const int steps = last > first ? (int)((unsigned)(last - first + ROWS - 1) / ROWS) : 0;
 const int n_partner = gather_a ? n_a : n_b;
 // this thread's vectors (8 channels) of step s of one operand x, T channels a block, the block's
 // tile t of them, read at row m or (gathered) at m's partner; a row without a partner at offset
 // k adds nothing, so both of its operands read as zeros
 #define LOAD_STEP(dst, T, x_v, x_vecs, t, gathered)                                              \
-    _Pragma("unroll") for (int h = 0; h < T / 64; ++h) {                                         \
-        const int q = threadIdx.x + 256 * h, r = first + s * 32 + q / (T / 8);                   \
+    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
+        const int q = threadIdx.x + 256 * h, r = first + s * ROWS + q / (T / 8);                 \
         const int m = r < last ? order.data[r] : -1;                                             \
         const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;                           \
         const bool paired = partner >= 0 && partner < n_partner;                                 \
@@ -209,7 +211,7 @@ const int n_partner = gather_a ? n_a : n_b;
         const int i = (gathered) ? partner : m;                                                  \
         dst[h] = paired ? x_v[(size_t)i * x_vecs + t * (T / 8) + q % (T / 8)] : zero4;           \
     }
-uint4 ra[TA / 64], rb[TB / 64];
+uint4 ra[ROWS * TA / 2048], rb[ROWS * TB / 2048];
 int busy = 0;  // whether a row of the block had a partner in the step loaded last
 for (int s = 0; s <= steps; ++s) {
     int has = 0;
@@ -220,7 +222,7 @@ for (int s = 0; s <= steps; ++s) {
     if (busy) {
         const unsigned short* a_tile = a_tiles[(s - 1) & 1];
         const unsigned short* b_tile = b_tiles[(s - 1) & 1];
-        _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
+        _Pragma("unroll") for (int ks = 0; ks < ROWS; ks += 16) {
             // lanes 8 q .. 8 q + 7 address the rows of 8 x 8 matrix q: a: (rows + 8 (q / 2),
             // channels + 8 (q % 2)) -> af[i][q]; b: (rows + 8 (q % 2), channels + 8 (q / 2)) ->
             // bf[j + q / 2][q % 2]
@@ -238,11 +240,11 @@ for (int s = 0; s <= steps; ++s) {
         }
     }
     if (s < steps) {
-        _Pragma("unroll") for (int h = 0; h < TA / 64; ++h) {
+        _Pragma("unroll") for (int h = 0; h < ROWS * TA / 2048; ++h) {
             const int q = threadIdx.x + 256 * h;
             *reinterpret_cast<uint4*>(&a_tiles[s & 1][(q / (TA / 8)) * LA + (q % (TA / 8)) * 8]) = ra[h];
         }
-        _Pragma("unroll") for (int h = 0; h < TB / 64; ++h) {
+        _Pragma("unroll") for (int h = 0; h < ROWS * TB / 2048; ++h) {
             const int q = threadIdx.x + 256 * h;
             *reinterpret_cast<uint4*>(&b_tiles[s & 1][(q / (TB / 8)) * LB + (q % (TB / 8)) * 8]) = rb[h];
         }
@@ -314,7 +316,8 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
                           gather_a: int, chunk_rows: int,
                           partial: wp.array4d(dtype=wp.float32), k: int, tile: int, chunk: int): ...
 
-    constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32}
+    constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32,
+                 "ROWS": 64 if tile_a == tile_b == 64 else 32}
     block = _native(_WEIGHT_GRAD, mma_type, constants, weight_grad_block)
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
