@@ -315,6 +315,32 @@ def test_max_pool_union_bev_gradcheck(device):
     _gradcheck(lambda a, b: (x.replace(a) + y.replace(b)).feats, f, g)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_non_overlapping_max_pool_has_torchs_scatter_reduce_gradient(device, dtype, monkeypatch):
+    # the pair path's 2x2x2 stride-2 max pool reduces each input where it lies and routes the
+    # gradient through row gathers (functional._WindowMax): the same bits as autograd through
+    # torch's scatter_reduce "amax", ties included (ReLU zeros: a window's max shared by several
+    # inputs, and the zero the reduction starts from counted once where the max is 0)
+    monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (0, 0))
+    feats, coords = random_sparse(device, 8, dtype=torch.float32, seed=11)
+    feats = torch.where(torch.rand_like(feats) < 0.5, feats.relu(), feats).to(dtype)
+    x = sp.SparseTensor(feats, coords)
+    probe = torch.linspace(-1, 2, 8, device=device).to(dtype)
+    f = feats.clone().requires_grad_(True)
+    out = sp.max_pool(x.replace(f), 2, 2)
+    (out.feats * probe).sum().backward()
+    kernel_map = x.manager.strided_map(x.coord_key, x.manager.downsample(x.coord_key, 2), 2)
+    in_idx, out_idx = kernel_map.all_pairs()
+    window = torch.full((len(feats),), kernel_map.n_out, dtype=torch.int64, device=device)
+    window[in_idx] = out_idx
+    g = feats.clone().requires_grad_(True)
+    want = g.new_zeros(kernel_map.n_out + 1, 8).scatter_reduce(
+        0, window.unsqueeze(1).expand(-1, 8), g, "amax", include_self=False)[:kernel_map.n_out]
+    (want * probe).sum().backward()
+    assert bool((want == 0).any()) and bool((f.grad.abs() > 0).any())
+    assert torch.equal(out.feats, want) and torch.equal(f.grad, g.grad)
+
+
 # ------------------------------------------------------------------ union-add, cat, BEV
 
 def test_union_add_matches_dict(device):

@@ -683,18 +683,43 @@ def _pairs_max(feats: torch.Tensor, kernel_map: KernelMap, windows_overlap: bool
     """Max over each output's window from the pair lists (an empty window gives 0). Windows
     that do not overlap hold each input at most once: the inputs are reduced where they lie,
     each sent to its window's output (those in no window to a dropped extra row), without
-    gathering a copy of them."""
+    gathering a copy of them (:class:`_WindowMax`)."""
     in_idx, out_idx = kernel_map.all_pairs()
     channels, n_out = feats.shape[1], kernel_map.n_out
-    if windows_overlap:
-        src, dst, rows = feats.index_select(0, in_idx), out_idx, n_out
-    else:
-        dst = torch.full((kernel_map.n_in,), n_out, dtype=out_idx.dtype, device=feats.device)
-        src, rows = feats, n_out + 1
-        dst[in_idx] = out_idx
-    out = feats.new_zeros(rows, channels).scatter_reduce(
-        0, dst.unsqueeze(1).expand(-1, channels), src, "amax", include_self=False)
-    return out[:n_out]
+    if not windows_overlap:
+        window = torch.full((kernel_map.n_in,), n_out, dtype=out_idx.dtype, device=feats.device)
+        window[in_idx] = out_idx
+        return _WindowMax.apply(feats, window, n_out)
+    out = feats.new_zeros(n_out, channels).scatter_reduce(
+        0, out_idx.unsqueeze(1).expand(-1, channels), feats.index_select(0, in_idx), "amax",
+        include_self=False)
+    return out
+
+
+class _WindowMax(torch.autograd.Function):
+    """feats [N, C], window int64 [N] (each input's window in [0, n_out], n_out: none) ->
+    [n_out, C], each window's max (0 where a window is empty). Its gradient is torch's for
+    ``scatter_reduce(..., "amax")``, each window's output gradient shared evenly by the inputs
+    that equal its max, but reached through row gathers of ``window`` instead of element
+    gathers through a [N, C] int64 index (three of them, and a scatter, on the CUDA device)."""
+
+    @staticmethod
+    def forward(ctx, feats, window, n_out):
+        channels = feats.shape[1]
+        out = feats.new_zeros(n_out + 1, channels).scatter_reduce(
+            0, window.unsqueeze(1).expand(-1, channels), feats, "amax", include_self=False)
+        ctx.save_for_backward(feats, window, out)
+        return out[:n_out]
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        feats, window, out = ctx.saved_tensors
+        is_max = feats == out.index_select(0, window)
+        # torch's count of the inputs at each max also counts the zeros the max started from
+        # (``include_self=False`` or not) where the max is 0: kept, for the same gradient
+        shares = (out == 0).to(grad_out.dtype).index_add_(0, window, is_max.to(grad_out.dtype))
+        per_share = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])]) / shares
+        return torch.where(is_max, per_share.index_select(0, window), 0.0), None, None
 
 
 def _padded_max(feats: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
