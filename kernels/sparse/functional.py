@@ -132,12 +132,14 @@ WARP_GATHER_LAYOUTS = {"cuda": ("gather",), "cpu": ()}
 # per device type, whether the gather layout's GEMMs run on the tensor-core kernels of
 # :mod:`kernels.sparse.mma_conv` (fp16 / bf16, channels multiples of 64): the partner rows are read
 # into shared memory, not gathered into a buffer for ``mm``; the forward, both gradients. H100,
-# 2026-12-22 (``bench.mma_conv``, one 3x3x3 map of 1M voxels, fill 0.42 / 0.98): forward 1.7 /
-# 1.8 ms against 3.7 / 3.9 with torch at 64 channels, 3.7 / 4.7 against 6.9 / 7.4 at 128; the
-# weight gradient 2.6 / 3.1 against 3.8 / 4.0 and 4.6 / 5.5 against 7.1 / 7.8. The `scannet`
-# batch-16 fp16 step (``bench.model_speed --batch 16 --amp fp16 --mma on|off``, one machine start,
-# alternating): 104.56 / 103.24 ms on against 104.71 / 105.68 off; its device time 93.9 ms, of
-# which these kernels 50.3 (bench/README.md). Off on CPU: the kernels are CUDA code.
+# 2026-12-22, twenty-fifth session (``bench.mma_conv``, one 3x3x3 map of 1M voxels, fill 0.42 /
+# 0.98, rows sorted): forward 1.4 / 1.5 ms against 3.7 / 4.0 with torch at 64 channels, 3.1 / 3.7
+# against 6.9 / 7.5 at 128; the weight gradient 2.5 / 2.8 against 3.8 / 4.0 and 4.7 / 5.5 against
+# 7.3 / 7.9. The `scannet` batch-16 fp16 step (``bench.model_speed --batch 16 --amp fp16 --mma
+# on|off``, twenty-fourth session, one machine start, alternating): 104.56 / 103.24 ms on against
+# 104.71 / 105.68 off, with the kernels as they were then (1.2-1.3x slower forward); the step's
+# device time now 85.2 ms, of which these kernels 51.5 (bench/README.md). Off on CPU: the kernels
+# are CUDA code.
 MMA_GATHER = {"cuda": True, "cpu": False}
 # whether those kernels take the outputs in ``KernelMap.out_order`` (grouped by their offsets with
 # a partner, so that blocks skip the offsets none of their rows has) or in voxel order: same
@@ -161,7 +163,12 @@ MMA_INPUT_SIDE = True
 # `scannet` fp16 (``bench.model_speed --no-train --amp fp16 --mma-min-fill 0.0 0.0``): the same
 # device time per forward as the padded layout (6.13 vs 6.17 ms, torch profiler) but 291 more
 # launches (the row orders' sorts, the weights' transposes) on a forward bound by its host:
-# 22.3 / 22.8 ms against 14.6 / 15.1 (predict 31.9 / 34.1 against 23.8 / 24.5).
+# 22.3 / 22.8 ms against 14.6 / 15.1 (predict 31.9 / 34.1 against 23.8 / 24.5); with the rows in
+# voxel order (``--mma-rows voxel``, no sorts; the faster kernels of later that day) still 19.6 /
+# 19.6 ms against 16.6 / 15.2. Training (the batch-16 fp16 step, ``--mma-min-fill 0.0 none``
+# against ``none none``, the earlier rules: a 2x2x2 stride-2 conv below fill 0.2 on the pair path,
+# generative transposed convs padded; one H100 start, alternating): 109.05 / 116.33 ms against
+# 109.98 / 110.67 (spconv 101.1-106.6 in the same processes), peak memory 3,901 against 4,203 MiB.
 MMA_MIN_FILL = {"cuda": (0.0, None), "cpu": (None, None)}
 
 

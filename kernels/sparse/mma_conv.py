@@ -9,13 +9,16 @@ there on the tensor cores (PTX ``mma.sync`` m16n8k16, fp16 or bf16 inputs, fp32 
 as Warp kernels whose block body is a native CUDA snippet (``wp.func_native``, compiled by Warp's
 NVRTC like any Warp kernel):
 
-- :func:`gather_gemm`: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T``, a block of 128 rows x
-  64 or 128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked
-  in steps of 32 channels, each step's partner rows and weights loaded into registers while the
-  previous step's are multiplied (double-buffered shared memory);
+- :func:`gather_gemm`: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (+ a bias, then a ReLU,
+  if asked: inference's folded conv + BatchNorm + ReLU in one kernel), a block of 128 rows x 64 or
+  128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked in
+  steps of 32 channels, each step's partner rows and weights loaded into registers while the
+  previous step's are multiplied (double-buffered shared memory, fragments read by ``ldmatrix``),
+  each row's partner at the next offset read a step ahead of its row;
 - :func:`weight_grad`: ``grad[k] = sum_m a[m]^T b[m]`` where one of ``a`` / ``b`` is read through
   ``table[:, k]`` (the other at row m), a 64 or 128 square block of ``grad[k]`` per CUDA block over
-  one chunk of rows; the chunks' partial sums are added by torch (deterministic, no atomics).
+  one chunk of rows, in steps of 32 rows (64 for 64 x 64 blocks); the chunks' partial sums are
+  added by torch (deterministic, no atomics).
 
 Both take the rows in a given order (``KernelMap.out_order`` / ``in_order``: grouped by their
 offsets with a partner) and skip the multiply of a step where no row of the block has a partner
