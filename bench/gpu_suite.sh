@@ -6,7 +6,8 @@
 #
 # usage (from the repository root):   bash bench/gpu_suite.sh GROUP [GROUP ...]
 #   predict   model.predict and backbone+neck forward against spconv, scannet and synthetic_small,
-#             with and without the coordinate plan, TF32, fp16 autocast
+#             with and without the coordinate plan, TF32, fp16 autocast (also with the inference
+#             convs on the mma kernels)
 #   profile   every layout's row gathers on the Warp kernel; per-stage forward, torch profiler, the
 #             lines where predict waits; the fp16 training step's profile and the lines where it waits
 #   gathers   the row gathers of one submanifold map: the Warp kernel (1D launch, 64- and 32-bit
@@ -17,8 +18,8 @@
 #             the layouts functional's tables choose
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16
-#             with and without the mma kernels,
-#             batch 8 fp16 also with the earlier gather layout: 2^25-element blocks, index_select;
+#             with and without the mma kernels, and with the layout rules they had before
+#             MMA_MIN_FILL; batch 8 fp16 also with the earlier gather layout: 2^25-element blocks, index_select;
 #             ours alone in bf16, the training loop's dtype; synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
@@ -54,6 +55,7 @@ for group in "${groups[@]}"; do
       # most telling first, should the call run out: the first also waits for Warp's compiles
       run 240 predict $speed --config scannet --repeats 9 --no-train
       run 60 predict $speed --config scannet --repeats 9 --no-train --amp fp16
+      run 60 predict $speed --config scannet --repeats 9 --no-train --amp fp16 --mma-min-fill 0.0 0.0
       run 90 predict $speed --config synthetic_small --repeats 9 --no-train
       run 90 predict $speed --config scannet --repeats 9 --no-train --no-plan
       run 60 predict $speed --config scannet --repeats 9 --no-train --tf32 ;;
@@ -78,6 +80,7 @@ for group in "${groups[@]}"; do
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
       run 200 train $speed --config scannet --repeats 3 --batch 16 --amp fp16  # the issue's batch
       run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma off
+      run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma-min-fill none none
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
       run 120 train $speed --config scannet --repeats 3 --batch 8 --amp bf16
       run 150 train $speed --config synthetic_small --repeats 3 --batch 16 ;;
