@@ -19,11 +19,12 @@
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16
 #             with and without the mma kernels, and with the layout rules they had before
-#             MMA_MIN_FILL; batch 8 fp16 also with the earlier gather layout: 2^25-element blocks, index_select;
-#             ours alone in bf16, the training loop's dtype; synthetic_small batch 16)
+#             MMA_MIN_FILL; batch 8 fp16 also with the earlier gather layout: 2^25-element
+#             blocks, index_select; ours alone in bf16, the training loop's dtype;
+#             synthetic_small batch 16)
 set -uo pipefail
 groups=("$@")
-[ ${#groups[@]} -gt 0 ] || { sed -n 2,22p "$0"; exit 2; }
+[ ${#groups[@]} -gt 0 ] || { sed -n '2,/^set -uo/p' "$0" | sed '$d'; exit 2; }
 for group in "${groups[@]}"; do  # every name checked before the first (long) command runs
   case $group in
     predict|profile|gathers|layouts|tests|train) ;;
