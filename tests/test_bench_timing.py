@@ -1,5 +1,6 @@
 """bench.timing: the wall-clock helpers, the profiler printout and the --amp autocast the bench
 scripts share."""
+import pathlib
 import warnings
 
 import pytest
@@ -187,3 +188,18 @@ def test_autocast_follows_the_amp_name():
         assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
     with autocast(None, "cpu"):
         assert not torch.is_autocast_enabled("cpu")
+
+
+def test_mma_bench_loads_another_version_of_the_kernels_beside_these(tmp_path):
+    # --against imports another copy of kernels/sparse/mma_conv.py inside kernels.sparse, so that
+    # both versions' kernels exist side by side in one process (only defined there, not run: CPU)
+    from bench import mma_conv as bench_mma
+    from kernels.sparse import mma_conv
+    copy = tmp_path / "mma_conv_before.py"
+    copy.write_text(pathlib.Path(mma_conv.__file__).read_text())
+    other = bench_mma.load_module(str(copy))
+    assert other is not mma_conv and other.__name__.startswith("kernels.sparse.")
+    assert other.gather_gemm is not mma_conv.gather_gemm
+    assert other.CHANNEL_MULTIPLE == mma_conv.CHANNEL_MULTIPLE
+    with pytest.raises(SystemExit):
+        bench_mma.load_module(str(tmp_path / "missing.txt"))
