@@ -13,10 +13,11 @@ Warp hash tables and every kernel map are built once and reused by all convs of 
 second forward). Kernel offsets are ordered x fastest (MinkowskiEngine's order for odd kernels);
 weights are ``[k^D, C_in, C_out]`` (cross-correlation; ``kernel_from_dense`` / ``kernel_to_dense``
 convert from / to torch's dense layout). Feature math is gather -> GEMM -> scatter on the feats'
-device and dtype (autocast-aware; the padded and gather layouts' row gathers are one Warp kernel on
-CUDA, :mod:`kernels.sparse.rows`; in fp16 / bf16 CUDA training the gather layout's gather and GEMM
-are one tensor-core Warp kernel, :mod:`kernels.sparse.mma_conv`), or, opt-in, implicit-GEMM Warp
-tile kernels (:mod:`kernels.sparse.tile_conv`). 2D counterparts (``Conv2d``, ...) run on BEV tensors.
+device and dtype (autocast-aware; the gather layout's row gathers are one Warp kernel on CUDA,
+:mod:`kernels.sparse.rows`; in fp16 / bf16 CUDA training every conv of channels multiples of 64
+runs on the gather layout with its gather and GEMM in one tensor-core Warp kernel,
+:mod:`kernels.sparse.mma_conv`), or, opt-in, implicit-GEMM Warp tile kernels
+(:mod:`kernels.sparse.tile_conv`). 2D counterparts (``Conv2d``, ...) run on BEV tensors.
 """
 from .functional import conv, conv_transpose, kernel_from_dense, kernel_to_dense, max_pool
 from .kmap import KernelMap, kernel_offsets
