@@ -12,7 +12,8 @@ the output rows, no scatter (its backward on a submanifold map: the output gradi
 same way once, for the mirrored forward and a weight-gradient GEMM per block). The padded and
 gather layouts' gathers are :func:`kernels.sparse.rows.gather_rows`; on CUDA in fp16 / bf16 the
 gather layout's gathers and GEMMs are instead one tensor-core kernel each
-(:mod:`kernels.sparse.mma_conv`, :data:`MMA_GATHER`), its input gradients included. The opt-in
+(:mod:`kernels.sparse.mma_conv`, :data:`MMA_GATHER`), its input gradients included, and every
+training conv those kernels take runs on the gather layout (:data:`MMA_MIN_FILL`). The opt-in
 tile layout is :mod:`kernels.sparse.tile_conv`. In inference the bias is added inside the GEMM
 where the layout allows. Everything runs on the feats' device in the feats' dtype (under
 autocast: autocast's dtype), with fp32 accumulation inside each ``mm`` and, for 16-bit feats, fp32
