@@ -201,6 +201,7 @@ def test_mma_kernels_take_16_bit_rows_of_whole_64_channel_blocks_on_recent_gpus(
 
 
 def test_mma_kernels_reject_what_they_cannot_run():
+    assert not mma_conv.takes(torch.zeros(5, 64).half())  # CPU rows
     table, order = torch.zeros(10, 27, dtype=torch.int32), torch.arange(10, dtype=torch.int32)
     with pytest.raises(ValueError, match="fp16 / bf16 CUDA rows"):
         mma_conv.gather_gemm(torch.zeros(5, 64).half(), table, torch.zeros(27, 64, 64).half(), order)

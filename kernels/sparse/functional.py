@@ -402,12 +402,8 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
 
 def _mma(*tensors: torch.Tensor) -> bool:
     """Whether the gather layout's GEMMs on these rows run on :mod:`kernels.sparse.mma_conv`
-    (:data:`MMA_GATHER`; the kernels take them: dtype, channels, 16-byte aligned rows)."""
-    first = tensors[0]
-    return (MMA_GATHER.get(first.device.type, False)
-            and all(mma_conv.supports(t.shape[1], mma_conv.CHANNEL_MULTIPLE, t.dtype, t.device)
-                    and t.dtype == first.dtype and t.is_contiguous() and t.data_ptr() % 16 == 0
-                    for t in tensors))
+    (:data:`MMA_GATHER`, and :func:`~kernels.sparse.mma_conv.takes`: dtype, channels, aligned rows)."""
+    return MMA_GATHER.get(tensors[0].device.type, False) and mma_conv.takes(*tensors)
 
 
 def _mma_rows(kernel_map: KernelMap, outputs: bool = True) -> tuple[torch.Tensor, torch.Tensor]:

@@ -356,10 +356,28 @@ def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) ->
     return _arch(torch.cuda.current_device() if device.index is None else device.index) >= MIN_CUDA_ARCH
 
 
+def _rows_problem(rows: tuple, device: torch.device) -> str | None:
+    """Why the kernels cannot take ``rows`` (tensors [N, C] read as operands, on ``device``), or
+    None: fp16 / bf16 on a CUDA GPU of compute capability 8.0 or newer, channels multiples of 64,
+    one dtype, contiguous, 16-byte aligned."""
+    for x in rows:
+        if not supports(x.shape[1], CHANNEL_MULTIPLE, x.dtype, x.device) or x.device != device:
+            return (f"mma conv takes fp16 / bf16 CUDA rows of a multiple of {CHANNEL_MULTIPLE} "
+                    f"channels on the table's device (compute capability {MIN_CUDA_ARCH // 10}."
+                    f"{MIN_CUDA_ARCH % 10} or newer), got {x.dtype} {tuple(x.shape)} on {x.device}")
+        if x.dtype != rows[0].dtype or not x.is_contiguous() or x.data_ptr() % 16:
+            return "mma conv: the rows must share one dtype, be contiguous and 16-byte aligned"
+    return None
+
+
+def takes(*rows: torch.Tensor) -> bool:
+    """Whether the kernels take ``rows`` (tensors [N, C], on one device) as their operands."""
+    return _rows_problem(rows, rows[0].device) is None
+
+
 def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> None:
-    """Raise ValueError unless the kernels take these tensors (same CUDA device and 16-bit dtype,
-    channels multiples of 64, 16-byte aligned rows, an int32 [M, K] table and its int32 [M]
-    order)."""
+    """Raise ValueError unless the kernels take these tensors (the rows as :func:`takes` says, on
+    the table's device; an int32 [M, K] table and its int32 [M] order)."""
     if table.dtype != torch.int32 or table.dim() != 2 or not table.is_contiguous():
         raise ValueError(f"mma conv: the table must be a contiguous int32 [M, K], got "
                          f"{table.dtype} {tuple(table.shape)}")
@@ -367,14 +385,9 @@ def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> No
             or order.device != table.device:
         raise ValueError(f"mma conv: the order must be a contiguous int32 [{table.shape[0]}] on the "
                          f"table's device, got {order.dtype} {tuple(order.shape)} on {order.device}")
-    for x in feats:
-        if not supports(x.shape[1], CHANNEL_MULTIPLE, x.dtype, x.device) or x.device != table.device:
-            raise ValueError(f"mma conv takes fp16 / bf16 CUDA rows of a multiple of "
-                             f"{CHANNEL_MULTIPLE} channels on the table's device (compute "
-                             f"capability {MIN_CUDA_ARCH // 10}.{MIN_CUDA_ARCH % 10} or newer), got "
-                             f"{x.dtype} {tuple(x.shape)} on {x.device}")
-        if x.dtype != feats[0].dtype or not x.is_contiguous() or x.data_ptr() % 16:
-            raise ValueError("mma conv: the rows must share one dtype, be contiguous and 16-byte aligned")
+    problem = _rows_problem(feats, table.device)
+    if problem is not None:
+        raise ValueError(problem)
 
 
 def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
