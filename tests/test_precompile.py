@@ -18,7 +18,8 @@ def test_precompile_writes_cubin_and_ptx_of_the_pipelines_modules(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     assert "files for" in run.stdout
     files = os.listdir(tmp_path)
-    for name in ("kernels.nms", "kernels.voxelization", "kernels.sparse.hashing", "kernels.tsdf"):
+    for name in ("kernels.nms", "kernels.voxelization", "kernels.sparse.hashing", "kernels.sparse.kmap",
+                 "kernels.tsdf"):
         cubins = [f for f in files if f.startswith(f"wp_{name}_") and f.endswith(".sm90.cubin")]
         ptxs = [f for f in files if f.startswith(f"wp_{name}_") and f.endswith(".sm75.ptx")]
         assert len(cubins) == 1 and len(ptxs) == 1, (name, files)

@@ -5,7 +5,7 @@ import torch
 
 import kernels.sparse as sp
 import kernels.sparse.functional as spf
-from kernels.sparse import mma_conv
+from kernels.sparse import kmap, mma_conv
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 # a 16-bit output rounds once (fp32 sums inside): bf16 keeps 8 bits of mantissa, fp16 11
@@ -257,6 +257,16 @@ def test_out_order_groups_the_outputs_by_their_offsets_with_a_partner():
     sorted_masks = masks[order.long()]
     assert bool((sorted_masks[1:] >= sorted_masks[:-1]).all())
     assert len(torch.unique(masks)) > 1  # a real sort, not the identity on equal masks
+
+
+def test_row_orders_sort_by_the_first_62_offsets_and_keep_ties_in_row_order():
+    """The order's key is a 64-bit mask of the first 62 offsets: rows that differ only at later
+    offsets tie, and ties keep their row order (a stable sort)."""
+    miss = 9
+    table = torch.full((5, 64), miss, dtype=torch.int32)
+    table[0, 3] = table[1, 62] = table[2, 0] = table[3, 63] = table[4, 3] = 0
+    # keys: 8, 0 (offset 62 ignored), 1, 0 (offset 63 ignored), 8
+    assert kmap._sorted_by_offsets(table, miss).tolist() == [1, 3, 2, 0, 4]
 
 
 @pytest.mark.parametrize("kind", ["strided3", "transposed"])

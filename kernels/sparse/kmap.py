@@ -13,9 +13,13 @@ import functools
 import weakref
 
 import torch
+import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
+from ..runtime import launch
 from .hashing import COORD_MAX, COORD_MIN, HashTable, check_coordinate_range, pack, unpack
 from .tile_conv import TILE_ROWS, TileTable
+
+wp.set_module_options({"enable_backward": False})  # integer kernels: no adjoints to compile
 
 # Map builders per device type. Warp's CPU look-ups run on one thread, so on CPU a submanifold map
 # of an odd kernel looks up only the offsets before the centre (:func:`submanifold_map`) and a
@@ -143,11 +147,11 @@ class KernelMap:
         """int32 [n_partner, K]: :attr:`padded` inverted, for each partner and offset k the centre
         it pairs with, or ``n_centres`` where none does."""
         if self._partner_table is None:
-            table = torch.full((self.n_partner * self.volume,), self.n_centres, dtype=torch.int32,
+            table = torch.full((self.n_partner, self.volume), self.n_centres, dtype=torch.int32,
                                device=self.device)
-            m, k = _nonzero(self.padded < self.n_partner, self.n_pairs)
-            table[self.padded[m, k].long() * self.volume + k] = m.int()
-            self._partner_table = table.view(self.n_partner, self.volume)
+            launch(_invert_table, tuple(self.padded.shape), [self.padded, self.n_partner, table],
+                   self.device)
+            self._partner_table = table
         return self._partner_table
 
     @property
@@ -156,7 +160,7 @@ class KernelMap:
         so that runs of outputs share their offsets: the mma kernels (:mod:`kernels.sparse.mma_conv`)
         skip the offsets none of a block of them has."""
         if self._out_order is None:
-            self._out_order = _sorted_by_offsets(self.out_table < self.n_in)
+            self._out_order = _sorted_by_offsets(self.out_table, self.n_in)
         return self._out_order
 
     @property
@@ -164,7 +168,7 @@ class KernelMap:
         """int32 [n_in]: the inputs sorted by which offsets have a partner (:attr:`in_table`), as
         :attr:`out_order` sorts the outputs."""
         if self._in_order is None:
-            self._in_order = _sorted_by_offsets(self.in_table < self.n_out)
+            self._in_order = _sorted_by_offsets(self.in_table, self.n_out)
         return self._in_order
 
     @property
@@ -173,7 +177,7 @@ class KernelMap:
         offsets have a partner, so most blocks of ``TILE_ROWS`` share a few offsets and skip the
         rest, padded with -1 to whole blocks."""
         if self._tile is None:
-            order = _sorted_by_offsets((self.nbr >= 0).t())
+            order = _sorted_by_offsets(self.padded, self.n_partner)
             pad = -self.nbr.shape[1] % TILE_ROWS
             nbr = self.nbr.index_select(1, order)
             nbr = torch.cat([nbr, nbr.new_full((self.volume, pad), -1)], 1)
@@ -199,13 +203,36 @@ class KernelMap:
         return torch.cat([in_idx, eye]), torch.cat([out_idx, eye])
 
 
-def _sorted_by_offsets(has_partner: torch.Tensor) -> torch.Tensor:
-    """int32 [M]: the rows of ``has_partner`` (bool [M, K]) in the order of their offsets with a
-    partner, read as a binary number (the first 62 offsets sort; stable: rows keep their order
-    within a set of offsets)."""
-    offsets = torch.arange(has_partner.shape[1], device=has_partner.device)
-    bits = torch.where(offsets < 62, 1 << offsets.clamp(max=61), 0)
-    return torch.argsort((has_partner.long() * bits).sum(1), stable=True).int()
+@wp.kernel
+def _invert_table(padded: wp.array2d(dtype=wp.int32), n_partner: wp.int32,
+                  out: wp.array2d(dtype=wp.int32)):
+    """``out[padded[m, k], k] = m`` wherever ``padded[m, k] < n_partner`` (a translation gives
+    each partner at most one centre per offset: no two threads write one entry)."""
+    m, k = wp.tid()
+    p = padded[m, k]
+    if p < n_partner:
+        out[p, k] = m
+
+
+@wp.kernel
+def _offset_keys(table: wp.array2d(dtype=wp.int32), miss: wp.int32, keys: wp.array(dtype=wp.int64)):
+    """``keys[m]``: bit k set where row m has a partner at offset k (``table[m, k] < miss``), for
+    the first 62 offsets."""
+    m = wp.tid()
+    key = wp.int64(0)
+    for k in range(wp.min(table.shape[1], 62)):
+        if table[m, k] < miss:
+            key = key | (wp.int64(1) << wp.int64(k))
+    keys[m] = key
+
+
+def _sorted_by_offsets(table: torch.Tensor, miss: int) -> torch.Tensor:
+    """int32 [M]: the rows of ``table`` (int32 [M, K], ``miss`` where a row has no partner) in the
+    order of their offsets with a partner, read as a binary number (the first 62 offsets sort;
+    stable: rows keep their order within a set of offsets)."""
+    keys = torch.empty(table.shape[0], dtype=torch.int64, device=table.device)
+    launch(_offset_keys, table.shape[0], [table, int(miss), keys], table.device)
+    return torch.argsort(keys, stable=True).int()
 
 
 def read_counts(maps: list[KernelMap]) -> None:
