@@ -71,6 +71,40 @@ def peak_memory(fn, device):
     return torch.cuda.max_memory_allocated(device) / 2**20
 
 
+def _surrogate_loss(outputs) -> torch.Tensor:
+    """Both sides' training loss: the mean squares of every head output (the network and its
+    backward alone). ``outputs``: per level a pair of head outputs."""
+    return sum((a.float() ** 2).mean() + (b.float() ** 2).mean() for a, b in outputs)
+
+
+def _phase_rows(model, scenes, device, amp, optim, peer_step, repeats) -> list:
+    """Table rows (name, median, p90, peer's (median, p90) or None) of the training step's phases
+    timed apart: the collate, ours with the kernel maps (``TUN3D._network_input``), and each side's
+    step on a batch collated beforehand (ours on one input tensor whose manager already holds every
+    map, and every table and row order of them, that the step uses: built in the warm-up step).
+    ``peer_step(batch)``: the peer's step on a collated batch, or None."""
+    def batch():
+        return collate(scenes, model.config.voxel_size, device=device)
+    x = model._network_input(batch())
+
+    def ours_step():
+        with amp:
+            loss = _surrogate_loss(model.det_head(level) for level in model.neck(model.backbone(x)))
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+    peer_t = None
+    if peer_step is not None:
+        collated = batch()
+        peer_t = timed(lambda: peer_step(collated), device, repeats, warmup=2)
+    n = len(scenes)
+    return [(f"phase: collate (voxelize), batch {n}", *timed(batch, device, repeats), None),
+            (f"phase: collate + our kernel maps, batch {n}",
+             *timed(lambda: model._network_input(batch()), device, repeats), None),
+            (f"phase: step on a collated batch (ours: maps built), batch {n}",
+             *timed(ours_step, device, repeats, warmup=2), peer_t)]
+
+
 def _set_training_fills(table: dict, device_type: str, fill) -> None:
     """Set the training entries of ``table[device_type]`` (a tuple of fill thresholds whose last
     entry is inference's, e.g. ``functional.GATHER_MIN_FILL``) to ``fill`` ('none': None), keeping
@@ -141,6 +175,10 @@ def main():
                      "last forward's before the first conv (tun3d.model.tun3d.BUILD_MAPS_FIRST)",
         "--tf32": "fp32 GEMMs on TF32 tensor cores, ours (torch.backends.cuda.matmul.allow_tf32) "
                   "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike",
+        "--phases": "also time the training step's phases apart: the batch's collate (voxelization, "
+                    "both sides'), ours with its kernel maps built, and each side's step on a "
+                    "collated batch (ours with every map and map table the step uses built "
+                    "already, spconv building its indices in its forward)",
         "--syncs": "CUDA: after the timings, list the lines of one predict, forward and training "
                    "step of ours that make the host wait for the device (torch's sync debug "
                    "mode), with their counts",
@@ -249,8 +287,8 @@ def main():
                 if real_loss:
                     loss = model(batch)["loss"]
                 else:  # the same surrogate as the peer: the network and its backward alone
-                    loss = sum((reg.float() ** 2).mean() + (cls.float() ** 2).mean() for reg, cls in ours_forward(
-                        collate(scenes, model.config.voxel_size, device=device)))
+                    loss = _surrogate_loss(ours_forward(collate(scenes, model.config.voxel_size,
+                                                                device=device)))
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
@@ -261,11 +299,11 @@ def main():
             peer.train()
             peer_optim = torch.optim.AdamW(peer.parameters(), lr=1e-4)
 
-            def peer_step():
+            def peer_step(b=None):  # b: a batch collated beforehand (--phases)
                 with amp:
-                    b = collate(scenes, model.config.voxel_size, device=device)
-                    out = peer(to_spconv(b.coords, b.feats, len(scenes)))
-                    loss = sum((reg.float() ** 2).mean() + (cls.float() ** 2).mean() for cls, reg in out)
+                    if b is None:
+                        b = collate(scenes, model.config.voxel_size, device=device)
+                    loss = _surrogate_loss(peer(to_spconv(b.coords, b.feats, len(scenes))))
                 peer_optim.zero_grad(set_to_none=True)
                 loss.backward()
                 peer_optim.step()
@@ -275,6 +313,9 @@ def main():
         profiled.append(("train step (ours)", lambda: ours_step(False)))
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step))
+        if args.phases:
+            rows += _phase_rows(model, scenes, device, amp, optim, peer_step if peer is not None else None,
+                                max(3, args.repeats // 3))
         rows.append((f"train step with TUN3D losses + assignment, batch {args.batch}",
                      *timed(lambda: ours_step(True), device, max(3, args.repeats // 3), warmup=2), None))
         print(f"peak memory of the train step: ours {mem:.0f} MiB, spconv {peer_mem:.0f} MiB")
