@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
+import struct
 import tempfile
 import threading
 import warnings
@@ -117,13 +118,16 @@ def _array_t():
     return array_t
 
 
-def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device, device_index: int | None):
-    """Warp's low-level array descriptor of a torch tensor (zero-copy; ~2x cheaper to launch with
-    than a ``wp.array``), after the device, dtype and ndim checks Warp does not do for descriptors.
-    Built directly (data pointer, shape, byte strides, no gradient): the parameter is a scalar
-    array of the tensor's dtype, the one case ``wp.from_torch`` would handle here. It holds no
-    reference to the tensor: the caller keeps the tensor alive while a launch uses it.
-    ``device_index``: -1 for a CPU launch, else the CUDA device's index (None: any)."""
+# Warp's array_t (warp._src.types): data and grad pointers, shape[4] and byte strides[4] (int32),
+# ndim and flags (uint16); packed into an existing descriptor in one call
+_ARRAY_T_LAYOUT = struct.Struct("=QQ4i4iHH")
+_UNUSED_DIMS = tuple((0,) * (4 - ndim) for ndim in range(5))
+
+
+def _check_array(kernel, param, tensor: torch.Tensor, device: torch.device, device_index: int | None):
+    """The device, dtype and ndim checks Warp does not do for low-level descriptors (ValueError,
+    TypeError naming the argument). ``device_index``: -1 for a CPU launch, else the CUDA
+    device's index (None: any)."""
     if not (tensor.is_cpu if device_index == -1
             else tensor.is_cuda and device_index in (None, tensor.get_device())):
         name = "" if param is None else f" '{param[0]}'"
@@ -137,9 +141,25 @@ def _descriptor(kernel, param, tensor: torch.Tensor, device: torch.device, devic
         expected = "not an array" if param is None else f"{param[2]}D {param[1].__name__}"
         raise TypeError(f"kernel {kernel.key}: argument{name} is {expected}, got a {tensor.dim()}D "
                         f"{tensor.dtype} tensor")
-    itemsize = tensor.element_size()
-    return _array_t()(tensor.data_ptr(), 0, tensor.dim(), tuple(tensor.shape),
-                      tuple([st * itemsize for st in tensor.stride()]))
+
+
+def _new_descriptor(tensor: torch.Tensor):
+    """A fresh Warp ``array_t`` viewing ``tensor`` (see :func:`_pack_descriptor`)."""
+    descriptor = _array_t()()
+    _pack_descriptor(tensor, descriptor)
+    return descriptor
+
+
+def _pack_descriptor(tensor: torch.Tensor, into) -> None:
+    """Write a torch tensor's view into Warp's low-level array descriptor ``into`` (an
+    ``array_t``; zero-copy, ~2x cheaper to launch with than a ``wp.array``): data pointer, shape,
+    byte strides, no gradient. The parameter is a scalar array of the tensor's dtype (checked by
+    :func:`_check_array`), the one case ``wp.from_torch`` would handle here. It holds no reference
+    to the tensor: the caller keeps the tensor alive while a launch uses it."""
+    ndim, itemsize = tensor.dim(), tensor.element_size()
+    _ARRAY_T_LAYOUT.pack_into(into, 0, tensor.data_ptr(), 0, *tensor.shape, *_UNUSED_DIMS[ndim],
+                              *[st * itemsize for st in tensor.stride()], *_UNUSED_DIMS[ndim],
+                              ndim, 0)
 
 
 def _stream_for(device: torch.device):
@@ -169,10 +189,12 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
     kernels as Warp's low-level array descriptors, to generic ones as ``wp.array`` views. With
     ``block_dim``, a tiled launch: ``dim`` blocks of ``block_dim`` threads (one thread on CPU).
     A non-generic kernel's first launch on a device is recorded (``record_cmd``) and later ones
-    replay it with their own arguments and dimensions.
+    replay it with their own arguments (tensors written into the command's own descriptors) and
+    dimensions (reset only where they changed).
     """
     wp = warp()
-    device = torch.device(device)
+    if not isinstance(device, torch.device):
+        device = torch.device(device)
     params = _array_params(kernel)
     if len(inputs) != len(params):
         raise TypeError(f"kernel {kernel.key} takes {len(params)} arguments, got {len(inputs)}")
@@ -182,25 +204,36 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
                 for a in inputs]
         _launch_now(kernel, dim, args, device, stream, block_dim, record=False)
         return
-    dims = [dim] if isinstance(dim, int) else list(dim)
+    dims = (dim,) if isinstance(dim, int) else tuple(dim)
     if 0 in dims:
         return  # nothing to run (wp.launch returns without a launch, or a command, here)
     device_index = -1 if device.type == "cpu" else device.index
-    args = [_descriptor(kernel, param, a, device, device_index) if isinstance(a, torch.Tensor) else a
-            for param, a in zip(params, inputs)]
+    for param, a in zip(params, inputs):
+        if isinstance(a, torch.Tensor):
+            _check_array(kernel, param, a, device, device_index)
     cache = getattr(_recorded, "launches", None)
     if cache is None:
         cache = _recorded.launches = {}
     key = (kernel, device, block_dim)
-    cmd = cache.get(key)
-    if cmd is None:
-        cmd = cache[key] = _launch_now(kernel, dim, args, device, stream, block_dim, record=True)
+    recorded = cache.get(key)
+    if recorded is None:
+        args = [_new_descriptor(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+        cmd = _launch_now(kernel, dim, args, device, stream, block_dim, record=True)
         cmd.fwd_args = None  # kept by Warp for its CPU graph capture only; would pin the arguments
+        if not all(isinstance(cmd.params[i + 1], _array_t())
+                   for i, a in enumerate(inputs) if isinstance(a, torch.Tensor)):
+            raise RuntimeError(f"this Warp ({wp.__version__}) lays out a recorded launch's "
+                               "parameters differently from the 1.19 series kernels.runtime is "
+                               "written for")
+        cache[key] = [cmd, dims]
     else:
-        cmd.set_dim(dims if block_dim is None else dims + [cmd.block_dim])
-        for i, (given, a) in enumerate(zip(inputs, args)):
-            if isinstance(given, torch.Tensor):  # a descriptor, checked above
-                cmd.set_param_at_index_from_ctype(i, a)
+        cmd, last_dims = recorded
+        if dims != last_dims:
+            cmd.set_dim(list(dims) if block_dim is None else list(dims) + [cmd.block_dim])
+            recorded[1] = dims
+        for i, a in enumerate(inputs):
+            if isinstance(a, torch.Tensor):  # into the command's own descriptor (params[0]: bounds)
+                _pack_descriptor(a, cmd.params[i + 1])
             else:  # Warp arrays, scalars, vectors: Warp converts and checks them
                 cmd.set_param_at_index(i, a)
     cmd.launch(stream)

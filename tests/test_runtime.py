@@ -135,6 +135,20 @@ def test_launch_replays_the_recorded_command_with_new_arguments(device):
         assert mask[:, 0].tolist() == bits, threshold
 
 
+def test_launch_views_strided_tensors_and_replays_equal_dimensions_with_new_tensors(device):
+    """Each replay writes its tensors' pointers, shapes and byte strides into the command (a
+    strided view, a contiguous copy, another strided view), also when the dimensions repeat."""
+    from kernels.sparse.rows import _gather_kernel
+    gather = _gather_kernel(runtime.warp().int32, 2)
+    base = torch.arange(40, dtype=torch.int32, device=device).view(10, 4)
+    index = torch.tensor([3, 0, 9, 10], dtype=torch.int32, device=device)  # 10: no such row
+    for src in (base[:, ::2], base[:, 1::2].contiguous(), base[:, 1::2]):
+        out = torch.empty(4, 2, dtype=torch.int32, device=device)
+        runtime.launch(gather, 8, [src, index, -1, out], device)
+        expected = torch.cat([src.cpu(), torch.full((1, 2), -1, dtype=torch.int32)])[index.long().cpu()]
+        assert torch.equal(out.cpu(), expected)
+
+
 _FAULTS_PER_PASS = """
 import resource, sys, torch
 from kernels import runtime
