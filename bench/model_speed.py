@@ -112,7 +112,7 @@ def _set_training_fills(table: dict, device_type: str, fill) -> None:
     entry = table.get(device_type, (None,) * len(table["cpu"]))
     table[device_type] = (None if fill == "none" else fill,) * (len(entry) - 1) + (entry[-1],)
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--config", default="synthetic")
@@ -185,7 +185,7 @@ def main():
     }
     for flag, text in switches.items():
         p.add_argument(flag, action="store_true", help=text)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     device = torch.device(args.device)
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
     sparse_modules.FOLD_BATCHNORM = not args.no_fold

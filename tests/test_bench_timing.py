@@ -203,3 +203,17 @@ def test_mma_bench_loads_another_version_of_the_kernels_beside_these(tmp_path):
     assert other.CHANNEL_MULTIPLE == mma_conv.CHANNEL_MULTIPLE
     with pytest.raises(SystemExit):
         bench_mma.load_module(str(tmp_path / "missing.txt"))
+
+
+def test_model_speed_times_the_training_steps_phases(capsys):
+    """bench.model_speed --phases: the collate, the collate with our maps and the step on a
+    collated batch each get a row with our times (CPU: no spconv peer); no timing assertion."""
+    from bench.model_speed import main
+    main(["--device", "cpu", "--config", "synthetic_small", "--points", "2000", "--batch", "2",
+          "--repeats", "1", "--phases"])
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| phase: ")}
+    assert list(rows) == ["phase: collate (voxelize), batch 2", "phase: collate + our kernel maps, batch 2",
+                          "phase: step on a collated batch (ours: maps built), batch 2"]
+    for median, p90, peer, ratio in rows.values():
+        assert 0 < float(median) <= float(p90) and peer == "-" and ratio == "- |"
