@@ -18,8 +18,8 @@
 #             the layouts functional's tables choose
 #   tests     the tests marked gpu: the network's first, then the others (not the tile kernels')
 #   train     training steps against spconv (scannet batch 8 in fp32 and fp16, batch 16 in fp16
-#             with and without the mma kernels, and with the layout rules they had before
-#             MMA_MIN_FILL; batch 8 fp16 also with the earlier gather layout: 2^25-element
+#             with its phases timed apart, then without the mma kernels and with the layout rules
+#             they had before MMA_MIN_FILL; batch 8 fp16 also with the earlier gather layout: 2^25-element
 #             blocks, index_select; ours alone in bf16, the training loop's dtype;
 #             synthetic_small batch 16)
 set -uo pipefail
@@ -79,7 +79,7 @@ for group in "${groups[@]}"; do
     train)
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
-      run 200 train $speed --config scannet --repeats 3 --batch 16 --amp fp16  # the issue's batch
+      run 200 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --phases  # the issue's batch
       run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma off
       run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma-min-fill none none
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
