@@ -77,32 +77,23 @@ def _surrogate_loss(outputs) -> torch.Tensor:
     return sum((a.float() ** 2).mean() + (b.float() ** 2).mean() for a, b in outputs)
 
 
-def _phase_rows(model, scenes, device, amp, optim, peer_step, repeats) -> list:
+def _phase_rows(batch, network_input, ours_step, peer_step, n, device, repeats) -> list:
     """Table rows (name, median, p90, peer's (median, p90) or None) of the training step's phases
-    timed apart: the collate, ours with the kernel maps (``TUN3D._network_input``), and each side's
-    step on a batch collated beforehand (ours on one input tensor whose manager already holds every
-    map, and every table and row order of them, that the step uses: built in the warm-up step).
-    ``peer_step(batch)``: the peer's step on a collated batch, or None."""
-    def batch():
-        return collate(scenes, model.config.voxel_size, device=device)
-    x = model._network_input(batch())
-
-    def ours_step():
-        with amp:
-            loss = _surrogate_loss(model.det_head(level) for level in model.neck(model.backbone(x)))
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        optim.step()
+    timed apart: the collate (``batch()``), ours with the kernel maps (``network_input(batch)``:
+    ``TUN3D._network_input``), and each side's step on a batch collated beforehand (``ours_step(x)``
+    on one input tensor whose manager already holds every map, and every table and row order of
+    them, that the step uses: built in the warm-up step; ``peer_step(batch)``, or None); ``n``:
+    scenes per batch."""
+    x = network_input(batch())
     peer_t = None
     if peer_step is not None:
         collated = batch()
         peer_t = timed(lambda: peer_step(collated), device, repeats, warmup=2)
-    n = len(scenes)
     return [(f"phase: collate (voxelize), batch {n}", *timed(batch, device, repeats), None),
             (f"phase: collate + our kernel maps, batch {n}",
-             *timed(lambda: model._network_input(batch()), device, repeats), None),
+             *timed(lambda: network_input(batch()), device, repeats), None),
             (f"phase: step on a collated batch (ours: maps built), batch {n}",
-             *timed(ours_step, device, repeats, warmup=2), peer_t)]
+             *timed(lambda: ours_step(x), device, repeats, warmup=2), peer_t)]
 
 
 def _set_training_fills(table: dict, device_type: str, fill) -> None:
@@ -242,9 +233,11 @@ def main(argv=None):
             model.predict(scenes[0]["points"])
     rows.append(("predict (voxelize+net+NMS), 1 scene", *timed(predict, device, args.repeats), None))
 
+    def ours_heads(x):  # x: the network input (its manager holds the maps built so far)
+        return [model.det_head(level) for level in model.neck(model.backbone(x))]
+
     def ours_forward(batch):  # as in TUN3D._run: the maps of the last forward built first
-        levels = model.neck(model.backbone(model._network_input(batch)))
-        return [model.det_head(level) for level in levels]
+        return ours_heads(model._network_input(batch))
 
     def fwd():
         with torch.no_grad(), amp:
@@ -280,15 +273,16 @@ def main(argv=None):
     if not args.no_train:
         model.train()
         optim = torch.optim.AdamW(model.parameters(), lr=1e-4)
-        batch = collate(scenes, model.config.voxel_size, device=device)
+        def collate_batch():
+            return collate(scenes, model.config.voxel_size, device=device)
+        batch = collate_batch()
 
-        def ours_step(real_loss):
+        def ours_step(real_loss, x=None):  # x: a network input built beforehand (--phases)
             with amp:
                 if real_loss:
                     loss = model(batch)["loss"]
                 else:  # the same surrogate as the peer: the network and its backward alone
-                    loss = _surrogate_loss(ours_forward(collate(scenes, model.config.voxel_size,
-                                                                device=device)))
+                    loss = _surrogate_loss(ours_forward(collate_batch()) if x is None else ours_heads(x))
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
@@ -302,7 +296,7 @@ def main(argv=None):
             def peer_step(b=None):  # b: a batch collated beforehand (--phases)
                 with amp:
                     if b is None:
-                        b = collate(scenes, model.config.voxel_size, device=device)
+                        b = collate_batch()
                     loss = _surrogate_loss(peer(to_spconv(b.coords, b.feats, len(scenes))))
                 peer_optim.zero_grad(set_to_none=True)
                 loss.backward()
@@ -314,7 +308,8 @@ def main(argv=None):
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step))
         if args.phases:
-            rows += _phase_rows(model, scenes, device, amp, optim, peer_step if peer is not None else None,
+            rows += _phase_rows(collate_batch, model._network_input, lambda x: ours_step(False, x),
+                                peer_step if peer is not None else None, args.batch, device,
                                 max(3, args.repeats // 3))
         rows.append((f"train step with TUN3D losses + assignment, batch {args.batch}",
                      *timed(lambda: ours_step(True), device, max(3, args.repeats // 3), warmup=2), None))
