@@ -14,11 +14,12 @@ NVRTC like any Warp kernel):
   128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked in
   steps of 32 channels, each step's partner rows and weights loaded into registers while the
   previous step's are multiplied (double-buffered shared memory, fragments read by ``ldmatrix``),
-  each row's partner at the next offset read a step ahead of its row;
+  each row's partners read an offset ahead of its row loads;
 - :func:`weight_grad`: ``grad[k] = sum_m a[m]^T b[m]`` where one of ``a`` / ``b`` is read through
   ``table[:, k]`` (the other at row m), a 64 or 128 square block of ``grad[k]`` per CUDA block over
-  one chunk of rows, in steps of 32 rows (64 for 64 x 64 blocks); the chunks' partial sums are
-  added by torch (deterministic, no atomics).
+  one chunk of rows, in steps of 32 rows (64 for 64 x 64 blocks), a step's rows read two steps
+  and their partners one step ahead of its row loads; the chunks' partial sums are added by torch
+  (deterministic, no atomics).
 
 Both take the rows in a given order (``KernelMap.out_order`` / ``in_order``: grouped by their
 offsets with a partner) and skip the multiply of a step where no row of the block has a partner
@@ -101,9 +102,11 @@ const uint4* src_v = reinterpret_cast<const uint4*>(src.data);
 const uint4* w_v = reinterpret_cast<const uint4*>(weight_t.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
 uint4 ra[2], rw[BN / 64];
-// the partners of rows m0, m1 at the offset of the step loaded next, read a step ahead of it so
-// that a step's row loads wait for one memory round trip, not two
-int i0 = m0 >= 0 ? tab[(size_t)m0 * volume] : -1, i1 = m1 >= 0 ? tab[(size_t)m1 * volume] : -1;
+// the partners of rows m0, m1 at the offset of the step loaded next (i0, i1) and at the offset
+// after it (n0, n1), read an offset ahead of the loads that use them: a step's row loads wait for
+// one memory round trip, not two
+#define PARTNER(m, kk) ((m) >= 0 && (kk) < volume ? tab[(size_t)(m) * volume + (kk)] : -1)
+int i0 = PARTNER(m0, 0), i1 = PARTNER(m1, 0), n0 = PARTNER(m0, 1), n1 = PARTNER(m1, 1);
 int busy = 0;  // whether a row of the block had a partner in the step loaded last
 int k = 0, chunk = 0;  // the offset and the 32 channels of the step loaded next
 for (int s = 0; s <= steps; ++s) {
@@ -118,8 +121,10 @@ for (int s = 0; s <= steps; ++s) {
             rw[h] = w_v[((size_t)k * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
         if (++chunk == chunks && ++k < volume) {
             chunk = 0;
-            i0 = m0 >= 0 ? tab[(size_t)m0 * volume + k] : -1;
-            i1 = m1 >= 0 ? tab[(size_t)m1 * volume + k] : -1;
+            i0 = n0;
+            i1 = n1;
+            n0 = PARTNER(m0, k + 1);
+            n1 = PARTNER(m1, k + 1);
         }
     }
     if (busy) {
@@ -175,6 +180,7 @@ _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
         }
     }
 }
+#undef PARTNER
 #undef LD
 """
 
@@ -201,26 +207,47 @@ const int first = chunk * chunk_rows;
 const int last = min(m_rows, first + chunk_rows);
 const int steps = last > first ? (int)((unsigned)(last - first + ROWS - 1) / ROWS) : 0;
 const int n_partner = gather_a ? n_a : n_b;
-// this thread's vectors (8 channels) of step s of one operand x, T channels a block, the block's
-// tile t of them, read at row m or (gathered) at m's partner; a row without a partner at offset
-// k adds nothing, so both of its operands read as zeros
-#define LOAD_STEP(dst, T, x_v, x_vecs, t, gathered)                                              \
+// Operand x (T channels a block, the block's tile t of them) of step s: this thread's vectors h
+// (8 channels each) of rows q / (T / 8), read at row m or (gathered) at m's partner; a row
+// without a partner at offset k adds nothing, so both of its operands read as zeros. The reads
+// are pipelined over three steps: the rows m of step s + 2 (``order``), the read index of step
+// s + 1 (m or its partner, -1 for none: ``table``) and the vectors of step s, so that a step's
+// vector loads wait for one memory round trip, not three.
+#define FETCH_ROWS(rows, T, s)                                                                   \
     _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
-        const int q = threadIdx.x + 256 * h, r = first + s * ROWS + q / (T / 8);                 \
-        const int m = r < last ? order.data[r] : -1;                                             \
-        const int partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;                           \
-        const bool paired = partner >= 0 && partner < n_partner;                                 \
-        has |= paired;                                                                           \
-        const int i = (gathered) ? partner : m;                                                  \
-        dst[h] = paired ? x_v[(size_t)i * x_vecs + t * (T / 8) + q % (T / 8)] : zero4;           \
+        const int r = first + (s) * ROWS + (threadIdx.x + 256 * h) / (T / 8);                    \
+        rows[h] = r < last ? order.data[r] : -1;                                                 \
+    }
+#define FETCH_INDEX(index, rows, T, gathered)                                                    \
+    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
+        const int m = rows[h], partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;              \
+        index[h] = partner >= 0 && partner < n_partner ? ((gathered) ? partner : m) : -1;        \
+    }
+#define LOAD_VECTORS(dst, index, T, x_v, x_vecs, t)                                              \
+    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
+        const int q = threadIdx.x + 256 * h;                                                     \
+        has |= index[h] >= 0;                                                                    \
+        dst[h] = index[h] >= 0 ? x_v[(size_t)index[h] * x_vecs + t * (T / 8) + q % (T / 8)] : zero4; \
     }
 uint4 ra[ROWS * TA / 2048], rb[ROWS * TB / 2048];
+int rows_a[ROWS * TA / 2048], rows_b[ROWS * TB / 2048];
+int index_a[ROWS * TA / 2048], index_b[ROWS * TB / 2048];
+FETCH_ROWS(rows_a, TA, 0)
+FETCH_ROWS(rows_b, TB, 0)
+FETCH_INDEX(index_a, rows_a, TA, gather_a)
+FETCH_INDEX(index_b, rows_b, TB, !gather_a)
+FETCH_ROWS(rows_a, TA, 1)
+FETCH_ROWS(rows_b, TB, 1)
 int busy = 0;  // whether a row of the block had a partner in the step loaded last
 for (int s = 0; s <= steps; ++s) {
     int has = 0;
     if (s < steps) {
-        LOAD_STEP(ra, TA, a_v, a_vecs, ta, gather_a)
-        LOAD_STEP(rb, TB, b_v, b_vecs, tb, !gather_a)
+        LOAD_VECTORS(ra, index_a, TA, a_v, a_vecs, ta)
+        LOAD_VECTORS(rb, index_b, TB, b_v, b_vecs, tb)
+        FETCH_INDEX(index_a, rows_a, TA, gather_a)
+        FETCH_INDEX(index_b, rows_b, TB, !gather_a)
+        FETCH_ROWS(rows_a, TA, s + 2)
+        FETCH_ROWS(rows_b, TB, s + 2)
     }
     if (busy) {
         const unsigned short* a_tile = a_tiles[(s - 1) & 1];
@@ -263,7 +290,9 @@ _Pragma("unroll") for (int h = 0; h < 2; ++h) {
     *reinterpret_cast<float2*>(&part[(size_t)ca * c_b + cb]) =
         make_float2(acc[i][j][2 * h], acc[i][j][2 * h + 1]);
 }
-#undef LOAD_STEP
+#undef LOAD_VECTORS
+#undef FETCH_INDEX
+#undef FETCH_ROWS
 #undef LB
 #undef LA
 """
