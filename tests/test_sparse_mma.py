@@ -45,16 +45,18 @@ def _order(table: torch.Tensor, grouped: bool, gen: torch.Generator) -> torch.Te
 @pytest.mark.gpu
 @needs_cuda
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("c_src,c_dst,grouped", [(64, 64, False), (128, 64, True), (64, 128, True)])
-def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped):
+@pytest.mark.parametrize("c_src,c_dst,grouped,mirror", [(64, 64, False, False), (128, 64, True, False),
+                                                        (64, 128, True, True)])
+def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped, mirror):
     gen = torch.Generator().manual_seed(0)
     n_src, m_rows, volume = 3000, 1000, 27  # 1000 rows: 7 whole blocks of 128 and a partial one
     src = torch.randn(n_src, c_src, generator=gen).to(dtype)
     table = _table(m_rows, volume, n_src, gen)
     order = _order(table, grouped, gen)
     weight_t = (torch.randn(volume, c_dst, c_src, generator=gen) / 8).to(dtype)
-    want = torch.einsum("mkc,knc->mn", _gathered(src, table), weight_t.float())
-    got = mma_conv.gather_gemm(src.cuda(), table.cuda(), weight_t.cuda(), order.cuda())
+    used = weight_t.flip(0) if mirror else weight_t  # offset k multiplies weight_t[K-1-k]
+    want = torch.einsum("mkc,knc->mn", _gathered(src, table), used.float())
+    got = mma_conv.gather_gemm(src.cuda(), table.cuda(), weight_t.cuda(), order.cuda(), mirror=mirror)
     assert got.dtype == dtype and got.shape == (m_rows, c_dst)
     _assert_close(got, want, ROUNDING[dtype])
 
@@ -109,11 +111,11 @@ def test_inference_convs_on_the_mma_kernels_match_the_padded_layout(kind, monkey
 
 @pytest.mark.gpu
 @needs_cuda
-@pytest.mark.parametrize("gather_a,grouped,dtype", [(True, False, torch.float16),
-                                                   (False, True, torch.float16),
-                                                   (False, True, torch.bfloat16)])
+@pytest.mark.parametrize("gather_a,grouped,dtype,mirror", [(True, False, torch.float16, False),
+                                                          (False, True, torch.float16, True),
+                                                          (False, True, torch.bfloat16, False)])
 @pytest.mark.parametrize("c_a,c_b", [(64, 64), (64, 128), (128, 64), (128, 128)])
-def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, c_a, c_b):
+def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, mirror, c_a, c_b):
     gen = torch.Generator().manual_seed(1)
     m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000  # three chunks of rows
     table = _table(m_rows, volume, n_other, gen)
@@ -124,7 +126,9 @@ def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, c_
         want = torch.einsum("mka,mb->kab", _gathered(a, table), b.float())
     else:
         want = torch.einsum("ma,mkb->kab", a.float(), _gathered(b, table))
-    got = mma_conv.weight_grad(a.cuda(), b.cuda(), table.cuda(), order.cuda(), gather_a)
+    got = mma_conv.weight_grad(a.cuda(), b.cuda(), table.cuda(), order.cuda(), gather_a, mirror)
+    if mirror:  # offset k's sum lands in grad[K-1-k]
+        want = want.flip(0)
     assert got.dtype == torch.float32 and got.shape == (volume, c_a, c_b)
     _assert_close(got, want, 1e-5)  # the same fp32 products, summed in another order
 

@@ -469,8 +469,8 @@ def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool
         table, order = _mma_rows(kernel_map)
         grad_w = None
         if want_weight:
-            grad_w = mma_conv.weight_grad(feats, grad_out, table, order, gather_a=False).flip(0)
-        return mma_conv.gather_gemm(grad_out, table, w.flip(0), order), grad_w
+            grad_w = mma_conv.weight_grad(feats, grad_out, table, order, gather_a=False, mirror=True)
+        return mma_conv.gather_gemm(grad_out, table, w, order, mirror=True), grad_w
     k, c_in, c_out = w.shape
     w_mirrored = w.flip(0).transpose(1, 2).reshape(k * c_out, c_in)
     grad_in = grad_out.new_empty(kernel_map.n_in, c_in)

@@ -118,7 +118,7 @@ for (int s = 0; s <= steps; ++s) {
         ra[0] = p0 ? src_v[(size_t)i0 * row_vecs + v] : zero4;
         ra[1] = p1 ? src_v[(size_t)i1 * row_vecs + v] : zero4;
         _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
-            rw[h] = w_v[((size_t)k * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
+            rw[h] = w_v[((size_t)(mirror ? volume - 1 - k : k) * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
         if (++chunk == chunks && ++k < volume) {
             chunk = 0;
             i0 = n0;
@@ -281,7 +281,8 @@ for (int s = 0; s <= steps; ++s) {
     }
     busy = __syncthreads_or(has);
 }
-float* part = reinterpret_cast<float*>(partial.data) + ((size_t)chunk * volume + k) * c_a * c_b;
+float* part = reinterpret_cast<float*>(partial.data)
+            + ((size_t)chunk * volume + (mirror ? volume - 1 - k : k)) * c_a * c_b;
 _Pragma("unroll") for (int i = 0; i < MI; ++i)
 _Pragma("unroll") for (int j = 0; j < NJ; ++j)
 _Pragma("unroll") for (int h = 0; h < 2; ++h) {
@@ -325,7 +326,7 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
 
     def gather_gemm_block(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                           order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
-                          bias: wp.array(dtype=t), relu: int, out: wp.array2d(dtype=t),
+                          bias: wp.array(dtype=t), relu: int, mirror: int, out: wp.array2d(dtype=t),
                           mb: int, nb: int): ...
 
     block = _native(_GATHER_GEMM, mma_type, {"BN": cols, "MI": 2, "NJ": cols // 16}, gather_gemm_block)
@@ -333,9 +334,9 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
-                    bias: wp.array(dtype=t), relu: int, out: wp.array2d(dtype=t)):
+                    bias: wp.array(dtype=t), relu: int, mirror: int, out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
-        block(src, table, order, weight_t, bias, relu, out, mb, nb)
+        block(src, table, order, weight_t, bias, relu, mirror, out, mb, nb)
     return require_cuda_arch(gather_gemm, MIN_CUDA_ARCH)
 
 
@@ -345,7 +346,7 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
 
     def weight_grad_block(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t),
                           table: wp.array2d(dtype=wp.int32), order: wp.array(dtype=wp.int32),
-                          gather_a: int, chunk_rows: int,
+                          gather_a: int, mirror: int, chunk_rows: int,
                           partial: wp.array4d(dtype=wp.float32), k: int, tile: int, chunk: int): ...
 
     constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32,
@@ -354,10 +355,10 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def weight_grad(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
-                    order: wp.array(dtype=wp.int32), gather_a: int, chunk_rows: int,
+                    order: wp.array(dtype=wp.int32), gather_a: int, mirror: int, chunk_rows: int,
                     partial: wp.array4d(dtype=wp.float32)):
         chunk, tile, k = wp.tid()  # consecutive blocks: the offsets of one chunk, whose rows they share
-        block(a, b, table, order, gather_a, chunk_rows, partial, k, tile, chunk)
+        block(a, b, table, order, gather_a, mirror, chunk_rows, partial, k, tile, chunk)
     return require_cuda_arch(weight_grad, MIN_CUDA_ARCH)
 
 
@@ -420,9 +421,11 @@ def _check(table: torch.Tensor, order: torch.Tensor, *feats: torch.Tensor) -> No
 
 
 def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
-                order: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
+                order: torch.Tensor, bias: torch.Tensor | None = None, relu: bool = False,
+                mirror: bool = False) -> torch.Tensor:
     """[M, C_dst] in src's dtype: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (fp32 sums),
-    plus ``bias`` and then a ReLU if given, rounded to src's dtype once.
+    plus ``bias`` and then a ReLU if given, rounded to src's dtype once; with ``mirror``, offset k
+    multiplies ``weight_t[K-1-k]`` instead (a submanifold map's input gradient, no flipped copy).
 
     src [N, C_src], table int32 [M, K] (entries outside [0, N) are misses), weight_t [K, C_dst,
     C_src] (each offset's weight transposed; contiguous copy made here), order int32 [M]: a
@@ -444,17 +447,18 @@ def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
     cols = _tile(c_dst)
     grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // cols)
     launch(_gather_gemm_kernel(src.dtype, cols), grid,
-           [src, table, order, weight_t, bias.reshape(-1).contiguous(), int(relu), out], src.device,
-           block_dim=THREADS)
+           [src, table, order, weight_t, bias.reshape(-1).contiguous(), int(relu), int(mirror), out],
+           src.device, block_dim=THREADS)
     return out
 
 
 def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, order: torch.Tensor,
-                gather_a: bool) -> torch.Tensor:
+                gather_a: bool, mirror: bool = False) -> torch.Tensor:
     """float32 [K, C_a, C_b]: ``grad[k] = sum_m a_m^T b_m`` over the table's rows m, with
     ``a_m = a[table[m, k]]``, ``b_m = b[m]`` when ``gather_a``, else ``a_m = a[m]``, ``b_m =
-    b[table[m, k]]`` (misses: zero rows). a [N_a, C_a], b [N_b, C_b], table int32 [M, K];
-    order as in :func:`gather_gemm` (steps of 32 of its rows without a partner are skipped)."""
+    b[table[m, k]]`` (misses: zero rows); with ``mirror`` that sum lands in ``grad[K-1-k]``.
+    a [N_a, C_a], b [N_b, C_b], table int32 [M, K]; order as in :func:`gather_gemm` (steps of 32
+    of its rows without a partner are skipped)."""
     _check(table, order, a, b)
     m_rows, volume = table.shape
     chunks = max(1, -(-m_rows // GRAD_CHUNK_ROWS))
@@ -462,5 +466,6 @@ def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, order: to
     tile_a, tile_b = _tile(a.shape[1]), _tile(b.shape[1])
     tiles = (a.shape[1] // tile_a) * (b.shape[1] // tile_b)
     launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (chunks, tiles, volume),
-           [a, b, table, order, int(gather_a), GRAD_CHUNK_ROWS, partial], a.device, block_dim=THREADS)
+           [a, b, table, order, int(gather_a), int(mirror), GRAD_CHUNK_ROWS, partial], a.device,
+           block_dim=THREADS)
     return partial.sum(0)
