@@ -47,7 +47,10 @@ def _order(table: torch.Tensor, grouped: bool, gen: torch.Generator) -> torch.Te
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("c_src,c_dst,grouped,mirror", [(64, 64, False, False), (128, 64, True, False),
                                                         (64, 128, True, True)])
-def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped, mirror):
+@pytest.mark.parametrize("min_blocks_per_sm", [0, 2])  # 1000 rows x 128 channels: tiles of 128, 64
+def test_gather_gemm_matches_a_gathered_mm(dtype, c_src, c_dst, grouped, mirror, min_blocks_per_sm,
+                                           monkeypatch):
+    monkeypatch.setattr(mma_conv, "MIN_BLOCKS_PER_SM", min_blocks_per_sm)
     gen = torch.Generator().manual_seed(0)
     n_src, m_rows, volume = 3000, 1000, 27  # 1000 rows: 7 whole blocks of 128 and a partial one
     src = torch.randn(n_src, c_src, generator=gen).to(dtype)
@@ -115,9 +118,12 @@ def test_inference_convs_on_the_mma_kernels_match_the_padded_layout(kind, monkey
                                                           (False, True, torch.float16, True),
                                                           (False, True, torch.bfloat16, False)])
 @pytest.mark.parametrize("c_a,c_b", [(64, 64), (64, 128), (128, 64), (128, 128)])
-def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, mirror, c_a, c_b):
+@pytest.mark.parametrize("min_blocks_per_sm", [0, 2])  # chunks of 8192 rows (three), of fewer
+def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, mirror, c_a, c_b,
+                                                    min_blocks_per_sm, monkeypatch):
+    monkeypatch.setattr(mma_conv, "MIN_BLOCKS_PER_SM", min_blocks_per_sm)
     gen = torch.Generator().manual_seed(1)
-    m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000  # three chunks of rows
+    m_rows, volume, n_other = 2 * mma_conv.GRAD_CHUNK_ROWS + 300, 8, 5000
     table = _table(m_rows, volume, n_other, gen)
     order = _order(table, grouped, gen)
     a = torch.randn(n_other if gather_a else m_rows, c_a, generator=gen).to(dtype)
@@ -131,6 +137,24 @@ def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, mi
         want = want.flip(0)
     assert got.dtype == torch.float32 and got.shape == (volume, c_a, c_b)
     _assert_close(got, want, 1e-5)  # the same fp32 products, summed in another order
+
+
+def test_small_grids_take_smaller_blocks_to_keep_every_sm_busy(monkeypatch):
+    monkeypatch.setattr(mma_conv, "_sm_count", lambda index: 132)  # an H100: 264 blocks wanted
+    cuda = torch.device("cuda", 0)
+    # gather_gemm: 128 output channels a block while the row blocks alone fill the grid
+    assert mma_conv._gemm_cols(264 * 128, 128, cuda) == 128
+    assert mma_conv._gemm_cols(263 * 128, 128, cuda) == 64
+    assert mma_conv._gemm_cols(1000, 64, cuda) == 64
+    assert mma_conv._gemm_cols(132 * 128, 256, cuda) == 128  # 2 column tiles: 264 blocks
+    # weight_grad: whole chunks of 8192 rows where they fill it, else fewer rows, at least 512
+    assert mma_conv._grad_chunk_rows(650_000, 27, cuda) == mma_conv.GRAD_CHUNK_ROWS
+    assert mma_conv._grad_chunk_rows(6260, 27, cuda) == 640        # 10 chunks x 27 offsets
+    assert mma_conv._grad_chunk_rows(105_000, 1, cuda) == mma_conv.MIN_GRAD_CHUNK_ROWS  # a 1x1 conv
+    assert mma_conv._grad_chunk_rows(100, 27, cuda) == mma_conv.MIN_GRAD_CHUNK_ROWS
+    assert mma_conv._grad_chunk_rows(20_000, 27, cuda) == 2048      # 10 chunks
+    monkeypatch.setattr(mma_conv, "MIN_BLOCKS_PER_SM", 0)  # the widest chunks, as before
+    assert mma_conv._grad_chunk_rows(20_000, 27, cuda) == mma_conv.GRAD_CHUNK_ROWS
 
 
 def _voxels(device, channels: int, seed: int = 0) -> sp.SparseTensor:

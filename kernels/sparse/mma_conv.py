@@ -39,7 +39,10 @@ from ..runtime import launch, require_cuda_arch
 CHANNEL_MULTIPLE = 64   # C_src, C_dst of every GEMM here are multiples of this
 THREADS = 256           # per CUDA block, both kernels: 8 warps
 GEMM_ROWS = 128         # gather_gemm's block: 128 rows x 64 or 128 output channels
-GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums (its partial sums: M / this x K x C x C fp32)
+GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums at most (partial sums: M / this x K x C x C fp32)
+MIN_GRAD_CHUNK_ROWS = 512  # ... and at least, where fewer blocks would leave SMs idle
+MIN_BLOCKS_PER_SM = 2   # a grid of fewer blocks takes smaller ones: gather_gemm 64 output channels,
+                        # weight_grad fewer rows (a small level's convs, a 1x1 conv's one offset)
 MIN_CUDA_ARCH = 80      # mma.sync m16n8k16 and the bf16 conversions need sm_80 (A100) or newer
 
 _TYPES = {torch.float16: (wp.float16, "f16"), torch.bfloat16: (wp.bfloat16, "bf16")}
@@ -320,6 +323,35 @@ def _tile(channels: int) -> int:
     return 128 if channels % 128 == 0 else 64
 
 
+@functools.lru_cache(maxsize=16)
+def _sm_count(device_index: int) -> int:
+    """CUDA device ``device_index``'s number of SMs (read once)."""
+    return torch.cuda.get_device_properties(device_index).multi_processor_count
+
+
+def _min_blocks(device: torch.device) -> int:
+    """Blocks a grid needs on ``device`` to keep :data:`MIN_BLOCKS_PER_SM` per SM."""
+    return MIN_BLOCKS_PER_SM * _sm_count(torch.cuda.current_device() if device.index is None else device.index)
+
+
+def _gemm_cols(m_rows: int, c_dst: int, device: torch.device) -> int:
+    """gather_gemm's output channels a block: :func:`_tile`'s, 64 where 128 leaves the grid short
+    of :func:`_min_blocks` (twice the blocks, each reading its rows' partners once more)."""
+    cols = _tile(c_dst)
+    if cols == 128 and -(-m_rows // GEMM_ROWS) * (c_dst // cols) < _min_blocks(device):
+        return 64
+    return cols
+
+
+def _grad_chunk_rows(m_rows: int, blocks_per_chunk: int, device: torch.device) -> int:
+    """Rows one weight_grad block sums: the most that still split ``m_rows`` into chunks enough for
+    :func:`_min_blocks` (each chunk ``blocks_per_chunk`` blocks: offsets x tiles), rounded up to a
+    multiple of 64 and kept in [MIN_GRAD_CHUNK_ROWS, GRAD_CHUNK_ROWS]."""
+    chunks = max(1, -(-_min_blocks(device) // blocks_per_chunk))
+    rows = -(-m_rows // chunks)
+    return max(MIN_GRAD_CHUNK_ROWS, min(GRAD_CHUNK_ROWS, -(-rows // 64) * 64))
+
+
 @functools.cache
 def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
     t, mma_type = _TYPES[dtype]
@@ -444,7 +476,7 @@ def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
         raise ValueError(f"mma conv: the bias must hold {c_dst} values of {src.dtype} on "
                          f"{src.device}, got {bias.dtype} {tuple(bias.shape)} on {bias.device}")
     out = src.new_empty(table.shape[0], c_dst)
-    cols = _tile(c_dst)
+    cols = _gemm_cols(table.shape[0], c_dst, src.device)
     grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // cols)
     launch(_gather_gemm_kernel(src.dtype, cols), grid,
            [src, table, order, weight_t, bias.reshape(-1).contiguous(), int(relu), int(mirror), out],
@@ -461,11 +493,12 @@ def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, order: to
     of its rows without a partner are skipped)."""
     _check(table, order, a, b)
     m_rows, volume = table.shape
-    chunks = max(1, -(-m_rows // GRAD_CHUNK_ROWS))
-    partial = torch.empty(chunks, volume, a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
     tile_a, tile_b = _tile(a.shape[1]), _tile(b.shape[1])
     tiles = (a.shape[1] // tile_a) * (b.shape[1] // tile_b)
+    chunk_rows = _grad_chunk_rows(m_rows, volume * tiles, a.device)
+    chunks = max(1, -(-m_rows // chunk_rows))
+    partial = torch.empty(chunks, volume, a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
     launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (chunks, tiles, volume),
-           [a, b, table, order, int(gather_a), int(mirror), GRAD_CHUNK_ROWS, partial], a.device,
+           [a, b, table, order, int(gather_a), int(mirror), chunk_rows, partial], a.device,
            block_dim=THREADS)
     return partial.sum(0)
