@@ -217,3 +217,28 @@ def test_model_speed_times_the_training_steps_phases(capsys):
                           "phase: step on a collated batch (ours: maps built), batch 2"]
     for median, p90, peer, ratio in rows.values():
         assert 0 < float(median) <= float(p90) and peer == "-" and ratio == "- |"
+
+
+# ptxas -v's report of one kernel (CUDA 13), as bench.kernel_resources reads it
+_PTXAS_REPORT = """ptxas info    : 0 bytes gmem, 3008 bytes cmem[3]
+ptxas info    : Compiling entry function 'gather_gemm_cuda_kernel_forward' for 'sm_90'
+ptxas info    : Function properties for gather_gemm_cuda_kernel_forward
+    0 bytes stack frame, 8 bytes spill stores, 12 bytes spill loads
+ptxas info    : Used 128 registers, used 1 barriers, 42496 bytes smem, 472 bytes cmem[0]
+"""
+
+
+def test_kernel_resources_reads_ptxas_and_counts_blocks_per_sm():
+    from bench import kernel_resources as kr
+    usage = kr.parse_usage(_PTXAS_REPORT)
+    assert usage == {"registers": 128, "spill_stores": 8, "spill_loads": 12, "shared": 42496}
+    # 128 registers x 256 threads: half the SM's 64K; 42496 + 1024 bytes: 5 blocks in 228 KiB
+    assert kr.blocks_per_sm(usage, threads=256) == (2, 5)
+    assert kr.blocks_per_sm(dict(usage, registers=129), threads=256) == (1, 5)  # 136 a thread, allocated
+    with pytest.raises(ValueError, match="no resource usage"):
+        kr.parse_usage("ptxas fatal   : Unsupported .version 9.4; current version is '9.0'")
+    ptx = "//\n.version 9.4\n.target sm_80\nret;\n\0"
+    assert kr.readable_ptx(ptx) == "//\n.version 9.4\n.target sm_80\nret;\n"
+    assert kr.readable_ptx(ptx, "9.0").splitlines()[1] == ".version 9.0"
+    cu = "static CUDA_CALLABLE void weight_grad_block_f16_TA64_TB64_MI2_NJ2_ROWS64_0(wp::array_t<wp::float16> a"
+    assert kr.kernel_label(cu) == "weight_grad_block_f16_TA64_TB64_MI2_NJ2_ROWS64_0"
