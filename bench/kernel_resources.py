@@ -9,12 +9,14 @@ and two blocks per SM (``launch_bounds``: at most 128 registers a thread), stati
 most 48 KiB a block. ``ptxas`` comes from a CUDA toolkit (``PATH``, ``$CUDA_HOME/bin`` or
 ``/usr/local/cuda/bin``); where it is older than Warp's NVRTC, the PTX's ``.version`` line is
 lowered to the newest it reads (the kernels use no newer PTX), so its counts estimate the GPU
-build's. Columns: registers a thread, spill stores / loads (bytes), static shared memory (bytes),
-and the blocks an SM holds by registers (64K of them) and by shared memory (228 KiB).
+build's. Columns: registers a thread, spill stores / loads (bytes), static and dynamic shared
+memory (bytes; the dynamic, Warp's launch size from the module's .meta), and the blocks an SM holds
+by registers (64K of them) and by shared memory (228 KiB).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pathlib
 import re
@@ -60,13 +62,22 @@ def parse_usage(report: str) -> dict:
             "spill_loads": int(spills[2]), "shared": int(usage[2])}
 
 
-def blocks_per_sm(usage: dict, threads: int = mma_conv.THREADS) -> tuple[int, int]:
-    """(blocks an SM holds by its registers, by its shared memory) for one kernel's ``usage``;
-    registers are allocated per warp in units of 256."""
+def blocks_per_sm(usage: dict, dynamic_shared: int = 0, threads: int = mma_conv.THREADS
+                  ) -> tuple[int, int]:
+    """(blocks an SM holds by its registers, by its shared memory) for one kernel's ``usage``
+    and ``dynamic_shared`` bytes a block; registers are allocated per warp in units of 256."""
     per_warp = -(-usage["registers"] * 32 // 256) * 256
     by_registers = SM_REGISTERS // (per_warp * (threads // 32))
-    by_shared = SM_SHARED_BYTES // (usage["shared"] + BLOCK_RESERVED_SHARED_BYTES)
+    by_shared = SM_SHARED_BYTES // (usage["shared"] + dynamic_shared + BLOCK_RESERVED_SHARED_BYTES)
     return by_registers, by_shared
+
+
+def dynamic_shared_bytes(meta_path: pathlib.Path) -> int:
+    """The dynamic shared memory Warp launches a module's forward kernel with (its .meta file)."""
+    if not meta_path.exists():
+        return 0
+    meta = json.loads(meta_path.read_text())
+    return max((v for k, v in meta.items() if k.endswith("forward_smem_bytes")), default=0)
 
 
 def assemble(ptxas: str, ptx_path: pathlib.Path, arch: int) -> dict:
@@ -108,18 +119,20 @@ def main(argv=None) -> int:
         files = compile_loaded_modules([args.arch], out)
         rows = []
         for ptx_path in sorted(f for f in map(pathlib.Path, files) if f.suffix == ".ptx"):
-            cu_path = ptx_path.with_name(ptx_path.name.split(".")[0] + ".cu")
+            stem = ptx_path.with_name(ptx_path.name.split(".")[0])
+            cu_path = stem.with_suffix(".cu")
             label = kernel_label(cu_path.read_text()) if cu_path.exists() else "?"
             if label == "?":
                 continue  # a module of another kernel loaded on the way
-            rows.append((label, assemble(ptxas, ptx_path, args.arch)))
+            rows.append((label, assemble(ptxas, ptx_path, args.arch),
+                         dynamic_shared_bytes(stem.with_suffix(".meta"))))
     print(f"ptxas: {ptxas}, sm_{args.arch}, {mma_conv.THREADS} threads a block\n")
-    print("| kernel | registers | spill stores / loads (bytes) | static shared (bytes) | "
+    print("| kernel | registers | spill stores / loads (bytes) | shared static / dynamic (bytes) | "
           "blocks per SM by registers / shared |\n|---|---|---|---|---|")
-    for label, usage in sorted(rows):
-        by_registers, by_shared = blocks_per_sm(usage)
+    for label, usage, dynamic in sorted(rows):
+        by_registers, by_shared = blocks_per_sm(usage, dynamic)
         print(f"| {label} | {usage['registers']} | {usage['spill_stores']} / {usage['spill_loads']} | "
-              f"{usage['shared']} | {by_registers} / {by_shared} |")
+              f"{usage['shared']} / {dynamic} | {by_registers} / {by_shared} |")
     return 0
 
 

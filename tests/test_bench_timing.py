@@ -234,6 +234,7 @@ def test_kernel_resources_reads_ptxas_and_counts_blocks_per_sm():
     assert usage == {"registers": 128, "spill_stores": 8, "spill_loads": 12, "shared": 42496}
     # 128 registers x 256 threads: half the SM's 64K; 42496 + 1024 bytes: 5 blocks in 228 KiB
     assert kr.blocks_per_sm(usage, threads=256) == (2, 5)
+    assert kr.blocks_per_sm(dict(usage, shared=1536), 81920, threads=256) == (2, 2)  # dynamic too
     assert kr.blocks_per_sm(dict(usage, registers=129), threads=256) == (1, 5)  # 136 a thread, allocated
     with pytest.raises(ValueError, match="no resource usage"):
         kr.parse_usage("ptxas fatal   : Unsupported .version 9.4; current version is '9.0'")
