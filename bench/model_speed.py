@@ -16,6 +16,7 @@ import torch
 
 from bench.timing import AMP_DTYPES, autocast, median_p90, print_profile, print_syncs, times_ms
 from kernels.sparse import functional as sparse_functional
+from kernels.sparse import mma_conv
 from kernels.sparse import modules as sparse_modules
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
@@ -151,6 +152,10 @@ def main(argv=None):
                         "layout) from this fill on, ahead of the other rules, for convs that need a "
                         "gradient and inference convs (onto their outputs only); 'none': by the "
                         "other rules (functional.MMA_MIN_FILL on the device)")
+    p.add_argument("--mma-min-blocks-per-sm", type=int, default=None, metavar="N",
+                   help="grids of those kernels with fewer blocks per SM take smaller blocks "
+                        "(gather_gemm 64 output channels, weight_grad fewer rows a chunk); 0: the "
+                        "widest blocks always (kernels.sparse.mma_conv.MIN_BLOCKS_PER_SM)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
@@ -200,6 +205,10 @@ def main(argv=None):
         sparse_functional.MMA_SORTED_ROWS = args.mma_rows == "sorted"
     if args.mma_input_grad is not None:
         sparse_functional.MMA_INPUT_SIDE = args.mma_input_grad == "on"
+    if args.mma_min_blocks_per_sm is not None:
+        if args.mma_min_blocks_per_sm < 0:
+            p.error(f"--mma-min-blocks-per-sm must be 0 or more, got {args.mma_min_blocks_per_sm}")
+        mma_conv.MIN_BLOCKS_PER_SM = args.mma_min_blocks_per_sm
     if args.mma_min_fill is not None:
         sparse_functional.MMA_MIN_FILL[device.type] = tuple(None if f == "none" else f for f in args.mma_min_fill)
     limits = sparse_functional.PADDED_MAX_ELEMENTS.get(device.type, (0, 0))
@@ -215,7 +224,8 @@ def main(argv=None):
           f"kernels: {sparse_functional.MMA_GATHER.get(device.type, False)} (rows sorted: "
           f"{sparse_functional.MMA_SORTED_ROWS}, input-side gradients: "
           f"{sparse_functional.MMA_INPUT_SIDE}, from fill (training, inference): "
-          f"{sparse_functional.MMA_MIN_FILL.get(device.type)}); maps built first: "
+          f"{sparse_functional.MMA_MIN_FILL.get(device.type)}, smaller blocks below "
+          f"{mma_conv.MIN_BLOCKS_PER_SM} a SM); maps built first: "
           f"{tun3d_module.BUILD_MAPS_FIRST}; TF32 GEMMs: {args.tf32}")
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one

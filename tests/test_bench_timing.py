@@ -205,12 +205,16 @@ def test_mma_bench_loads_another_version_of_the_kernels_beside_these(tmp_path):
         bench_mma.load_module(str(tmp_path / "missing.txt"))
 
 
-def test_model_speed_times_the_training_steps_phases(capsys):
+def test_model_speed_times_the_training_steps_phases(capsys, monkeypatch):
     """bench.model_speed --phases: the collate, the collate with our maps and the step on a
-    collated batch each get a row with our times (CPU: no spconv peer); no timing assertion."""
+    collated batch each get a row with our times (CPU: no spconv peer); no timing assertion.
+    --mma-min-blocks-per-sm sets the mma kernels' grid rule (CUDA-only kernels: unused here)."""
     from bench.model_speed import main
+    from kernels.sparse import mma_conv
+    monkeypatch.setattr(mma_conv, "MIN_BLOCKS_PER_SM", mma_conv.MIN_BLOCKS_PER_SM)  # restored after
     main(["--device", "cpu", "--config", "synthetic_small", "--points", "2000", "--batch", "2",
-          "--repeats", "1", "--phases"])
+          "--repeats", "1", "--phases", "--mma-min-blocks-per-sm", "0"])
+    assert mma_conv.MIN_BLOCKS_PER_SM == 0
     rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in capsys.readouterr().out.splitlines()
             if line.startswith("| phase: ")}
     assert list(rows) == ["phase: collate (voxelize), batch 2", "phase: collate + our kernel maps, batch 2",
