@@ -114,7 +114,7 @@ def main():
     dist = Dist(run_args.device)
     loader, sampler, train_sets, _ = build_loaders(run_args, data_roots(run_args, args.root), dist)
     model = TUN3D.from_config(args.config).to(dist.device).train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    optimizer = training_run.build_optimizer(model.parameters(), 1e-4, 1e-4)
     use_amp = dist.device.type == "cuda" and not args.no_amp
 
     set_epoch(loader, sampler, train_sets, 0)

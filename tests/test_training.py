@@ -302,3 +302,24 @@ def test_out_of_range_numbers_exit_with_a_message(args, phrase):
         run.parse_args(["synthetic", *args])
     assert str(exc.value.code).startswith("error:") and phrase in str(exc.value.code)
     run.parse_args(["synthetic"])  # the defaults pass
+
+
+def test_the_fused_training_optimizer_steps_as_torchs_default_adamw():
+    gen = torch.Generator().manual_seed(0)
+    start = [torch.randn(64, 32, generator=gen), torch.randn(32, generator=gen)]
+    grads = [[torch.randn(p.shape, generator=gen) for p in start] for _ in range(3)]
+    results = []
+    for make in (lambda ps: run.build_optimizer(ps, 1e-2, 1e-4),
+                 lambda ps: torch.optim.AdamW(ps, lr=1e-2, weight_decay=1e-4)):
+        params = [torch.nn.Parameter(p.clone()) for p in start]
+        optimizer = make(params)
+        for step_grads in grads:
+            for p, g in zip(params, step_grads):
+                p.grad = g.clone()
+            optimizer.step()
+        results.append([p.detach() for p in params])
+    fused, default = results
+    assert run.build_optimizer([torch.nn.Parameter(torch.zeros(1))], 1e-3, 0.0).defaults["fused"]
+    for a, b, p0 in zip(fused, default, start):
+        assert not torch.equal(a, p0)                       # the steps moved the parameters
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)  # one fp32 update, another order

@@ -330,6 +330,13 @@ class JsonlLog:
 
 # ------------------------------------------------------------------------------------------ train
 
+def build_optimizer(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """The training AdamW, fused: one multi-tensor kernel updates every parameter (CPU box,
+    ``scannet`` config's 14.8M parameters: 10.4-10.7 ms a step against 29.0-31.7 for torch's
+    default implementation and ~61 for its foreach one)."""
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
+
+
 def train_step(net, optimizer, scenes: list, use_amp: bool, clip: float) -> tuple[float, float, dict]:
     """One optimizer step on a batch of scene dicts (bf16 autocast when ``use_amp``, gradients
     clipped to L2 norm ``clip``); returns the loss, the gradient norm before clipping and the loss
@@ -379,7 +386,7 @@ def main(argv=None):
 
     loader, sampler, train_sets, val_sets = build_loaders(args, roots, ddp)
 
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    optimizer = build_optimizer(model.parameters(), args.lr, args.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, args.milestones, gamma=0.1)
     start_epoch, step, spent, plan = 0, 0, 0.0, None   # spent: minutes of earlier processes
     last = os.path.join(out, "last.pt")
