@@ -142,11 +142,11 @@ def test_weight_grad_sums_the_products_of_every_row(gather_a, grouped, dtype, mi
 def test_small_grids_take_smaller_blocks_to_keep_every_sm_busy(monkeypatch):
     monkeypatch.setattr(mma_conv, "_sm_count", lambda index: 132)  # an H100: 264 blocks wanted
     cuda = torch.device("cuda", 0)
-    # gather_gemm: 128 output channels a block while the row blocks alone fill the grid
-    assert mma_conv._gemm_cols(264 * 128, 128, cuda) == 128
-    assert mma_conv._gemm_cols(263 * 128, 128, cuda) == 64
-    assert mma_conv._gemm_cols(1000, 64, cuda) == 64
-    assert mma_conv._gemm_cols(132 * 128, 256, cuda) == 128  # 2 column tiles: 264 blocks
+    # gather_gemm (blocks of 128 rows): 128 output channels a block while the row blocks fill the grid
+    assert mma_conv._gemm_cols(264, 128, cuda) == 128
+    assert mma_conv._gemm_cols(263, 128, cuda) == 64
+    assert mma_conv._gemm_cols(8, 64, cuda) == 64
+    assert mma_conv._gemm_cols(132, 256, cuda) == 128  # 2 column tiles: 264 blocks
     # weight_grad: whole chunks of 8192 rows where they fill it, else fewer rows, at least 512
     assert mma_conv._grad_chunk_rows(650_000, 27, cuda) == mma_conv.GRAD_CHUNK_ROWS
     assert mma_conv._grad_chunk_rows(6260, 27, cuda) == 640        # 10 chunks x 27 offsets

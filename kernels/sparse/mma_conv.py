@@ -323,6 +323,11 @@ def _tile(channels: int) -> int:
     return 128 if channels % 128 == 0 else 64
 
 
+def _device_index(device: torch.device) -> int:
+    """The index of CUDA ``device`` (the current device where it names none)."""
+    return torch.cuda.current_device() if device.index is None else device.index
+
+
 @functools.lru_cache(maxsize=16)
 def _sm_count(device_index: int) -> int:
     """CUDA device ``device_index``'s number of SMs (read once)."""
@@ -331,14 +336,15 @@ def _sm_count(device_index: int) -> int:
 
 def _min_blocks(device: torch.device) -> int:
     """Blocks a grid needs on ``device`` to keep :data:`MIN_BLOCKS_PER_SM` per SM."""
-    return MIN_BLOCKS_PER_SM * _sm_count(torch.cuda.current_device() if device.index is None else device.index)
+    return MIN_BLOCKS_PER_SM * _sm_count(_device_index(device))
 
 
-def _gemm_cols(m_rows: int, c_dst: int, device: torch.device) -> int:
-    """gather_gemm's output channels a block: :func:`_tile`'s, 64 where 128 leaves the grid short
-    of :func:`_min_blocks` (twice the blocks, each reading its rows' partners once more)."""
+def _gemm_cols(row_blocks: int, c_dst: int, device: torch.device) -> int:
+    """gather_gemm's output channels a block over ``row_blocks`` blocks of GEMM_ROWS rows:
+    :func:`_tile`'s, 64 where 128 leaves the grid short of :func:`_min_blocks` (twice the blocks,
+    each reading its rows' partners once more)."""
     cols = _tile(c_dst)
-    if cols == 128 and -(-m_rows // GEMM_ROWS) * (c_dst // cols) < _min_blocks(device):
+    if cols == 128 and row_blocks * (c_dst // cols) < _min_blocks(device):
         return 64
     return cols
 
@@ -415,7 +421,7 @@ def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) ->
     of compute capability 8.0 or newer)."""
     if device.type != "cuda" or dtype not in _TYPES or c_in % CHANNEL_MULTIPLE or c_out % CHANNEL_MULTIPLE:
         return False
-    return _arch(torch.cuda.current_device() if device.index is None else device.index) >= MIN_CUDA_ARCH
+    return _arch(_device_index(device)) >= MIN_CUDA_ARCH
 
 
 def _rows_problem(rows: tuple, device: torch.device) -> str | None:
@@ -476,8 +482,9 @@ def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
         raise ValueError(f"mma conv: the bias must hold {c_dst} values of {src.dtype} on "
                          f"{src.device}, got {bias.dtype} {tuple(bias.shape)} on {bias.device}")
     out = src.new_empty(table.shape[0], c_dst)
-    cols = _gemm_cols(table.shape[0], c_dst, src.device)
-    grid = (-(-table.shape[0] // GEMM_ROWS), c_dst // cols)
+    row_blocks = -(-table.shape[0] // GEMM_ROWS)
+    cols = _gemm_cols(row_blocks, c_dst, src.device)
+    grid = (row_blocks, c_dst // cols)
     launch(_gather_gemm_kernel(src.dtype, cols), grid,
            [src, table, order, weight_t, bias.reshape(-1).contiguous(), int(relu), int(mirror), out],
            src.device, block_dim=THREADS)
