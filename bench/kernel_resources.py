@@ -24,6 +24,8 @@ import shutil
 import subprocess
 import tempfile
 
+from tqdm import tqdm
+
 from kernels.runtime import compile_loaded_modules
 from kernels.sparse import mma_conv
 
@@ -114,17 +116,17 @@ def main(argv=None) -> int:
         p.error("no ptxas found (a CUDA toolkit's: on PATH, in $CUDA_HOME/bin or /usr/local/cuda/bin)")
     if args.arch < mma_conv.MIN_CUDA_ARCH:
         p.error(f"--arch {args.arch}: the kernels need sm_{mma_conv.MIN_CUDA_ARCH} or newer")
-    mma_conv.every_kernel()  # defines them (CUDA-only: never launched here)
-    with tempfile.TemporaryDirectory() as out:
-        files = compile_loaded_modules([args.arch], out)
+    kernels = mma_conv.every_kernel()  # defines them (CUDA-only: never launched here)
+    with tempfile.TemporaryDirectory() as out, tqdm(desc=f"compiling for sm_{args.arch}", unit="module") as bar:
+        def progress(done, total):
+            bar.total = total
+            bar.update(done - bar.n)
+        files = compile_loaded_modules([args.arch], out, progress, kernels)
         rows = []
         for ptx_path in sorted(f for f in map(pathlib.Path, files) if f.suffix == ".ptx"):
             stem = ptx_path.with_name(ptx_path.name.split(".")[0])
-            cu_path = stem.with_suffix(".cu")
-            label = kernel_label(cu_path.read_text()) if cu_path.exists() else "?"
-            if label == "?":
-                continue  # a module of another kernel loaded on the way
-            rows.append((label, assemble(ptxas, ptx_path, args.arch),
+            rows.append((kernel_label(stem.with_suffix(".cu").read_text()),
+                         assemble(ptxas, ptx_path, args.arch),
                          dynamic_shared_bytes(stem.with_suffix(".meta"))))
     print(f"ptxas: {ptxas}, sm_{args.arch}, {mma_conv.THREADS} threads a block\n")
     print("| kernel | registers | spill stores / loads (bytes) | shared static / dynamic (bytes) | "

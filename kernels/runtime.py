@@ -280,7 +280,8 @@ def require_cuda_arch(kernel, arch: int):
 
 
 def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathLike | None = None,
-                           progress: Callable[[int, int], None] | None = None) -> list[Path]:
+                           progress: Callable[[int, int], None] | None = None,
+                           kernels: Iterable | None = None) -> list[Path]:
     """Compile every Warp module loaded so far for each CUDA architecture (e.g. 90 for H100 /
     H200), ahead of time and without a GPU (Warp's bundled NVRTC); returns the files written.
 
@@ -290,7 +291,8 @@ def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathL
     Warp's kernel cache (the layout it loads from) unless ``module_dir`` is given. A module's
     binary is found at launch only if it holds the same kernels (generic kernels: the same
     overloads) as when it was compiled: run the workload first, then compile.
-    ``progress(done, total)`` is called after each module.
+    ``progress(done, total)`` is called after each module. ``kernels``: compile only the modules
+    of these Warp kernels.
     """
     wp = warp()
     from warp._src import context as _wp_context
@@ -298,6 +300,9 @@ def compile_loaded_modules(cuda_archs: Iterable[int], module_dir: str | os.PathL
     cuda_archs = check_cuda_archs(cuda_archs)
     modules = [m for m in _wp_context.user_modules.values()
                if any(not k.is_generic or k.overloads for k in m.kernels.values())]
+    if kernels is not None:
+        wanted = {id(k.module) for k in kernels}
+        modules = [m for m in modules if id(m) in wanted]
     ptx_arch = wp.config.ptx_target_arch or _wp_context.runtime.default_ptx_arch
     written = []
     for done, module in enumerate(modules, 1):

@@ -59,3 +59,13 @@ def test_compile_loaded_modules_refuses_unsupported_architectures():
     assert 90 in supported_cuda_archs() and 70 not in supported_cuda_archs()
     with pytest.raises(ValueError, match="sm_70"):
         compile_loaded_modules([90, 70])
+
+
+def test_compile_loaded_modules_compiles_only_the_given_kernels_modules(tmp_path):
+    from kernels import nms  # noqa: F401  (more modules loaded than the one asked for)
+    from kernels.runtime import compile_loaded_modules
+    from kernels.sparse import kmap
+    files = compile_loaded_modules([90], tmp_path, kernels=[kmap._offset_keys])
+    names = {f.name for f in files}
+    assert names and all(name.startswith("wp_kernels.sparse.kmap_") for name in names)
+    assert {name.rsplit(".", 1)[1] for name in names} == {"cubin", "ptx"}
