@@ -12,14 +12,15 @@ NVRTC like any Warp kernel):
 - :func:`gather_gemm`: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (+ a bias, then a ReLU,
   if asked: inference's folded conv + BatchNorm + ReLU in one kernel), a block of 128 rows x 64 or
   128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked in
-  steps of 32 channels, each step's partner rows and weights loaded into registers while the
-  previous step's are multiplied (double-buffered shared memory, fragments read by ``ldmatrix``),
-  each row's partners read an offset ahead of its row loads;
+  steps of 32 channels, each step's partner rows and weights copied into shared memory by
+  ``cp.async`` ``PIPELINE_STAGES - 1`` steps ahead of their multiply (a ring of that many steps'
+  tiles in dynamic shared memory, fragments read by ``ldmatrix``), each row's partners read an
+  offset ahead of the copies that use them;
 - :func:`weight_grad`: ``grad[k] = sum_m a[m]^T b[m]`` where one of ``a`` / ``b`` is read through
   ``table[:, k]`` (the other at row m), a 64 or 128 square block of ``grad[k]`` per CUDA block over
-  one chunk of rows, in steps of 32 rows (64 for 64 x 64 blocks), a step's rows read two steps
-  and their partners one step ahead of its row loads; the chunks' partial sums are added by torch
-  (deterministic, no atomics).
+  one chunk of rows, in steps of 32 rows (64 for 64 x 64 blocks) copied by ``cp.async`` into the
+  same kind of ring, a step's rows read two issues and their partners one issue ahead of its
+  copies; the chunks' partial sums are added by torch (deterministic, no atomics).
 
 Both take the rows in a given order (``KernelMap.out_order`` / ``in_order``: grouped by their
 offsets with a partner) and skip the multiply of a step where no row of the block has a partner
@@ -39,6 +40,8 @@ from ..runtime import launch, require_cuda_arch
 CHANNEL_MULTIPLE = 64   # C_src, C_dst of every GEMM here are multiples of this
 THREADS = 256           # per CUDA block, both kernels: 8 warps
 GEMM_ROWS = 128         # gather_gemm's block: 128 rows x 64 or 128 output channels
+PIPELINE_STAGES = 4     # steps of tiles both kernels keep in flight (dynamic shared memory)
+GEMM_TILE_ROW = 40      # halves a tile row in shared memory: 32 channels + 8 of padding
 GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums at most (partial sums: M / this x K x C x C fp32)
 MIN_GRAD_CHUNK_ROWS = 512  # ... and at least, where fewer blocks would leave SMs idle
 MIN_BLOCKS_PER_SM = 2   # a grid of fewer blocks takes smaller ones: gather_gemm 64 output channels,
@@ -69,6 +72,13 @@ _MMA = """
 #define LDMATRIX_T(d, p)                                                                         \\
     asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];"            \\
                  : "=r"(d[0]), "=r"(d[1]), "=r"(d[2]), "=r"(d[3]) : "r"(SHARED_ADDRESS(p)))
+// 16 bytes from global to shared memory without registers (``bytes`` 0: 16 zero bytes), one
+// commit group a step, and the wait for the group of the step STAGES - 2 groups back
+#define CP_ASYNC16(dst, src_ptr, bytes)                                                          \\
+    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;"                                 \\
+                 :: "r"(SHARED_ADDRESS(dst)), "l"(src_ptr), "r"(bytes))
+#define CP_COMMIT() asm volatile("cp.async.commit_group;")
+#define CP_WAIT_STAGE() asm volatile("cp.async.wait_group %0;" :: "n"(STAGES - 2))
 const int lane = threadIdx.x & 31, warp_id = threadIdx.x >> 5;
 const int gid = lane >> 2, tig = lane & 3;
 float acc[MI][NJ][4];
@@ -81,14 +91,16 @@ const uint4 zero4 = make_uint4(0u, 0u, 0u, 0u);
 
 # out[m] = sum_k src[table[m, k]] @ weight_t[k].T for the block (mb, nb): rows order[mb * 128 ..],
 # output channels nb * BN ..; 8 warps as 4 (rows) x 2 (channels). Per step 32 channels of one
-# offset: thread t loads vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64, and of output
-# channel t / 4's (and t / 4 + 64's) weights; a step none of the rows has a partner in is loaded
-# as zeros and not multiplied. Tiles stored [row][32 + 8 halves] (the 8 of padding put the 8 rows
-# of each ldmatrix on distinct banks), read into fragments by ldmatrix.
+# offset: thread t copies vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64, and of output
+# channel t / 4's (and t / 4 + 64's) weights, STAGES - 1 steps ahead (one cp.async group a step;
+# a miss copies zeros); a step none of the rows has a partner in is not multiplied. Tiles stored
+# [row][32 + 8 halves] (the 8 of padding put the 8 rows of each ldmatrix on distinct banks), read
+# into fragments by ldmatrix.
 _GATHER_GEMM = _MMA + """
-#define LD 40
-__shared__ __align__(16) unsigned short a_tiles[2][128 * LD];
-__shared__ __align__(16) unsigned short b_tiles[2][BN * LD];
+// STAGES steps of tiles in the dynamic shared memory the kernel reserved (``tile_empty``)
+extern __shared__ __align__(16) unsigned short gemm_tiles[];
+unsigned short* a_tiles = gemm_tiles;                       // [STAGES][128 * LD]
+unsigned short* b_tiles = gemm_tiles + STAGES * 128 * LD;   // [STAGES][BN * LD]
 __shared__ int block_rows[128];
 if (threadIdx.x < 128) {
     const int r = mb * 128 + threadIdx.x;
@@ -104,35 +116,54 @@ const int row_vecs = c_src >> 3, chunks = c_src >> 5, steps = volume * chunks;
 const uint4* src_v = reinterpret_cast<const uint4*>(src.data);
 const uint4* w_v = reinterpret_cast<const uint4*>(weight_t.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
-uint4 ra[2], rw[BN / 64];
-// the partners of rows m0, m1 at the offset of the step loaded next (i0, i1) and at the offset
-// after it (n0, n1), read an offset ahead of the loads that use them: a step's row loads wait for
-// one memory round trip, not two
+// the partners of rows m0, m1 at the offset of the step issued next (i0, i1) and at the offset
+// after it (n0, n1), read an offset ahead of the copies that use them
 #define PARTNER(m, kk) ((m) >= 0 && (kk) < volume ? tab[(size_t)(m) * volume + (kk)] : -1)
 int i0 = PARTNER(m0, 0), i1 = PARTNER(m1, 0), n0 = PARTNER(m0, 1), n1 = PARTNER(m1, 1);
-int busy = 0;  // whether a row of the block had a partner in the step loaded last
-int k = 0, chunk = 0;  // the offset and the 32 channels of the step loaded next
-for (int s = 0; s <= steps; ++s) {
-    int has = 0;
-    if (s < steps) {
-        const int v = chunk * 4 + vec;
-        const bool p0 = i0 >= 0 && i0 < n_src, p1 = i1 >= 0 && i1 < n_src;
-        has = p0 || p1;
-        ra[0] = p0 ? src_v[(size_t)i0 * row_vecs + v] : zero4;
-        ra[1] = p1 ? src_v[(size_t)i1 * row_vecs + v] : zero4;
-        _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
-            rw[h] = w_v[((size_t)(mirror ? volume - 1 - k : k) * c_dst + nb * BN + row + 64 * h) * row_vecs + v];
-        if (++chunk == chunks && ++k < volume) {
-            chunk = 0;
-            i0 = n0;
-            i1 = n1;
-            n0 = PARTNER(m0, k + 1);
-            n1 = PARTNER(m1, k + 1);
-        }
+int k = 0, chunk = 0, issued = 0;  // the offset and the 32 channels of step ``issued``, issued next
+unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a partner in step t
+// the copies of step ``issued`` into its stage (a miss copies 16 zero bytes), one commit group a
+// call (empty past the last step: the group count stays one a step)
+#define ISSUE_NEXT()                                                                             \\
+    {                                                                                            \\
+        const int stage = issued % STAGES;                                                       \\
+        int has = 0;                                                                             \\
+        if (issued < steps) {                                                                    \\
+            const int v = chunk * 4 + vec;                                                       \\
+            const bool p0 = i0 >= 0 && i0 < n_src, p1 = i1 >= 0 && i1 < n_src;                  \\
+            has = p0 || p1;                                                                      \\
+            unsigned short* a_st = a_tiles + stage * (128 * LD);                                 \\
+            unsigned short* b_st = b_tiles + stage * (BN * LD);                                  \\
+            CP_ASYNC16(a_st + row * LD + vec * 8, p0 ? src_v + (size_t)i0 * row_vecs + v : src_v, \\
+                       p0 ? 16 : 0);                                                             \\
+            CP_ASYNC16(a_st + (row + 64) * LD + vec * 8,                                         \\
+                       p1 ? src_v + (size_t)i1 * row_vecs + v : src_v, p1 ? 16 : 0);              \\
+            const size_t wk = (size_t)(mirror ? volume - 1 - k : k) * c_dst + nb * BN;          \\
+            _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)                                  \\
+                CP_ASYNC16(b_st + (row + 64 * h) * LD + vec * 8,                                 \\
+                           w_v + (wk + row + 64 * h) * row_vecs + v, 16);                        \\
+            if (++chunk == chunks && ++k < volume) {                                             \\
+                chunk = 0;                                                                       \\
+                i0 = n0;                                                                         \\
+                i1 = n1;                                                                         \\
+                n0 = PARTNER(m0, k + 1);                                                         \\
+                n1 = PARTNER(m1, k + 1);                                                         \\
+            }                                                                                    \\
+        }                                                                                        \\
+        has_bits = (has_bits & ~(1u << stage)) | ((unsigned)has << stage);                       \\
+        ++issued;                                                                                \\
+        CP_COMMIT();                                                                             \\
     }
+_Pragma("unroll") for (int st = 0; st < STAGES - 1; ++st) ISSUE_NEXT()
+for (int s = 0; s < steps; ++s) {
+    CP_WAIT_STAGE();  // this thread's copies of step s have landed
+    // every thread's copies of step s are visible and every warp is done with step s - 1,
+    // whose stage the next copies overwrite; the vote: whether a row has a partner in step s
+    const int busy = __syncthreads_or((has_bits >> (s % STAGES)) & 1u);
+    ISSUE_NEXT()
     if (busy) {
-        const unsigned short* a_tile = a_tiles[(s - 1) & 1];
-        const unsigned short* b_tile = b_tiles[(s - 1) & 1];
+        const unsigned short* a_tile = a_tiles + (s % STAGES) * (128 * LD);
+        const unsigned short* b_tile = b_tiles + (s % STAGES) * (BN * LD);
         _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
             // a: matrix q of af[i] holds rows + 8 (q % 2), channels + 8 (q / 2); b (stored
             // [output channel][channel]): matrix q holds bf[j + q / 2][q % 2]
@@ -149,14 +180,9 @@ for (int s = 0; s <= steps; ++s) {
             _Pragma("unroll") for (int j = 0; j < NJ; ++j) MMA(i, j);
         }
     }
-    if (s < steps) {
-        _Pragma("unroll") for (int h = 0; h < 2; ++h)
-            *reinterpret_cast<uint4*>(&a_tiles[s & 1][(row + 64 * h) * LD + vec * 8]) = ra[h];
-        _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)
-            *reinterpret_cast<uint4*>(&b_tiles[s & 1][(row + 64 * h) * LD + vec * 8]) = rw[h];
-    }
-    busy = __syncthreads_or(has);
 }
+asm volatile("cp.async.wait_all;");
+#undef ISSUE_NEXT
 // the epilogue: + bias (its 16-bit values added to the fp32 sums), ReLU, one rounding to 16 bits
 unsigned* out_u = reinterpret_cast<unsigned*>(out.data);
 const unsigned short* bias_u = reinterpret_cast<const unsigned short*>(bias.data);
@@ -184,7 +210,6 @@ _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
     }
 }
 #undef PARTNER
-#undef LD
 """
 
 # partial[chunk, k] (the TA x TB block tile (ta, tb) of C_a x C_b) = sum over the chunk's rows m
@@ -196,8 +221,10 @@ _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
 _WEIGHT_GRAD = _MMA + """
 #define LA (TA + 8)
 #define LB (TB + 8)
-__shared__ __align__(16) unsigned short a_tiles[2][ROWS * LA];
-__shared__ __align__(16) unsigned short b_tiles[2][ROWS * LB];
+// STAGES steps of tiles in the dynamic shared memory the kernel reserved (``tile_empty``)
+extern __shared__ __align__(16) unsigned short grad_tiles[];
+unsigned short* a_tiles = grad_tiles;                        // [STAGES][ROWS * LA]
+unsigned short* b_tiles = grad_tiles + STAGES * ROWS * LA;   // [STAGES][ROWS * LB]
 const int n_a = a.shape[0], c_a = a.shape[1], n_b = b.shape[0], c_b = b.shape[1];
 const int m_rows = table.shape[0], volume = table.shape[1];
 const int tiles_b = c_b / TB, ta = tile / tiles_b, tb = tile - ta * tiles_b;
@@ -212,27 +239,28 @@ const int steps = last > first ? (int)((unsigned)(last - first + ROWS - 1) / ROW
 const int n_partner = gather_a ? n_a : n_b;
 // Operand x (T channels a block, the block's tile t of them) of step s: this thread's vectors h
 // (8 channels each) of rows q / (T / 8), read at row m or (gathered) at m's partner; a row
-// without a partner at offset k adds nothing, so both of its operands read as zeros. The reads
-// are pipelined over three steps: the rows m of step s + 2 (``order``), the read index of step
-// s + 1 (m or its partner, -1 for none: ``table``) and the vectors of step s, so that a step's
-// vector loads wait for one memory round trip, not three.
-#define FETCH_ROWS(rows, T, s)                                                                   \
-    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
-        const int r = first + (s) * ROWS + (threadIdx.x + 256 * h) / (T / 8);                    \
-        rows[h] = r < last ? order.data[r] : -1;                                                 \
+// without a partner at offset k adds nothing, so both of its operands copy as zeros. Each issue
+// copies step t's vectors (cp.async, STAGES - 1 steps ahead of their multiply), finds the read
+// index of step t + 1 (m or its partner, -1 for none: ``table``) and the rows m of step t + 2
+// (``order``): no copy waits on the index reads before it.
+#define FETCH_ROWS(rows, T, s)                                                                   \\
+    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \\
+        const int r = first + (s) * ROWS + (threadIdx.x + 256 * h) / (T / 8);                    \\
+        rows[h] = r < last ? order.data[r] : -1;                                                 \\
     }
-#define FETCH_INDEX(index, rows, T, gathered)                                                    \
-    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
-        const int m = rows[h], partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;              \
-        index[h] = partner >= 0 && partner < n_partner ? ((gathered) ? partner : m) : -1;        \
+#define FETCH_INDEX(index, rows, T, gathered)                                                    \\
+    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \\
+        const int m = rows[h], partner = m >= 0 ? tab[(size_t)m * volume + k] : -1;              \\
+        index[h] = partner >= 0 && partner < n_partner ? ((gathered) ? partner : m) : -1;        \\
     }
-#define LOAD_VECTORS(dst, index, T, x_v, x_vecs, t)                                              \
-    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \
-        const int q = threadIdx.x + 256 * h;                                                     \
-        has |= index[h] >= 0;                                                                    \
-        dst[h] = index[h] >= 0 ? x_v[(size_t)index[h] * x_vecs + t * (T / 8) + q % (T / 8)] : zero4; \
+#define COPY_VECTORS(tiles, L, index, T, x_v, x_vecs, t)                                         \\
+    _Pragma("unroll") for (int h = 0; h < ROWS * T / 2048; ++h) {                                \\
+        const int q = threadIdx.x + 256 * h;                                                     \\
+        has |= index[h] >= 0;                                                                    \\
+        CP_ASYNC16(tiles + (q / (T / 8)) * L + (q % (T / 8)) * 8,                                \\
+                   index[h] >= 0 ? x_v + (size_t)index[h] * x_vecs + t * (T / 8) + q % (T / 8) : x_v, \\
+                   index[h] >= 0 ? 16 : 0);                                                      \\
     }
-uint4 ra[ROWS * TA / 2048], rb[ROWS * TB / 2048];
 int rows_a[ROWS * TA / 2048], rows_b[ROWS * TB / 2048];
 int index_a[ROWS * TA / 2048], index_b[ROWS * TB / 2048];
 FETCH_ROWS(rows_a, TA, 0)
@@ -241,20 +269,34 @@ FETCH_INDEX(index_a, rows_a, TA, gather_a)
 FETCH_INDEX(index_b, rows_b, TB, !gather_a)
 FETCH_ROWS(rows_a, TA, 1)
 FETCH_ROWS(rows_b, TB, 1)
-int busy = 0;  // whether a row of the block had a partner in the step loaded last
-for (int s = 0; s <= steps; ++s) {
-    int has = 0;
-    if (s < steps) {
-        LOAD_VECTORS(ra, index_a, TA, a_v, a_vecs, ta)
-        LOAD_VECTORS(rb, index_b, TB, b_v, b_vecs, tb)
-        FETCH_INDEX(index_a, rows_a, TA, gather_a)
-        FETCH_INDEX(index_b, rows_b, TB, !gather_a)
-        FETCH_ROWS(rows_a, TA, s + 2)
-        FETCH_ROWS(rows_b, TB, s + 2)
+int issued = 0;         // the step issued next
+unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a partner in step t
+#define ISSUE_NEXT()                                                                             \\
+    {                                                                                            \\
+        const int stage = issued % STAGES;                                                       \\
+        int has = 0;                                                                             \\
+        if (issued < steps) {                                                                    \\
+            COPY_VECTORS(a_tiles + stage * (ROWS * LA), LA, index_a, TA, a_v, a_vecs, ta)        \\
+            COPY_VECTORS(b_tiles + stage * (ROWS * LB), LB, index_b, TB, b_v, b_vecs, tb)        \\
+            FETCH_INDEX(index_a, rows_a, TA, gather_a)                                           \\
+            FETCH_INDEX(index_b, rows_b, TB, !gather_a)                                          \\
+            FETCH_ROWS(rows_a, TA, issued + 2)                                                   \\
+            FETCH_ROWS(rows_b, TB, issued + 2)                                                   \\
+        }                                                                                        \\
+        has_bits = (has_bits & ~(1u << stage)) | ((unsigned)has << stage);                       \\
+        ++issued;                                                                                \\
+        CP_COMMIT();                                                                             \\
     }
+_Pragma("unroll") for (int st = 0; st < STAGES - 1; ++st) ISSUE_NEXT()
+for (int s = 0; s < steps; ++s) {
+    CP_WAIT_STAGE();  // this thread's copies of step s have landed
+    // every thread's copies of step s are visible and every warp is done with step s - 1,
+    // whose stage the next copies overwrite; the vote: whether a row has a partner in step s
+    const int busy = __syncthreads_or((has_bits >> (s % STAGES)) & 1u);
+    ISSUE_NEXT()
     if (busy) {
-        const unsigned short* a_tile = a_tiles[(s - 1) & 1];
-        const unsigned short* b_tile = b_tiles[(s - 1) & 1];
+        const unsigned short* a_tile = a_tiles + (s % STAGES) * (ROWS * LA);
+        const unsigned short* b_tile = b_tiles + (s % STAGES) * (ROWS * LB);
         _Pragma("unroll") for (int ks = 0; ks < ROWS; ks += 16) {
             // lanes 8 q .. 8 q + 7 address the rows of 8 x 8 matrix q: a: (rows + 8 (q / 2),
             // channels + 8 (q % 2)) -> af[i][q]; b: (rows + 8 (q % 2), channels + 8 (q / 2)) ->
@@ -272,18 +314,8 @@ for (int s = 0; s <= steps; ++s) {
             _Pragma("unroll") for (int j = 0; j < NJ; ++j) MMA(i, j);
         }
     }
-    if (s < steps) {
-        _Pragma("unroll") for (int h = 0; h < ROWS * TA / 2048; ++h) {
-            const int q = threadIdx.x + 256 * h;
-            *reinterpret_cast<uint4*>(&a_tiles[s & 1][(q / (TA / 8)) * LA + (q % (TA / 8)) * 8]) = ra[h];
-        }
-        _Pragma("unroll") for (int h = 0; h < ROWS * TB / 2048; ++h) {
-            const int q = threadIdx.x + 256 * h;
-            *reinterpret_cast<uint4*>(&b_tiles[s & 1][(q / (TB / 8)) * LB + (q % (TB / 8)) * 8]) = rb[h];
-        }
-    }
-    busy = __syncthreads_or(has);
 }
+asm volatile("cp.async.wait_all;");
 float* part = reinterpret_cast<float*>(partial.data)
             + ((size_t)chunk * volume + (mirror ? volume - 1 - k : k)) * c_a * c_b;
 _Pragma("unroll") for (int i = 0; i < MI; ++i)
@@ -294,7 +326,8 @@ _Pragma("unroll") for (int h = 0; h < 2; ++h) {
     *reinterpret_cast<float2*>(&part[(size_t)ca * c_b + cb]) =
         make_float2(acc[i][j][2 * h], acc[i][j][2 * h + 1]);
 }
-#undef LOAD_VECTORS
+#undef ISSUE_NEXT
+#undef COPY_VECTORS
 #undef FETCH_INDEX
 #undef FETCH_ROWS
 #undef LB
@@ -314,7 +347,8 @@ def _native(snippet: str, mma_type: str, constants: dict, stub):
     stub.__name__ = stub.__qualname__ = name
     defines = _TO_F32[mma_type] + "".join(f"#define {k} {v}\n" for k, v in constants.items())
     undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA", "TO_F32", "SHARED_ADDRESS",
-                                                  "LDMATRIX", "LDMATRIX_T"))
+                                                  "LDMATRIX", "LDMATRIX_T", "CP_ASYNC16",
+                                                  "CP_COMMIT", "CP_WAIT_STAGE"))
     return wp.func_native(defines + snippet.replace("{t}", mma_type) + undefs)(stub)
 
 
@@ -367,13 +401,18 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
                           bias: wp.array(dtype=t), relu: int, mirror: int, out: wp.array2d(dtype=t),
                           mb: int, nb: int): ...
 
-    block = _native(_GATHER_GEMM, mma_type, {"BN": cols, "MI": 2, "NJ": cols // 16}, gather_gemm_block)
+    constants = {"BN": cols, "MI": 2, "NJ": cols // 16, "STAGES": PIPELINE_STAGES, "LD": GEMM_TILE_ROW}
+    block = _native(_GATHER_GEMM, mma_type, constants, gather_gemm_block)
+    # the snippet's tiles: STAGES steps of 128 rows and ``cols`` weight rows, 2 bytes a half
+    tile_words = PIPELINE_STAGES * (GEMM_ROWS + cols) * GEMM_TILE_ROW * 2 // 4
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     order: wp.array(dtype=wp.int32), weight_t: wp.array3d(dtype=t),
                     bias: wp.array(dtype=t), relu: int, mirror: int, out: wp.array2d(dtype=t)):
         mb, nb = wp.tid()
+        # reserves the block's dynamic shared memory, which the snippet addresses itself
+        tiles = wp.tile_empty(shape=(tile_words,), dtype=wp.float32, storage="shared")  # noqa: F841
         block(src, table, order, weight_t, bias, relu, mirror, out, mb, nb)
     return require_cuda_arch(gather_gemm, MIN_CUDA_ARCH)
 
@@ -387,15 +426,20 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
                           gather_a: int, mirror: int, chunk_rows: int,
                           partial: wp.array4d(dtype=wp.float32), k: int, tile: int, chunk: int): ...
 
-    constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32,
-                 "ROWS": 64 if tile_a == tile_b == 64 else 32}
+    rows = 64 if tile_a == tile_b == 64 else 32
+    constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32, "ROWS": rows,
+                 "STAGES": PIPELINE_STAGES}
     block = _native(_WEIGHT_GRAD, mma_type, constants, weight_grad_block)
+    # the snippet's tiles: STAGES steps of ``rows`` rows of both operands (8 halves of padding each)
+    tile_words = PIPELINE_STAGES * rows * (tile_a + 8 + tile_b + 8) * 2 // 4
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def weight_grad(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
                     order: wp.array(dtype=wp.int32), gather_a: int, mirror: int, chunk_rows: int,
                     partial: wp.array4d(dtype=wp.float32)):
         chunk, tile, k = wp.tid()  # consecutive blocks: the offsets of one chunk, whose rows they share
+        # reserves the block's dynamic shared memory, which the snippet addresses itself
+        tiles = wp.tile_empty(shape=(tile_words,), dtype=wp.float32, storage="shared")  # noqa: F841
         block(a, b, table, order, gather_a, mirror, chunk_rows, partial, k, tile, chunk)
     return require_cuda_arch(weight_grad, MIN_CUDA_ARCH)
 
