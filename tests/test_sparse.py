@@ -863,6 +863,40 @@ def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch,
         assert torch.equal(a, b)
 
 
+def test_odd_16bit_channels_take_the_row_gather_kernel_through_a_zero_channel(device, monkeypatch):
+    # the 3-channel fp16 stem's 6-byte rows are not whole 32-bit words: with the Warp row gather
+    # asked for, the gather layout appends a zero channel (to feats and the kernel) and the kernel
+    # gathers them; output and weight gradient match index_select's 3-channel way. The GEMMs'
+    # inner dimensions differ (27 x 4 against 27 x 3), so their fp16 roundings may; the bound is a
+    # few fp16 ulps of the outputs' size
+    from kernels.sparse import rows
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (0.0,) * 3)
+    monkeypatch.setitem(spf.MMA_GATHER, device.type, False)
+    feats, coords = random_sparse(device, 3, dtype=torch.float16, seed=11)
+    stem = sp.Conv3d(3, 8, 3, stride=2).to(device=device, dtype=torch.float16)
+    kernel_gathers = []
+    gather_rows = rows.gather_rows
+
+    def counted(src_source, n_src, index, fill=0.0, out=None):
+        kernel_gathers.append(src_source.shape[0] == n_src)
+        return gather_rows(src_source, n_src, index, fill, out)
+    monkeypatch.setattr(rows, "gather_rows", counted)
+    outs = []
+    for warp_layouts in ((), ("gather",)):
+        monkeypatch.setitem(spf.WARP_GATHER_LAYOUTS, device.type, warp_layouts)
+        kernel_gathers.clear()
+        y = stem(sp.SparseTensor(feats, coords))
+        (y.feats.float() * torch.arange(1.0, 9.0, device=device)).sum().backward()
+        assert set(kernel_gathers) == {bool(warp_layouts)}  # every gather one way or the other
+        outs.append((y.feats.detach().float(), stem.kernel.grad.float()))
+        stem.kernel.grad = None
+    (y0, g0), (y1, g1) = outs
+    assert stem.kernel.shape == (27, 3, 8) and g1.shape == g0.shape
+    assert g0.abs().sum() > 0
+    torch.testing.assert_close(y1, y0, rtol=0, atol=4e-3 * y0.abs().max().item())
+    torch.testing.assert_close(g1, g0, rtol=0, atol=4e-3 * g0.abs().max().item())
+
+
 def test_max_pool_gradient_with_the_row_gather_kernel(device, monkeypatch):
     # a padded max pool in training gathers outside any conv's autograd Function: with the Warp
     # row gather switched on, its gradient still reaches the input (the kernel has no adjoint, so

@@ -400,6 +400,21 @@ def _gather_blocks(src: torch.Tensor, table: torch.Tensor):
         yield a, b, block.view(b - a, k * c)
 
 
+def _whole_word_rows(feats: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(feats [N, C'], w [K, C', C_out])`` with zero input channels appended where the gather
+    layout's row gathers ask for the Warp kernel (:data:`WARP_GATHER_LAYOUTS`) but feats' rows are
+    not whole 32-bit words, which the kernel needs (the 3-channel fp16 stem: 6-byte rows, padded
+    to 4 channels, one 64-bit word); else feats and w themselves. The zero channels add nothing
+    to any product; their copies of feats and w cost one pass over feats, where ``index_select``
+    would copy feats with its fill row appended anyway."""
+    row_bytes = feats.shape[1] * feats.element_size()
+    if row_bytes % 4 == 0 or feats.element_size() > 4 or not _warp_gathers("gather", feats):
+        return feats, w
+    pad = (4 - row_bytes % 4) // feats.element_size()
+    return (torch.nn.functional.pad(feats, (0, pad)),
+            torch.nn.functional.pad(w, (0, 0, 0, pad)))
+
+
 def _mma(*tensors: torch.Tensor) -> bool:
     """Whether the gather layout's GEMMs on these rows run on :mod:`kernels.sparse.mma_conv`
     (:data:`MMA_GATHER`, and :func:`~kernels.sparse.mma_conv.takes`: dtype, channels, aligned rows)."""
@@ -425,6 +440,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
         table, order = _mma_rows(kernel_map)
         return mma_conv.gather_gemm(feats, table, w.transpose(1, 2), order, bias, relu)
     table = kernel_map.out_table
+    feats, w = _whole_word_rows(feats, w)
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, table):
@@ -445,10 +461,12 @@ def _gather_weight_grad(feats, grad_out, w, kernel_map: KernelMap) -> torch.Tens
     :func:`~kernels.sparse.tensor.sum_dtype`."""
     if _mma(feats, grad_out):
         return mma_conv.weight_grad(feats, grad_out, *_mma_rows(kernel_map), gather_a=True)
+    c_in = w.shape[1]
+    feats, w = _whole_word_rows(feats, w)
     grad_w = w.new_zeros(w.shape[0] * w.shape[1], w.shape[2], dtype=sum_dtype(w.dtype))
     for a, b, gathered in _gather_blocks(feats, kernel_map.out_table):
         _add_product(grad_w, gathered.t(), grad_out[a:b])
-    return grad_w.view(w.shape)
+    return grad_w.view(w.shape)[:, :c_in]
 
 
 def _gather_backward(feats, grad_out, w, kernel_map: KernelMap, want_input: bool, want_weight: bool):
