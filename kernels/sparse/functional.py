@@ -406,7 +406,9 @@ def _whole_word_rows(feats: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor
     not whole 32-bit words, which the kernel needs (the 3-channel fp16 stem: 6-byte rows, padded
     to 4 channels, one 64-bit word); else feats and w themselves. The zero channels add nothing
     to any product; their copies of feats and w cost one pass over feats, where ``index_select``
-    would copy feats with its fill row appended anyway."""
+    would copy feats with its fill row appended anyway. H200, 2026-12-23 (the `scannet` batch-16
+    fp16 step, torch profiler, alternating in one process): 59.78 / 59.77 ms of device time a
+    step against 60.11 / 60.07 without."""
     row_bytes = feats.shape[1] * feats.element_size()
     if row_bytes % 4 == 0 or feats.element_size() > 4 or not _warp_gathers("gather", feats):
         return feats, w
