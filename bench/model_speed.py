@@ -81,19 +81,22 @@ def _surrogate_loss(outputs) -> torch.Tensor:
 def _phase_rows(batch, network_input, ours_step, peer_step, n, device, repeats) -> list:
     """Table rows (name, median, p90, peer's (median, p90) or None) of the training step's phases
     timed apart: the collate (``batch()``), ours with the kernel maps (``network_input(batch)``:
-    ``TUN3D._network_input``), and each side's step on a batch collated beforehand (``ours_step(x)``
-    on one input tensor whose manager already holds every map, and every table and row order of
-    them, that the step uses: built in the warm-up step; ``peer_step(batch)``, or None); ``n``:
-    scenes per batch."""
-    x = network_input(batch())
+    ``TUN3D._network_input``), and each side's step on a batch collated beforehand: ours with its
+    kernel maps built in the step (``ours_step(network_input(collated))``, as spconv builds its
+    indices in its forward: the two steps do the same work) and on one input tensor whose manager
+    already holds every map, and every table and row order of them, that the step uses (built in
+    the warm-up step); ``peer_step(collated)``, or None. ``n``: scenes per batch."""
+    collated = batch()
+    x = network_input(collated)
     peer_t = None
     if peer_step is not None:
-        collated = batch()
         peer_t = timed(lambda: peer_step(collated), device, repeats, warmup=2)
     return [(f"phase: collate (voxelize), batch {n}", *timed(batch, device, repeats), None),
             (f"phase: collate + our kernel maps, batch {n}",
              *timed(lambda: network_input(batch()), device, repeats), None),
-            (f"phase: step on a collated batch (ours: maps built), batch {n}",
+            (f"phase: step on a collated batch (ours: maps built in it), batch {n}",
+             *timed(lambda: ours_step(network_input(collated)), device, repeats, warmup=2), peer_t),
+            (f"phase: step on a collated batch (ours: maps built before), batch {n}",
              *timed(lambda: ours_step(x), device, repeats, warmup=2), peer_t)]
 
 
@@ -173,8 +176,9 @@ def main(argv=None):
                   "and the peer's (spconv.constants.SPCONV_ALLOW_TF32) alike",
         "--phases": "also time the training step's phases apart: the batch's collate (voxelization, "
                     "both sides'), ours with its kernel maps built, and each side's step on a "
-                    "collated batch (ours with every map and map table the step uses built "
-                    "already, spconv building its indices in its forward)",
+                    "collated batch (spconv building its indices in its forward; ours building "
+                    "its kernel maps in the step, the same work, and with every map and map "
+                    "table the step uses built already)",
         "--syncs": "CUDA: after the timings, list the lines of one predict, forward and training "
                    "step of ours that make the host wait for the device (torch's sync debug "
                    "mode), with their counts",

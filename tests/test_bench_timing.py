@@ -207,7 +207,7 @@ def test_mma_bench_loads_another_version_of_the_kernels_beside_these(tmp_path):
 
 def test_model_speed_times_the_training_steps_phases(capsys, monkeypatch):
     """bench.model_speed --phases: the collate, the collate with our maps and the step on a
-    collated batch each get a row with our times (CPU: no spconv peer); no timing assertion.
+    collated batch (ours with its maps built in it and built before) each get a row with our times (CPU: no spconv peer); no timing assertion.
     --mma-min-blocks-per-sm sets the mma kernels' grid rule (CUDA-only kernels: unused here)."""
     from bench.model_speed import main
     from kernels.sparse import mma_conv
@@ -218,7 +218,8 @@ def test_model_speed_times_the_training_steps_phases(capsys, monkeypatch):
     rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in capsys.readouterr().out.splitlines()
             if line.startswith("| phase: ")}
     assert list(rows) == ["phase: collate (voxelize), batch 2", "phase: collate + our kernel maps, batch 2",
-                          "phase: step on a collated batch (ours: maps built), batch 2"]
+                          "phase: step on a collated batch (ours: maps built in it), batch 2",
+                          "phase: step on a collated batch (ours: maps built before), batch 2"]
     for median, p90, peer, ratio in rows.values():
         assert 0 < float(median) <= float(p90) and peer == "-" and ratio == "- |"
 
