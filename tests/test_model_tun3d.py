@@ -67,6 +67,24 @@ def test_init_matches_reference():
                                [0.005] + [i / 9 for i in range(1, 9)] + [0.995], rtol=1e-6)
 
 
+@pytest.mark.parametrize("n_quantiles", [10, 1])
+def test_scene_quantiles_give_torch_quantiles_bits_for_a_whole_batch(device, n_quantiles):
+    # one sort for the batch and host-side ranks: the same bits as torch.quantile scene by scene,
+    # for scenes of 1, 2 and many points, with ties, in any scene order
+    from tun3d.model.heads import LayoutHead
+    head = LayoutHead(16, 7, 0.02, n_quantiles=n_quantiles).to(device)
+    gen = torch.Generator().manual_seed(4)
+    sizes = [1, 2, 1000, 37, 5000]
+    points = [torch.randn(n, 3, generator=gen).to(device) * 2 for n in sizes]
+    points[3][:, 2] = points[3][:, 2].round()  # ties
+    for batch in (points, points[2:3], points[::-1]):
+        got = head.scene_quantiles(batch)
+        want = torch.stack([torch.quantile(p[:, 2].float(), head.quantile_levels) for p in batch])
+        assert got.shape == (len(batch), n_quantiles) and torch.equal(got, want)
+    with pytest.raises(ValueError, match="points in every scene"):
+        head.scene_quantiles([points[0], points[0][:0]])
+
+
 def test_forward_backward_reaches_every_parameter(scene, device):
     model = _tiny().to(device)
     out = model([scene])

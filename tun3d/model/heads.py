@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -21,6 +22,13 @@ def quantile_levels(n: int) -> torch.Tensor:
     if n:
         q[0], q[-1] = 0.005, 0.995
     return q
+
+
+def _to_device(values: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A small host array as a tensor on ``device``; to a GPU through pinned memory, without the
+    wait for the device's queue that a copy from pageable memory makes."""
+    host = torch.from_numpy(values)
+    return host.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else host
 
 
 class DetectionHead(nn.Module):
@@ -102,6 +110,7 @@ class LayoutHead(nn.Module):
                                            nn.Linear(z_hidden, z_hidden), nn.ReLU(),
                                            nn.Linear(z_hidden, z_hidden), nn.BatchNorm1d(z_hidden))
             self.register_buffer("quantile_levels", quantile_levels(self.n_quantiles), persistent=False)
+            self._levels_host = quantile_levels(self.n_quantiles).numpy()  # the ranks' host copy
             z_dim = z_hidden
         width = in_channels + z_dim
         self.conv_reg = nn.Sequential(nn.Linear(width, width), nn.ReLU(), nn.Linear(width, n_params))
@@ -109,9 +118,28 @@ class LayoutHead(nn.Module):
         nn.init.normal_(self.conv_reg[2].weight, std=0.01)
 
     def scene_quantiles(self, points: list) -> torch.Tensor:
-        """z-quantiles of each scene's points: list of [N_b,3] -> [B, n_quantiles]."""
-        q = self.quantile_levels
-        return torch.stack([torch.quantile(p[:, 2].float(), q.to(p.device)) for p in points])
+        """z-quantiles of each scene's points: list of [N_b,3] (finite) -> [B, n_quantiles], the
+        bits ``torch.quantile`` gives (linear interpolation between the two nearest ranks) in ~10
+        torch ops for the whole batch where ``torch.quantile`` takes 16 per scene: one sort of
+        every z (then a stable one by scene), the ranks and weights computed on the host from
+        the scenes' sizes as torch computes them (float32), one gather and one lerp."""
+        sizes = np.array([p.shape[0] for p in points])
+        if not len(sizes) or not sizes.all():
+            raise ValueError(f"z-quantiles need points in every scene, got sizes {sizes.tolist()}")
+        z = points[0][:, 2].float() if len(points) == 1 else torch.cat([p[:, 2] for p in points]).float()
+        values, order = torch.sort(z)
+        if len(points) > 1:  # group the sorted values by scene, each scene's kept in z order
+            scene = torch.repeat_interleave(torch.arange(len(sizes), device=z.device),
+                                            _to_device(sizes, z.device), output_size=z.shape[0])
+            values = values[torch.sort(scene[order], stable=True).indices]
+        ranks = self._levels_host[None, :] * (sizes[:, None] - 1).astype(np.float32)  # [B, Q] float32
+        below = ranks.astype(np.int64)
+        starts = (np.cumsum(sizes) - sizes)[:, None]
+        index = _to_device(np.concatenate([below + starts, np.ceil(ranks).astype(np.int64) + starts]),
+                           z.device)
+        weights = _to_device(ranks - below.astype(np.float32), z.device)
+        below_above = values[index]
+        return torch.lerp(below_above[: len(sizes)], below_above[len(sizes):], weights)
 
     def forward(self, x: SparseTensor, quantiles: torch.Tensor | None):
         """x: the 0.32 m level; quantiles [B, n_quantiles] (None when n_quantiles = 0).
