@@ -87,6 +87,25 @@ _Pragma("unroll") for (int i = 0; i < MI; ++i)
 _Pragma("unroll") for (int j = 0; j < NJ; ++j)
 _Pragma("unroll") for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.0f;
 const uint4 zero4 = make_uint4(0u, 0u, 0u, 0u);
+// the end of a snippet's ISSUE_NEXT(), which copies step ``issued`` into its ``stage`` and sets
+// ``has`` (a row of this thread has a partner in it): the bit kept, the count, the commit group
+#define ISSUED()                                                                                 \\
+    has_bits = (has_bits & ~(1u << stage)) | ((unsigned)has << stage);                           \\
+    ++issued;                                                                                    \\
+    CP_COMMIT();
+"""
+
+# Both snippets' pipeline, after their ISSUE_NEXT(): the first STAGES - 1 steps issued, then per
+# step s the wait for its copies, the block's vote on it and the next step's issue; the snippet
+# goes on with the multiply of step s where ``busy``.
+_PIPELINE = """
+_Pragma("unroll") for (int st = 0; st < STAGES - 1; ++st) ISSUE_NEXT()
+for (int s = 0; s < steps; ++s) {
+    CP_WAIT_STAGE();  // this thread's copies of step s have landed
+    // every thread's copies of step s are visible and every warp is done with step s - 1,
+    // whose stage the next copies overwrite; the vote: whether a row has a partner in step s
+    const int busy = __syncthreads_or((has_bits >> (s % STAGES)) & 1u);
+    ISSUE_NEXT()
 """
 
 # out[m] = sum_k src[table[m, k]] @ weight_t[k].T for the block (mb, nb): rows order[mb * 128 ..],
@@ -150,18 +169,9 @@ unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a 
                 n1 = PARTNER(m1, k + 1);                                                         \\
             }                                                                                    \\
         }                                                                                        \\
-        has_bits = (has_bits & ~(1u << stage)) | ((unsigned)has << stage);                       \\
-        ++issued;                                                                                \\
-        CP_COMMIT();                                                                             \\
+        ISSUED();                                                                                \\
     }
-_Pragma("unroll") for (int st = 0; st < STAGES - 1; ++st) ISSUE_NEXT()
-for (int s = 0; s < steps; ++s) {
-    CP_WAIT_STAGE();  // this thread's copies of step s have landed
-    // every thread's copies of step s are visible and every warp is done with step s - 1,
-    // whose stage the next copies overwrite; the vote: whether a row has a partner in step s
-    const int busy = __syncthreads_or((has_bits >> (s % STAGES)) & 1u);
-    ISSUE_NEXT()
-    if (busy) {
+""" + _PIPELINE + """    if (busy) {
         const unsigned short* a_tile = a_tiles + (s % STAGES) * (128 * LD);
         const unsigned short* b_tile = b_tiles + (s % STAGES) * (BN * LD);
         _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
@@ -283,18 +293,9 @@ unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a 
             FETCH_ROWS(rows_a, TA, issued + 2)                                                   \\
             FETCH_ROWS(rows_b, TB, issued + 2)                                                   \\
         }                                                                                        \\
-        has_bits = (has_bits & ~(1u << stage)) | ((unsigned)has << stage);                       \\
-        ++issued;                                                                                \\
-        CP_COMMIT();                                                                             \\
+        ISSUED();                                                                                \\
     }
-_Pragma("unroll") for (int st = 0; st < STAGES - 1; ++st) ISSUE_NEXT()
-for (int s = 0; s < steps; ++s) {
-    CP_WAIT_STAGE();  // this thread's copies of step s have landed
-    // every thread's copies of step s are visible and every warp is done with step s - 1,
-    // whose stage the next copies overwrite; the vote: whether a row has a partner in step s
-    const int busy = __syncthreads_or((has_bits >> (s % STAGES)) & 1u);
-    ISSUE_NEXT()
-    if (busy) {
+""" + _PIPELINE + """    if (busy) {
         const unsigned short* a_tile = a_tiles + (s % STAGES) * (ROWS * LA);
         const unsigned short* b_tile = b_tiles + (s % STAGES) * (ROWS * LB);
         _Pragma("unroll") for (int ks = 0; ks < ROWS; ks += 16) {
@@ -348,7 +349,7 @@ def _native(snippet: str, mma_type: str, constants: dict, stub):
     defines = _TO_F32[mma_type] + "".join(f"#define {k} {v}\n" for k, v in constants.items())
     undefs = "".join(f"#undef {k}\n" for k in (*constants, "MMA", "TO_F32", "SHARED_ADDRESS",
                                                   "LDMATRIX", "LDMATRIX_T", "CP_ASYNC16",
-                                                  "CP_COMMIT", "CP_WAIT_STAGE"))
+                                                  "CP_COMMIT", "CP_WAIT_STAGE", "ISSUED"))
     return wp.func_native(defines + snippet.replace("{t}", mma_type) + undefs)(stub)
 
 
