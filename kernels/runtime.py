@@ -119,9 +119,9 @@ def _array_t():
 
 
 # Warp's array_t (warp._src.types): data and grad pointers, shape[4] and byte strides[4] (int32),
-# ndim and flags (uint16); packed into an existing descriptor in one call
-_ARRAY_T_LAYOUT = struct.Struct("=QQ4i4iHH")
-_UNUSED_DIMS = tuple((0,) * (4 - ndim) for ndim in range(5))
+# ndim and flags (uint16); packed into an existing descriptor in one call, per ndim (the unused
+# dimensions written as zero pad bytes)
+_ARRAY_T_LAYOUTS = tuple(struct.Struct(f"=QQ{n}i{4 * (4 - n)}x{n}i{4 * (4 - n)}xHH") for n in range(5))
 
 
 def _check_array(kernel, param, tensor: torch.Tensor, device: torch.device, device_index: int | None):
@@ -156,10 +156,9 @@ def _pack_descriptor(tensor: torch.Tensor, into) -> None:
     byte strides, no gradient. The parameter is a scalar array of the tensor's dtype (checked by
     :func:`_check_array`), the one case ``wp.from_torch`` would handle here. It holds no reference
     to the tensor: the caller keeps the tensor alive while a launch uses it."""
-    ndim, itemsize = tensor.dim(), tensor.element_size()
-    _ARRAY_T_LAYOUT.pack_into(into, 0, tensor.data_ptr(), 0, *tensor.shape, *_UNUSED_DIMS[ndim],
-                              *[st * itemsize for st in tensor.stride()], *_UNUSED_DIMS[ndim],
-                              ndim, 0)
+    shape, itemsize = tensor.shape, tensor.element_size()
+    _ARRAY_T_LAYOUTS[len(shape)].pack_into(into, 0, tensor.data_ptr(), 0, *shape,
+                                           *[st * itemsize for st in tensor.stride()], len(shape), 0)
 
 
 def _stream_for(device: torch.device):
@@ -208,15 +207,15 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
     if 0 in dims:
         return  # nothing to run (wp.launch returns without a launch, or a command, here)
     device_index = -1 if device.type == "cpu" else device.index
-    for param, a in zip(params, inputs):
-        if isinstance(a, torch.Tensor):
-            _check_array(kernel, param, a, device, device_index)
     cache = getattr(_recorded, "launches", None)
     if cache is None:
         cache = _recorded.launches = {}
     key = (kernel, device, block_dim)
     recorded = cache.get(key)
     if recorded is None:
+        for param, a in zip(params, inputs):
+            if isinstance(a, torch.Tensor):
+                _check_array(kernel, param, a, device, device_index)
         args = [_new_descriptor(a) if isinstance(a, torch.Tensor) else a for a in inputs]
         cmd = _launch_now(kernel, dim, args, device, stream, block_dim, record=True)
         cmd.fwd_args = None  # kept by Warp for its CPU graph capture only; would pin the arguments
@@ -231,9 +230,11 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
         if dims != last_dims:
             cmd.set_dim(list(dims) if block_dim is None else list(dims) + [cmd.block_dim])
             recorded[1] = dims
+        descriptors = cmd.params  # [0]: the launch bounds, then one per kernel argument
         for i, a in enumerate(inputs):
-            if isinstance(a, torch.Tensor):  # into the command's own descriptor (params[0]: bounds)
-                _pack_descriptor(a, cmd.params[i + 1])
+            if isinstance(a, torch.Tensor):  # checked, then into the command's own descriptor
+                _check_array(kernel, params[i], a, device, device_index)
+                _pack_descriptor(a, descriptors[i + 1])
             else:  # Warp arrays, scalars, vectors: Warp converts and checks them
                 cmd.set_param_at_index(i, a)
     cmd.launch(stream)
