@@ -68,9 +68,10 @@ def test_init_matches_reference():
 
 
 @pytest.mark.parametrize("n_quantiles", [10, 1])
-def test_scene_quantiles_give_torch_quantiles_bits_for_a_whole_batch(device, n_quantiles):
+def test_scene_quantiles_give_torch_quantiles_bits_for_a_whole_batch(device, no_device_waits, n_quantiles):
     # one sort for the batch and host-side ranks: the same bits as torch.quantile scene by scene,
-    # for scenes of 1, 2 and many points, with ties, in any scene order
+    # for scenes of 1, 2 and many points, with ties, in any scene order; on CUDA no wait for the
+    # device
     from tun3d.model.heads import LayoutHead
     head = LayoutHead(16, 7, 0.02, n_quantiles=n_quantiles).to(device)
     gen = torch.Generator().manual_seed(4)
@@ -78,7 +79,8 @@ def test_scene_quantiles_give_torch_quantiles_bits_for_a_whole_batch(device, n_q
     points = [torch.randn(n, 3, generator=gen).to(device) * 2 for n in sizes]
     points[3][:, 2] = points[3][:, 2].round()  # ties
     for batch in (points, points[2:3], points[::-1]):
-        got = head.scene_quantiles(batch)
+        with no_device_waits():
+            got = head.scene_quantiles(batch)
         want = torch.stack([torch.quantile(p[:, 2].float(), head.quantile_levels) for p in batch])
         assert got.shape == (len(batch), n_quantiles) and torch.equal(got, want)
     with pytest.raises(ValueError, match="points in every scene"):
@@ -301,13 +303,15 @@ def test_collate_orients_walls_and_accepts_data_collate(scene):
 def test_collate_copies_host_arrays_to_the_device_without_waiting(scene, device, no_device_waits):
     # the host arrays reach the device through a pinned buffer and asynchronous copies (no wait
     # for the GPU), equal to the scene's own arrays; device points are taken as they are
-    from tun3d.model.batch import _to_device
+    from tun3d.model.batch import to_device
     parts = [torch.from_numpy(scene["points"]).double(), torch.from_numpy(scene["points"][:7])]
     with no_device_waits():
-        out = _to_device(parts, torch.float32, device)
+        out = to_device(parts, torch.float32, device)
+        one = to_device(parts[1:], torch.float32, device)
+    assert torch.equal(one.cpu(), parts[1].float()) and one.data_ptr() != parts[1].data_ptr()
     assert out.dtype == torch.float32 and out.device.type == device.type
     assert torch.equal(out.cpu(), torch.cat(parts).float())
-    on_device = _to_device([out[:5], parts[1]], torch.float32, device)
+    on_device = to_device([out[:5], parts[1]], torch.float32, device)
     assert torch.equal(on_device.cpu(), torch.cat([out[:5].cpu(), parts[1].float()]))
     batch = collate([scene, scene], 0.02, device=device)
     assert torch.equal(batch.boxes[1].cpu(), torch.from_numpy(scene["boxes"]).float())

@@ -55,12 +55,13 @@ def _host_tensor(value, dtype, shape_tail):
     return torch.as_tensor(value).to(device="cpu", dtype=dtype).reshape((-1,) + shape_tail)
 
 
-def _to_device(parts: list, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Tensors [n_i, ...] of one shape tail (host or ``device``) -> one [sum n_i, ...] ``dtype``
-    tensor on ``device``, filled part by part (a host-side concatenation would make a fresh host
-    buffer each call: 16 scenes of 100k points, 38 MB, ~9.4k page faults and 14 ms on the CPU
-    box). Host parts bound for a GPU go through one pinned buffer, which torch's caching host
-    allocator reuses, and one asynchronous copy: a copy of pageable memory waits for the device."""
+def to_device(parts: list, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Tensors [n_i, ...] of one shape tail (host or ``device``) -> one fresh [sum n_i, ...]
+    ``dtype`` tensor on ``device``, filled part by part (a host-side concatenation would make a
+    fresh host buffer each call: 16 scenes of 100k points, 38 MB, ~9.4k page faults and 14 ms on
+    the CPU box). Host parts bound for a GPU go through one pinned buffer, which torch's caching
+    host allocator reuses, and one asynchronous copy: a copy of pageable memory waits for the
+    device."""
     sizes = [len(p) for p in parts]
     out = torch.empty((sum(sizes),) + tuple(parts[0].shape[1:]), dtype=dtype, device=device)
     staged = device.type == "cuda" and all(p.device.type == "cpu" for p in parts)
@@ -115,9 +116,9 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
         walls.append(scene_walls)
         if boxes[-1].shape[0] != labels[-1].shape[0]:
             raise ValueError(f"scene {b}: {boxes[-1].shape[0]} boxes but {labels[-1].shape[0]} labels")
-    points_all = _to_device(clouds, torch.float32, device)
+    points_all = to_device(clouds, torch.float32, device)
     boxes, labels, walls = (
-        list(_to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
+        list(to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
         for parts in (boxes, labels, walls))
     xyz = points_all[:, :3].contiguous()
     rgb = (points_all[:, 3:6] - color_mean) / 255.0

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from kernels.sparse import SparseTensor, fold_batchnorm
+from tun3d.model.batch import to_device
 
 __all__ = ["DetectionHead", "LayoutHead", "quantile_levels", "PRIOR_BIAS"]
 
@@ -24,11 +25,10 @@ def quantile_levels(n: int) -> torch.Tensor:
     return q
 
 
-def _to_device(values: np.ndarray, device: torch.device) -> torch.Tensor:
-    """A small host array as a tensor on ``device``; to a GPU through pinned memory, without the
-    wait for the device's queue that a copy from pageable memory makes."""
-    host = torch.from_numpy(values)
-    return host.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else host
+def _on(device: torch.device, values: np.ndarray) -> torch.Tensor:
+    """A small host array on ``device``, with no wait for the device (:func:`to_device`)."""
+    tensor = torch.from_numpy(values)
+    return to_device([tensor], tensor.dtype, device)
 
 
 class DetectionHead(nn.Module):
@@ -119,10 +119,11 @@ class LayoutHead(nn.Module):
 
     def scene_quantiles(self, points: list) -> torch.Tensor:
         """z-quantiles of each scene's points: list of [N_b,3] (finite) -> [B, n_quantiles], the
-        bits ``torch.quantile`` gives (linear interpolation between the two nearest ranks) in ~10
-        torch ops for the whole batch where ``torch.quantile`` takes 16 per scene: one sort of
-        every z (then a stable one by scene), the ranks and weights computed on the host from
-        the scenes' sizes as torch computes them (float32), one gather and one lerp."""
+        bits ``torch.quantile`` gives (linear interpolation between the two nearest ranks) in
+        ~10-25 torch ops for the whole batch where ``torch.quantile`` takes 16 per scene: one sort
+        of every z (then a stable one by scene), the ranks and weights computed on the host from
+        the scenes' sizes as torch computes them (float32) and copied over without a wait for
+        the device, one gather and one lerp."""
         sizes = np.array([p.shape[0] for p in points])
         if not len(sizes) or not sizes.all():
             raise ValueError(f"z-quantiles need points in every scene, got sizes {sizes.tolist()}")
@@ -130,14 +131,13 @@ class LayoutHead(nn.Module):
         values, order = torch.sort(z)
         if len(points) > 1:  # group the sorted values by scene, each scene's kept in z order
             scene = torch.repeat_interleave(torch.arange(len(sizes), device=z.device),
-                                            _to_device(sizes, z.device), output_size=z.shape[0])
+                                            _on(z.device, sizes), output_size=z.shape[0])
             values = values[torch.sort(scene[order], stable=True).indices]
         ranks = self._levels_host[None, :] * (sizes[:, None] - 1).astype(np.float32)  # [B, Q] float32
         below = ranks.astype(np.int64)
         starts = (np.cumsum(sizes) - sizes)[:, None]
-        index = _to_device(np.concatenate([below + starts, np.ceil(ranks).astype(np.int64) + starts]),
-                           z.device)
-        weights = _to_device(ranks - below.astype(np.float32), z.device)
+        index = _on(z.device, np.concatenate([below + starts, np.ceil(ranks).astype(np.int64) + starts]))
+        weights = _on(z.device, ranks - below.astype(np.float32))
         below_above = values[index]
         return torch.lerp(below_above[: len(sizes)], below_above[len(sizes):], weights)
 
