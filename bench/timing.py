@@ -45,6 +45,26 @@ def median_p90(times: list) -> tuple:
     return statistics.median(times), float(np.percentile(times, 90))
 
 
+def _kernels_ms(events) -> float:
+    """The device time of a profile's kernels (``key_averages()``), ms: each kernel once, by its
+    own event (an op's event repeats its kernels' time, a range's device-side twin spans the range
+    on the device's timeline), as the profiler table's total does."""
+    from torch.autograd import DeviceType
+    return sum(e.self_device_time_total for e in events if e.device_type == DeviceType.CUDA
+               and not getattr(e, "is_user_annotation", False)) / 1e3
+
+
+def device_ms(fn, device, n: int) -> float:
+    """CUDA: the device time of one call of ``fn`` (ms; the torch profiler over ``n`` calls)."""
+    from torch.profiler import ProfilerActivity, profile
+    torch.cuda.synchronize(device)
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(n):
+            fn()
+        torch.cuda.synchronize(device)
+    return _kernels_ms(prof.key_averages()) / n
+
+
 def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> None:
     """Run ``fn`` ``n`` times under the torch profiler and print its top ops (by self device time
     on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
@@ -69,11 +89,8 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
     print(f"\ntorch profiler, {n} x {what}:")
     print(events.table(sort_by=sort, row_limit=25))
     if device.type == "cuda":
-        # each kernel once: its own event (an op's event repeats its kernels' time, a range's
-        # device-side twin spans the range on the device's timeline), as the table's total does
-        device_ms = sum(e.self_device_time_total for e in events if e.device_type == DeviceType.CUDA
-                        and not getattr(e, "is_user_annotation", False)) / 1e3 / n
-        print(f"device time {device_ms:.2f} ms per {what} against {wall_ms:.2f} ms wall (profiled)")
+        print(f"device time {_kernels_ms(events) / n:.2f} ms per {what} against {wall_ms:.2f} ms "
+              "wall (profiled)")
     if ranges is not None:  # the host-side event of each range: the kernels it launched
         total = "device_time_total" if device.type == "cuda" else "cpu_time_total"
         spans = sorted((e for e in events if e.key.startswith(ranges) and e.device_type == DeviceType.CPU),

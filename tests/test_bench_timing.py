@@ -248,3 +248,27 @@ def test_kernel_resources_reads_ptxas_and_counts_blocks_per_sm():
     assert kr.readable_ptx(ptx, "9.0").splitlines()[1] == ".version 9.0"
     cu = "static CUDA_CALLABLE void weight_grad_block_f16_TA64_TB64_MI2_NJ2_ROWS64_0(wp::array_t<wp::float16> a"
     assert kr.kernel_label(cu) == "weight_grad_block_f16_TA64_TB64_MI2_NJ2_ROWS64_0"
+
+
+def test_step_ab_alternates_a_switch_and_restores_it(capsys):
+    """bench.step_ab: one table row per round and setting, each with our three step times (CPU:
+    no device time), the switch (here a dict entry) back to its value afterwards; no timing
+    assertion. Bad switches are refused with what is wrong."""
+    from bench import step_ab
+    from kernels.sparse import functional
+    before = dict(functional.MMA_GATHER)
+    step_ab.main(["--switch", "kernels.sparse.functional.MMA_GATHER[cpu]=True,False", "--device", "cpu",
+                  "--config", "synthetic_small", "--batch", "2", "--points", "2000", "--repeats", "1",
+                  "--rounds", "2"])
+    assert functional.MMA_GATHER == before
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and not line.startswith("| round")]
+    assert [(r[0], r[1]) for r in rows] == [("| 0", "True"), ("| 0", "False"), ("| 1", "True"), ("| 1", "False")]
+    for row in rows:
+        assert all(float(cell.split(" (p90 ")[0]) > 0 for cell in row[2:5]) and row[5] == "- |"
+    for text, message in (("kernels.sparse.mma_conv.MIN_BLOCKS_PER_SM=1", "two values or more"),
+                          ("kernels.sparse.mma_conv.NOPE=1,2", "has no attribute NOPE"),
+                          ("kernels.sparse.mma_conv.MIN_BLOCKS_PER_SM[a]=1,2", "needs a dict"),
+                          ("kernels.sparse.mma_conv.MIN_BLOCKS_PER_SM=x,y", "Python literals")):
+        with pytest.raises(ValueError, match=message):
+            step_ab.parse_switch(text)
