@@ -93,6 +93,9 @@ def test_launch_checks_tensor_dtype_and_ndim_against_the_kernel():
         with pytest.raises(ValueError, match="argument 'kept' is on cpu, the launch on cuda"):
             runtime.launch(_greedy_walk, n, [t.cuda() for t in (mask, first_word, group_end, removed)]
                            + [kept], "cuda")
+    # a refused replay may have packed the arguments before the bad one: the next launch packs
+    # all of its own
+    assert _walk(6, [(0, 1), (2, 5)], "cpu").tolist() == [1, 0, 1, 1, 1, 0]
 
 
 def _walk(n: int, suppress: list[tuple[int, int]], device) -> torch.Tensor:
