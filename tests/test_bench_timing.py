@@ -96,7 +96,7 @@ def test_host_overhead_bench_prints_both_rows_with_ratios(capsys):
         spf.PADDED_MAX_ELEMENTS, spf.GATHER_MIN_FILL = padded, gather
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "x |" in line]
     assert [r.split(" | ")[0] for r in rows] == ["| conv block (129 voxels, padded layout)",
-                                                 "| mode check (synthetic_small, 115 modules)",
+                                                 "| mode check (synthetic_small, 111 modules)",
                                                  "| GEMM + bias + ReLU, 129 x 216 @ 216 x 8"]
 
 

@@ -219,6 +219,46 @@ def test_transposed_conv_target_and_errors(device):
         up(lone)
 
 
+@pytest.mark.parametrize("stride", [1, 2])
+def test_conv_adds_a_residual_before_its_relu(device, path, stride):
+    # relu(conv(x) + bias + residual): in inference the residual and bias are one addend of the
+    # GEMM (a row each, sliced per block in the gather layout); with gradients the sum follows
+    # the conv's Function and the gradient reaches the residual; a residual on other voxels is a
+    # union-add, as ``+``
+    feats, coords = random_sparse(device, 4, seed=13)
+    x = sp.SparseTensor(feats, coords)
+    conv = sp.Conv3d(4, 6, 3, stride=stride, bias=True).double().to(device)
+    with torch.no_grad():
+        conv.bias.normal_()
+        plain = conv(x)
+    gen = torch.Generator().manual_seed(14)
+    extra = torch.randn(plain.feats.shape, generator=gen, dtype=torch.float64).to(device)
+    with torch.no_grad():
+        got = conv.run(x, conv.kernel, conv.bias, relu=True, residual=plain.replace(extra))
+    assert got.coord_key == plain.coord_key
+    torch.testing.assert_close(got.feats, torch.relu(plain.feats + extra))
+    grads = []
+    for fused in (True, False):
+        r = extra.clone().requires_grad_(True)
+        conv.kernel.grad = None
+        if fused:
+            y = conv.run(x, conv.kernel, conv.bias, relu=True, residual=plain.replace(r)).feats
+        else:
+            y = torch.relu(conv(x).feats + r)
+        (y * torch.arange(1.0, 7.0, dtype=torch.float64, device=device)).sum().backward()
+        grads.append((y.detach(), r.grad, conv.kernel.grad))
+    assert grads[0][1].abs().sum() > 0
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+    if stride == 1:  # other voxels (a subset, in another manager): the union-add's voxels
+        other = sp.SparseTensor(extra[:30], plain.coords[:30])
+        with torch.no_grad():
+            got = conv.run(x, conv.kernel, conv.bias, relu=True, residual=other)
+            want = plain + other
+        assert torch.equal(got.coords, want.coords)
+        torch.testing.assert_close(got.feats, torch.relu(want.feats))
+
+
 # ------------------------------------------------------------------ pooling
 
 @pytest.mark.parametrize("kernel_size,stride", [(2, 2), (3, 2), (3, 1), (1, 2)])

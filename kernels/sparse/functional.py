@@ -306,12 +306,13 @@ def _relu_if(out: torch.Tensor, relu: bool) -> torch.Tensor:
 
 
 def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch.Tensor:
-    """``a @ b`` (+ ``bias`` [1, C]) (then ReLU when ``relu``), into ``out`` if given. With a
-    bias the ReLU runs in the GEMM's epilogue where the backend has one (cuBLASLt on CUDA)."""
+    """``a @ b`` (+ ``bias``: [1, C], or [M, C] a row each) (then ReLU when ``relu``), into
+    ``out`` if given. With a [1, C] bias the ReLU runs in the GEMM's epilogue where the backend
+    has one (cuBLASLt on CUDA)."""
     if bias is None:
         return _relu_if(torch.mm(a, b, out=out), relu)
     if relu:
-        return torch._addmm_activation(bias.reshape(-1), a, b, out=out)
+        return torch._addmm_activation(bias.reshape(-1) if bias.shape[0] == 1 else bias, a, b, out=out)
     return torch.addmm(bias, a, b, out=out)
 
 
@@ -438,7 +439,8 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``, then ReLU if ``relu``) over
     blocks of output rows: each block's partners gathered into one reused buffer
     [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
-    if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0:
+    if (_mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0
+            and (bias is None or bias.shape[0] == 1)):
         table, order = _mma_rows(kernel_map)
         return mma_conv.gather_gemm(feats, table, w.transpose(1, 2), order, bias, relu)
     table = kernel_map.out_table
@@ -446,7 +448,8 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, table):
-        _gemm(gathered, w2, bias, relu, out=out[a:b])
+        _gemm(gathered, w2, bias if bias is None or bias.shape[0] == 1 else bias[a:b], relu,
+              out=out[a:b])
     return out
 
 
@@ -556,13 +559,18 @@ def _autocast_off(device_type: str):
     return contextlib.nullcontext()
 
 
-def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str, bias=None, relu: bool = False):
-    """(output [N_out, C_out] (+ ``bias`` [1, C_out], then ReLU if ``relu``: in the GEMM where
-    the layout allows), the weight in feats' dtype) of one conv, autocast off inside."""
+def _conv_forward(feats, weight, kernel_map: KernelMap, layout: str, bias=None, relu: bool = False,
+                  residual=None):
+    """(output [N_out, C_out] (+ ``bias`` [1, C_out], + ``residual`` [N_out, C_out], then ReLU if
+    ``relu``: in the GEMM where the layout allows, the residual and bias as one addend of a row
+    each), the weight in feats' dtype) of one conv, autocast off inside."""
     with _autocast_off(feats.device.type):
         w = weight.to(feats.dtype)
         if bias is not None:
             bias = bias.reshape(1, -1).to(feats.dtype)
+        if residual is not None:
+            residual = residual.to(feats.dtype)
+            bias = residual if bias is None else residual + bias
         return _LAYOUT_FUNCTIONS[layout][0](feats, w, kernel_map, bias, relu), w
 
 
@@ -618,44 +626,59 @@ def _check_geometry(kernel_size: int, stride: int) -> None:
 
 
 def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
-           out_key: int, relu: bool) -> SparseTensor:
+           out_key: int, relu: bool, residual: SparseTensor | None = None) -> SparseTensor:
+    """The conv's output (+ bias, + ``residual``, then ReLU if ``relu``) on ``out_key``'s voxels."""
     feats = x.feats.to(compute_dtype(x.feats))
-    needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad)
+    needs_grad = torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad or (
+        residual is not None and residual.feats.requires_grad))
     layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
-    if not needs_grad:  # no graph to record: skip autograd's Function machinery (host time)
-        out = _conv_forward(feats, weight, kernel_map, layout, bias, relu)[0]
+    on_out = residual is None or (residual.manager is x.manager and residual.coord_key == out_key)
+    if not needs_grad and on_out:  # no graph to record: skip autograd's Function machinery (host time)
+        out = _conv_forward(feats, weight, kernel_map, layout, bias, relu,
+                            None if residual is None else residual.feats)[0]
         return SparseTensor._derived(out, x.manager, out_key)
-    out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
-    if bias is not None:
-        out = out + bias.reshape(1, -1).to(out.dtype)
-    return SparseTensor._derived(torch.relu(out) if relu else out, x.manager, out_key)
+    if needs_grad:
+        out = _SparseConvFunction.apply(feats, weight, kernel_map, layout)
+        if bias is not None:
+            out = out + bias.reshape(1, -1).to(out.dtype)
+    else:
+        out = _conv_forward(feats, weight, kernel_map, layout, bias)[0]
+    out = SparseTensor._derived(out, x.manager, out_key)
+    if residual is not None:
+        out = out + residual  # a union-add where the residual's voxels are others
+    return out._with_feats(torch.relu(out.feats)) if relu else out
 
 
 def conv(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stride: int = 1,
-         bias: torch.Tensor | None = None, relu: bool = False) -> SparseTensor:
+         bias: torch.Tensor | None = None, relu: bool = False,
+         residual: SparseTensor | None = None) -> SparseTensor:
     """Sparse conv (cross-correlation). stride 1: submanifold (output coords = input coords);
     stride s > 1: output coords ``floor(c / (s*ts)) * (s*ts)`` at tensor stride ``s*ts``.
     Kernel offsets are scaled by the input tensor stride ``ts``. weight: [k^D, C_in, C_out].
-    ``relu``: a ReLU on the output (in inference fused into the GEMM where the layout allows)."""
+    ``residual``: a tensor added to the output (``+``: a union-add where its voxels differ);
+    ``relu``: a ReLU after that (in inference both fused into the GEMM where the layout allows)."""
     _check_geometry(kernel_size, stride)
     _check_weight(x, weight, kernel_size)
     manager, key = x.manager, x.coord_key
     if stride == 1:
-        return _apply(x, weight, bias, manager.submanifold_map(key, kernel_size), key, relu)
+        return _apply(x, weight, bias, manager.submanifold_map(key, kernel_size), key, relu, residual)
     out_key = manager.downsample(key, stride)
-    return _apply(x, weight, bias, manager.strided_map(key, out_key, kernel_size), out_key, relu)
+    return _apply(x, weight, bias, manager.strided_map(key, out_key, kernel_size), out_key, relu,
+                  residual)
 
 
 def conv_transpose(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stride: int = 1,
                    bias: torch.Tensor | None = None, generative: bool = False,
-                   target: SparseTensor | None = None, relu: bool = False) -> SparseTensor:
+                   target: SparseTensor | None = None, relu: bool = False,
+                   residual: SparseTensor | None = None) -> SparseTensor:
     """Sparse transposed conv to tensor stride ``ts / stride`` (``out[c + offset] += in[c] @ W``,
     offsets scaled by the output stride; the adjoint of :func:`conv` with the same geometry).
 
     generative=True: every offset of every input voxel becomes an output voxel (MinkowskiEngine's
     generative transposed conv), output sorted by (batch, x, y, z). Otherwise the output coords are
     ``target``'s, or the manager's default set at the output stride (the input's own
-    downsampling chain); stride 1 keeps the input coords. ``relu`` as in :func:`conv`.
+    downsampling chain); stride 1 keeps the input coords. ``residual``, ``relu`` as in
+    :func:`conv`.
     """
     _check_geometry(kernel_size, stride)
     _check_weight(x, weight, kernel_size)
@@ -666,7 +689,7 @@ def conv_transpose(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stri
         if target is not None:
             raise ValueError("target is only used when generative=False")
         out_key, kernel_map = manager.generative(key, kernel_size, stride)
-        return _apply(x, weight, bias, kernel_map, out_key, relu)
+        return _apply(x, weight, bias, kernel_map, out_key, relu, residual)
     out_stride = x.stride // stride
     if target is not None:
         if not isinstance(target, SparseTensor) or target.manager is not manager \
@@ -679,7 +702,7 @@ def conv_transpose(x: SparseTensor, weight: torch.Tensor, kernel_size: int, stri
     else:
         out_key = manager.default_key(x.dimension, out_stride)
     return _apply(x, weight, bias, manager.transposed_map(key, out_key, kernel_size), out_key,
-                  relu)
+                  relu, residual)
 
 
 def max_pool(x: SparseTensor, kernel_size: int, stride: int = 1) -> SparseTensor:

@@ -47,9 +47,9 @@ class _ConvBase(nn.Module):
         return self.run(x, self.kernel, self.bias)
 
     def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
-            *args, relu: bool = False) -> SparseTensor:
+            *args, relu: bool = False, residual: SparseTensor | None = None) -> SparseTensor:
         """This conv's geometry with the given kernel [k^D, C_in, C_out] and bias ([1, C_out] or
-        [C_out]), then a ReLU if ``relu``."""
+        [C_out]), plus ``residual`` if given, then a ReLU if ``relu``."""
         raise NotImplementedError
 
     @property
@@ -66,8 +66,8 @@ class Conv3d(_ConvBase):
     """Sparse conv: stride 1 submanifold, stride s > 1 onto ``floor(c/(s*ts))*(s*ts)``."""
 
     def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
-            relu: bool = False) -> SparseTensor:
-        return F.conv(x, kernel, self.kernel_size, self.stride, bias, relu)
+            relu: bool = False, residual: SparseTensor | None = None) -> SparseTensor:
+        return F.conv(x, kernel, self.kernel_size, self.stride, bias, relu, residual)
 
 
 class Conv2d(Conv3d):
@@ -92,9 +92,10 @@ class ConvTranspose3d(_ConvBase):
         return self.run(x, self.kernel, self.bias, target)
 
     def run(self, x: SparseTensor, kernel: torch.Tensor, bias: torch.Tensor | None,
-            target: SparseTensor | None = None, relu: bool = False) -> SparseTensor:
+            target: SparseTensor | None = None, relu: bool = False,
+            residual: SparseTensor | None = None) -> SparseTensor:
         return F.conv_transpose(x, kernel, self.kernel_size, self.stride, bias, self.generative,
-                                target, relu)
+                                target, relu, residual)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", generative={self.generative}"
@@ -192,19 +193,22 @@ class ReLU(nn.Module):
         return x._with_feats(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
 
 
-def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args,
-              relu: bool = False) -> SparseTensor:
-    """``norm(conv(x, *args))``, then a ReLU if ``relu``; in inference one conv with the
-    normalisation folded in (:meth:`BatchNorm.folded`) and the ReLU in its GEMM where the layout
-    allows: no normalisation pass or ReLU pass, their host time and launches saved."""
+def conv_norm(conv: _ConvBase, norm: BatchNorm, x: SparseTensor, *args, relu: bool = False,
+              residual: SparseTensor | None = None) -> SparseTensor:
+    """``norm(conv(x, *args))``, plus ``residual`` if given (a ResNet block's shortcut), then a
+    ReLU if ``relu``; in inference one conv with the normalisation folded in
+    (:meth:`BatchNorm.folded`) and the residual and ReLU in its GEMM where the layout allows: no
+    normalisation, add or ReLU pass, their host time and launches saved."""
     if not isinstance(conv, _ConvBase) or not isinstance(norm, BatchNorm):
         raise TypeError(f"conv_norm takes a sparse conv and a kernels.sparse.BatchNorm, got "
                         f"{type(conv).__name__} and {type(norm).__name__}")
     folded = norm.folded(conv, F.compute_dtype(x.feats))
     if folded is None:
         out = norm(conv(x, *args))
+        if residual is not None:
+            out = out + residual
         return out._with_feats(torch.relu(out.feats)) if relu else out
-    return conv.run(x, *folded, *args, relu=relu)
+    return conv.run(x, *folded, *args, relu=relu, residual=residual)
 
 
 class ConvNorm(nn.Sequential):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from kernels.sparse import BatchNorm, Conv3d, MaxPool3d, ReLU, SparseTensor, conv_norm
+from kernels.sparse import BatchNorm, Conv3d, MaxPool3d, SparseTensor, conv_norm
 
 __all__ = ["BasicBlock", "MinkResNet", "init_convs_and_norms"]
 
@@ -29,16 +29,14 @@ class BasicBlock(nn.Module):
         self.norm1 = BatchNorm(channels)
         self.conv2 = Conv3d(channels, channels, 3, 1)
         self.norm2 = BatchNorm(channels)
-        self.relu = ReLU()
         self.downsample = None
         if stride != 1 or in_channels != channels:
             self.downsample = nn.Sequential(Conv3d(in_channels, channels, 1, stride), BatchNorm(channels))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         out = conv_norm(self.conv1, self.norm1, x, relu=True)
-        out = conv_norm(self.conv2, self.norm2, out)
         identity = x if self.downsample is None else conv_norm(*self.downsample, x)
-        return self.relu(out + identity)
+        return conv_norm(self.conv2, self.norm2, out, relu=True, residual=identity)
 
 
 class MinkResNet(nn.Module):
