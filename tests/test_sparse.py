@@ -257,6 +257,8 @@ def test_conv_adds_a_residual_before_its_relu(device, path, stride):
             want = plain + other
         assert torch.equal(got.coords, want.coords)
         torch.testing.assert_close(got.feats, torch.relu(want.feats))
+    with pytest.raises(ValueError, match="the residual has 5 channels, the conv's output 6"):
+        conv.run(x, conv.kernel, conv.bias, residual=plain.replace(extra[:, :5]))
 
 
 # ------------------------------------------------------------------ pooling

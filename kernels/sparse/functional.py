@@ -305,6 +305,12 @@ def _relu_if(out: torch.Tensor, relu: bool) -> torch.Tensor:
     return out.relu_() if relu else out
 
 
+def _one_row(bias) -> bool:
+    """Whether a layout's ``bias`` is None or one row [1, C] added to every output (not an
+    addend [N_out, C] of a row each: a residual with the bias)."""
+    return bias is None or bias.shape[0] == 1
+
+
 def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch.Tensor:
     """``a @ b`` (+ ``bias``: [1, C], or [M, C] a row each) (then ReLU when ``relu``), into
     ``out`` if given. With a [1, C] bias the ReLU runs in the GEMM's epilogue where the backend
@@ -312,7 +318,7 @@ def _gemm(a: torch.Tensor, b: torch.Tensor, bias, relu: bool, out=None) -> torch
     if bias is None:
         return _relu_if(torch.mm(a, b, out=out), relu)
     if relu:
-        return torch._addmm_activation(bias.reshape(-1) if bias.shape[0] == 1 else bias, a, b, out=out)
+        return torch._addmm_activation(bias.reshape(-1) if _one_row(bias) else bias, a, b, out=out)
     return torch.addmm(bias, a, b, out=out)
 
 
@@ -439,8 +445,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     """``out[o] = sum_k feats[table[o, k]] @ w[k]`` (+ ``bias``, then ReLU if ``relu``) over
     blocks of output rows: each block's partners gathered into one reused buffer
     [rows, K*C_in], then one GEMM into its rows (or both in one kernel, :func:`_mma`)."""
-    if (_mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0
-            and (bias is None or bias.shape[0] == 1)):
+    if _mma(feats) and w.shape[2] % mma_conv.CHANNEL_MULTIPLE == 0 and _one_row(bias):
         table, order = _mma_rows(kernel_map)
         return mma_conv.gather_gemm(feats, table, w.transpose(1, 2), order, bias, relu)
     table = kernel_map.out_table
@@ -448,8 +453,7 @@ def _gather_mm(feats: torch.Tensor, w: torch.Tensor, kernel_map: KernelMap,
     w2 = w.reshape(-1, w.shape[2])
     out = feats.new_empty(table.shape[0], w.shape[2])
     for a, b, gathered in _gather_blocks(feats, table):
-        _gemm(gathered, w2, bias if bias is None or bias.shape[0] == 1 else bias[a:b], relu,
-              out=out[a:b])
+        _gemm(gathered, w2, bias if _one_row(bias) else bias[a:b], relu, out=out[a:b])
     return out
 
 
@@ -633,6 +637,9 @@ def _apply(x: SparseTensor, weight: torch.Tensor, bias, kernel_map: KernelMap,
         residual is not None and residual.feats.requires_grad))
     layout = _layout(kernel_map, weight.shape[1], weight.shape[2], feats.dtype, needs_grad)
     on_out = residual is None or (residual.manager is x.manager and residual.coord_key == out_key)
+    if residual is not None and residual.feats.shape[1] != weight.shape[2]:
+        raise ValueError(f"the residual has {residual.feats.shape[1]} channels, the conv's output "
+                         f"{weight.shape[2]}")
     if not needs_grad and on_out:  # no graph to record: skip autograd's Function machinery (host time)
         out = _conv_forward(feats, weight, kernel_map, layout, bias, relu,
                             None if residual is None else residual.feats)[0]

@@ -109,8 +109,9 @@ class LayoutHead(nn.Module):
             self.z_encoder = nn.Sequential(nn.Linear(self.n_quantiles, z_hidden), nn.ReLU(),
                                            nn.Linear(z_hidden, z_hidden), nn.ReLU(),
                                            nn.Linear(z_hidden, z_hidden), nn.BatchNorm1d(z_hidden))
-            self.register_buffer("quantile_levels", quantile_levels(self.n_quantiles), persistent=False)
-            self._levels_host = quantile_levels(self.n_quantiles).numpy()  # the ranks' host copy
+            levels = quantile_levels(self.n_quantiles)
+            self._levels_host = levels.numpy().copy()  # for the ranks, on the host
+            self.register_buffer("quantile_levels", levels, persistent=False)
             z_dim = z_hidden
         width = in_channels + z_dim
         self.conv_reg = nn.Sequential(nn.Linear(width, width), nn.ReLU(), nn.Linear(width, n_params))
