@@ -278,6 +278,54 @@ def test_max_pool_matches_dense(device, path, kernel_size, stride, tensor_stride
     torch.testing.assert_close(y.feats.cpu(), ref, rtol=0, atol=0)
 
 
+def _pairs_max_pool_layout(monkeypatch, device):
+    """Max pools of this test off the padded layout (the one the Warp window kernels stand in for)."""
+    monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (0, 0))
+    monkeypatch.setitem(spf.GATHER_MIN_FILL, device.type, (None,) * 3)
+    monkeypatch.setitem(spf.MMA_MIN_FILL, device.type, (None, None))
+
+
+@pytest.mark.parametrize("tensor_stride", [1, 2])
+def test_warp_max_pool_matches_the_pairs_way(device, monkeypatch, tensor_stride):
+    # non-overlapping windows (2x2x2, stride 2) on the Warp kernels: the same max as the pairs
+    # way and, with every window's max a single input (random fp32 feats: no ties), the same
+    # gradient; a 3x3x3 stride-2 pool (overlapping windows) keeps the pairs way
+    from kernels.sparse import pooling
+    _pairs_max_pool_layout(monkeypatch, device)
+    calls = []
+    window_max = pooling.window_max
+    monkeypatch.setattr(pooling, "window_max", lambda *a: calls.append(1) or window_max(*a))
+    feats, coords = random_sparse(device, 5, tensor_stride, dtype=torch.float32, seed=12)
+    weights = torch.arange(1.0, 6.0, device=device)
+    outs = []
+    for warp in (False, True):
+        monkeypatch.setitem(spf.WARP_MAX_POOL, device.type, warp)
+        f = feats.clone().requires_grad_(True)
+        y = sp.max_pool(sp.SparseTensor(f, coords, tensor_stride), 2, 2)
+        (y.feats * weights).sum().backward()
+        outs.append((y.coords, y.feats.detach(), f.grad))
+        sp.max_pool(sp.SparseTensor(f, coords, tensor_stride), 3, 2)
+    assert len(calls) == 1  # the Warp run's 2x2x2 pool only
+    assert outs[1][2].abs().sum() > 0
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+
+
+def test_warp_max_pool_sends_a_tied_windows_gradient_to_its_first_input(device, monkeypatch):
+    # MinkowskiEngine's rule: three voxels of one 2x2x2 window tie at the max; the first in offset
+    # order (x fastest: (0,0,0), then (1,0,0), then (0,1,0)) gets the whole gradient (torch's
+    # scatter_reduce would share it in thirds); fp16 and fp32 alike
+    _pairs_max_pool_layout(monkeypatch, device)
+    monkeypatch.setitem(spf.WARP_MAX_POOL, device.type, True)
+    coords = torch.tensor([[0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 0], [0, 1, 1, 1]], dtype=torch.int32)
+    for dtype in (torch.float32, torch.float16):
+        f = torch.tensor([[2.0], [2.0], [2.0], [-1.0]], dtype=dtype, device=device).requires_grad_(True)
+        y = sp.max_pool(sp.SparseTensor(f, coords.to(device)), 2, 2)
+        (y.feats.float() * 3.0).sum().backward()
+        assert y.feats.tolist() == [[2.0]]
+        assert f.grad.float().flatten().tolist() == [0.0, 0.0, 3.0, 0.0]
+
+
 @pytest.mark.parametrize("dtype,small", [(torch.bfloat16, 2.0 ** -8), (torch.float16, 2.0 ** -11)])
 @pytest.mark.parametrize("transposed", [False, True])
 def test_16bit_convs_sum_in_fp32(device, path, dtype, small, transposed, monkeypatch):
@@ -362,8 +410,10 @@ def test_non_overlapping_max_pool_has_torchs_scatter_reduce_gradient(device, dty
     # the pair path's 2x2x2 stride-2 max pool reduces each input where it lies and routes the
     # gradient through row gathers (functional._WindowMax): the same bits as autograd through
     # torch's scatter_reduce "amax", ties included (ReLU zeros: a window's max shared by several
-    # inputs, and the zero the reduction starts from counted once where the max is 0)
+    # inputs, and the zero the reduction starts from counted once where the max is 0); the Warp
+    # kernels' way (first input takes a tied gradient) is off here
     monkeypatch.setitem(spf.PADDED_MAX_ELEMENTS, device.type, (0, 0))
+    monkeypatch.setitem(spf.WARP_MAX_POOL, device.type, False)
     feats, coords = random_sparse(device, 8, dtype=torch.float32, seed=11)
     feats = torch.where(torch.rand_like(feats) < 0.5, feats.relu(), feats).to(dtype)
     x = sp.SparseTensor(feats, coords)

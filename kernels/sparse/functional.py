@@ -27,7 +27,7 @@ import contextlib
 import torch
 
 from ..runtime import check_tensor
-from . import mma_conv, rows, tile_conv
+from . import mma_conv, pooling, rows, tile_conv
 from .kmap import KernelMap
 from .tensor import SparseTensor, sum_dtype
 
@@ -171,6 +171,14 @@ MMA_INPUT_SIDE = True
 # generative transposed convs padded; one H100 start, alternating): 109.05 / 116.33 ms against
 # 109.98 / 110.67 (spconv 101.1-106.6 in the same processes), peak memory 3,901 against 4,203 MiB.
 MMA_MIN_FILL = {"cuda": (0.0, None), "cpu": (None, None)}
+# per device type, whether a max pool whose windows do not overlap (kernel size = stride) and
+# that the padded layout does not take runs on the Warp kernels of :mod:`kernels.sparse.pooling`
+# through the map's output table (CUDA training's stem pool: before, a scatter_reduce forward and
+# a backward of two row gathers, an index_add_ and a division); its gradient goes to the first
+# input at each max (MinkowskiEngine's rule) where torch's scatter_reduce shares it among ties.
+# H200, batch-16 fp16 step, `bench.step_ab`, three rounds: 56.5-56.6 ms of device time a step
+# against 59.8-60.1 off. Off on CPU (Warp runs one thread there).
+WARP_MAX_POOL = {"cuda": True, "cpu": False}
 
 
 def gather_fill(kernel_map: KernelMap, c_in: int, c_out: int) -> float:
@@ -728,6 +736,9 @@ def max_pool(x: SparseTensor, kernel_size: int, stride: int = 1) -> SparseTensor
     needs_grad = torch.is_grad_enabled() and feats.requires_grad
     if _layout(kernel_map, channels, channels, feats.dtype, needs_grad) == "padded":
         out = _padded_max(feats, kernel_map)
+    elif (kernel_size == stride and WARP_MAX_POOL.get(feats.device.type, False)
+          and pooling.supports(feats, kernel_map.out_table)):
+        out = _TableMax.apply(feats, kernel_map)
     else:
         out = _pairs_max(feats, kernel_map, windows_overlap=kernel_size > stride)
     return SparseTensor._derived(out, manager, out_key)
@@ -748,6 +759,23 @@ def _pairs_max(feats: torch.Tensor, kernel_map: KernelMap, windows_overlap: bool
         0, out_idx.unsqueeze(1).expand(-1, channels), feats.index_select(0, in_idx), "amax",
         include_self=False)
     return out
+
+
+class _TableMax(torch.autograd.Function):
+    """feats [N, C] -> [n_out, C]: each non-overlapping window's max through the map's output
+    table (:func:`kernels.sparse.pooling.window_max`), its gradient to the input it came from."""
+
+    @staticmethod
+    def forward(ctx, feats, kernel_map):
+        out, arg = pooling.window_max(feats, kernel_map.out_table)
+        ctx.save_for_backward(arg)
+        ctx.kernel_map, ctx.n_in = kernel_map, feats.shape[0]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        (arg,) = ctx.saved_tensors
+        return pooling.window_max_grad(grad_out, ctx.kernel_map.out_table, arg, ctx.n_in), None
 
 
 class _WindowMax(torch.autograd.Function):
