@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from bench.timing import AMP_DTYPES, autocast, print_profile, print_syncs, times_ms
+from bench.timing import AMP_DTYPES, autocast, print_host_profile, print_profile, print_syncs, times_ms
 from kernels.runtime import retain_freed_memory
 from tun3d.data.synthetic.generator import generate_scene
 from tun3d.model import TUN3D, collate
@@ -340,13 +340,10 @@ def _choices_as(source: str | None, target: str):
             table[target] = value
 
 
-def _host_profile(model, scene, device, n, top=25):
-    """cProfile ``n`` predicts (after the timed ones): per predict, the functions with the most own
-    and cumulative time (ms), and how many convs ran in each layout. On CUDA the host time of a
-    function includes its waits for the device."""
+def _host_profile(model, scene, device, n):
+    """cProfile ``n`` predicts (after the timed ones, :func:`bench.timing.print_host_profile`),
+    with how many convs ran in each layout per predict."""
     import collections
-    import cProfile
-    import pstats
     from kernels.sparse import functional
     layouts = collections.Counter()
     choose = functional._layout
@@ -356,29 +353,16 @@ def _host_profile(model, scene, device, n, top=25):
         layouts[layout] += 1
         return layout
 
-    functional._layout = counted
-    profiler = cProfile.Profile()
-    try:
+    def predict():
         with torch.no_grad():
-            _sync(device)
-            t = time.perf_counter()
-            profiler.enable()
-            for _ in range(n):
-                model.predict_batch([scene])
-            _sync(device)
-            profiler.disable()
-            wall = (time.perf_counter() - t) / n
+            model.predict_batch([scene])
+
+    functional._layout = counted
+    try:
+        print_host_profile(predict, device, n, "predict")
     finally:
         functional._layout = choose
-    stats = pstats.Stats(profiler).stats  # (file, line, name) -> (calls, ncalls, tottime, cumtime, _)
-    print(f"host profile, {n} predicts under cProfile: {1e3 * wall:.1f} ms a predict; convs per "
-          "predict by layout: " + ", ".join(f"{k} {v / n:g}" for k, v in layouts.most_common()))
-    for title, column in (("own", 2), ("cumulative", 3)):
-        print(f"{'calls':>8} {title + ' ms':>14}  function (per predict)")
-        rows = sorted(stats.items(), key=lambda kv: -kv[1][column])[:top]
-        for (file, line, name), row in rows:
-            where = name if file == "~" else f"{file.split('site-packages/')[-1].split('main/')[-1]}:{line} {name}"
-            print(f"{row[1] / n:8.0f} {1e3 * row[column] / n:14.2f}  {where}")
+    print("convs per predict by layout: " + ", ".join(f"{k} {v / n:g}" for k, v in layouts.most_common()))
 
 
 # ops that only make a view of their input (no kernel on any device)

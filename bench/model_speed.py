@@ -14,7 +14,8 @@ import copy
 
 import torch
 
-from bench.timing import AMP_DTYPES, autocast, median_p90, print_profile, print_syncs, times_ms
+from bench.timing import (AMP_DTYPES, autocast, median_p90, print_host_profile, print_profile,
+                          print_syncs, times_ms)
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import mma_conv
 from kernels.sparse import modules as sparse_modules
@@ -163,6 +164,11 @@ def main(argv=None):
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
                         "time, our convs' time per layout, launches and copies per call")
+    p.add_argument("--host-profile", type=int, default=0, metavar="N",
+                   help="after the timings, cProfile N calls of each of ours: predict, forward, the "
+                        "training step, and the step on a batch whose kernel maps are built (no "
+                        "host wait in it: its host cost of queueing the work); per call, the "
+                        "functions with the most own and cumulative host time")
     p.add_argument("--gather-min-fill", type=_fill_or_none, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
                         "table on the gather layout, 'none': on none of them, fp32 and fp16 / bf16 "
@@ -321,6 +327,9 @@ def main(argv=None):
         profiled.append(("train step (ours)", lambda: ours_step(False)))
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step))
+        built = model._network_input(batch)
+        host_profiled = [("train step (ours)", lambda: ours_step(False)),
+                         ("train step on built maps (ours)", lambda: ours_step(False, built))]
         if args.phases:
             rows += _phase_rows(collate_batch, model._network_input, lambda x: ours_step(False, x),
                                 peer_step if peer is not None else None, args.batch, device,
@@ -337,6 +346,10 @@ def main(argv=None):
     if args.syncs and device.type == "cuda":
         for what, fn in [("predict", predict)] + [entry for entry in profiled if entry[0].endswith("(ours)")]:
             print_syncs(fn, what)
+    if args.host_profile:
+        for what, fn in [("predict", predict), ("forward (ours)", fwd)] + (
+                [] if args.no_train else host_profiled):
+            print_host_profile(fn, device, args.host_profile, what)
     if args.profile:
         _name_layout_ranges()
     for what, fn in profiled if args.profile else ():

@@ -104,6 +104,38 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
             print(f"{key}: {calls[key] / n:.0f} per {what}")
 
 
+def print_host_profile(fn, device, n: int, what: str, top: int = 25) -> float:
+    """Run ``fn`` ``n`` times under cProfile and print, per call, the functions with the most own
+    and cumulative host time (ms) and their calls; returns the wall time per call (ms, profiled).
+    On CUDA a function's time includes the host's waits for the device inside it (none where
+    ``fn`` queues its work without reading anything back: then the printout is the host's cost
+    of queueing it)."""
+    import cProfile
+    import pstats
+    device = torch.device(device)
+    profiler = cProfile.Profile()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    profiler.enable()
+    for _ in range(n):
+        fn()
+    profiler.disable()
+    host_ms = (time.perf_counter() - start) * 1e3 / n
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    wall_ms = (time.perf_counter() - start) * 1e3 / n
+    stats = pstats.Stats(profiler).stats  # (file, line, name) -> (calls, ncalls, tottime, cumtime, _)
+    print(f"\nhost profile, {n} x {what} under cProfile: {host_ms:.1f} ms of host time per call "
+          f"until the last one returned, {wall_ms:.1f} ms until the device finished")
+    for title, column in (("own", 2), ("cumulative", 3)):
+        print(f"{'calls':>8} {title + ' ms':>14}  function (per {what})")
+        for (file, line, name), row in sorted(stats.items(), key=lambda kv: -kv[1][column])[:top]:
+            where = name if file == "~" else f"{file.split('site-packages/')[-1].split('main/')[-1]}:{line} {name}"
+            print(f"{row[1] / n:8.0f} {1e3 * row[column] / n:14.2f}  {where}")
+    return wall_ms
+
+
 def print_syncs(fn, what: str) -> None:
     """Run ``fn`` once on CUDA under torch's sync debug mode and print each source line that made
     the host wait for the device, with its count. ``what`` names the call in the printout."""

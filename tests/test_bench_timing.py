@@ -6,7 +6,7 @@ import warnings
 import pytest
 import torch
 
-from bench.timing import autocast, median_p90, print_profile, print_syncs, times_ms
+from bench.timing import autocast, median_p90, print_host_profile, print_profile, print_syncs, times_ms
 
 
 def test_times_ms_runs_warmup_then_repeats():
@@ -35,6 +35,21 @@ def test_print_profile_sums_named_ranges(capsys):
     print_profile(twice, "cpu", 3, "call", ranges="step ")
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("step doubling:"))
     assert line.endswith("in 2 calls per call") and float(line.split()[2]) > 0
+
+
+def _host_profiled_work(n):
+    return sum(i * i for i in range(n))
+
+
+def test_print_host_profile_lists_the_calls_per_call(capsys):
+    calls = []
+    wall = print_host_profile(lambda: calls.append(_host_profiled_work(20_000)), "cpu", 3, "work")
+    out = capsys.readouterr().out
+    assert len(calls) == 3 and wall > 0
+    assert "host profile, 3 x work under cProfile:" in out
+    # the helper ran once per call: a count of 1, and it shows in both tables
+    rows = [l for l in out.splitlines() if l.endswith("_host_profiled_work")]
+    assert len(rows) == 2 and all(r.split()[0] == "1" and float(r.split()[1]) > 0 for r in rows)
 
 
 def test_print_syncs_counts_only_the_wait_warnings(capsys, monkeypatch):
