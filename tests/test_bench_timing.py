@@ -38,7 +38,10 @@ def test_print_profile_sums_named_ranges(capsys):
 
 
 def _host_profiled_work(n):
-    return sum(i * i for i in range(n))
+    total = 0
+    for i in range(n):  # a loop of its own (a generator's time would be the generator's)
+        total += i * i
+    return total
 
 
 def test_print_host_profile_lists_the_calls_per_call(capsys):
