@@ -344,32 +344,55 @@ def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
     device = in_coords.device
     stride = step // scale
     parent_coords = out_coords.index_select(0, parent)
-    # offset j fits the inputs whose residue is offset_j mod stride on every axis: bucket the
-    # inputs by residue (code = sum r_a * stride^a), then each offset reads one bucket
+    # the offsets that fit an input depend only on its residue r (offset_j mod stride = r on
+    # every axis): bucket the inputs by residue (code = sum r_a * stride^a), then each bucket's
+    # other candidates are looked up together, its delta-0 offset (the parent) written directly
     residue = torch.div(in_coords[:, 1:] - parent_coords[:, 1:], scale, rounding_mode="floor")
     weights = torch.tensor([stride ** a for a in range(dim)], dtype=torch.int32, device=device)
     code = (residue * weights).sum(dim=1)
     by_code = torch.argsort(code, stable=True)
     ends = torch.cumsum(torch.bincount(code, minlength=stride ** dim), 0).tolist()
-    offsets = kernel_offsets(kernel_size, dim, 1, "cpu").tolist()
     n_in = in_coords.shape[0]
-    padded = torch.full((out_coords.shape[0], len(offsets)), n_in, dtype=torch.int32, device=device)
-    zero = torch.zeros(1, dim, dtype=torch.int32, device=device)
-    for j, off in enumerate(offsets):
-        r = [o % stride for o in off]
-        c = sum(v * stride ** a for a, v in enumerate(r))
+    padded = torch.full((out_coords.shape[0], kernel_size ** dim), n_in, dtype=torch.int32,
+                        device=device)
+    for c, (parent_offset, others, deltas) in enumerate(_offsets_by_residue(kernel_size, dim, stride)):
         rows = by_code[(ends[c - 1] if c else 0):ends[c]]
-        delta = [(v - o) // stride for v, o in zip(r, off)]
-        if not any(delta):
-            out = parent.index_select(0, rows)
-        else:
-            query = parent_coords.index_select(0, rows)
-            query[:, 1:] += torch.tensor(delta, dtype=torch.int32, device=device) * step
-            out = out_table().lookup(query, zero)[:, 0].long()
-            found = out >= 0
-            rows, out = rows[found], out[found]
-        padded[out, j] = rows.to(torch.int32)
+        if rows.numel() == 0:
+            continue
+        if parent_offset is not None:
+            padded[parent.index_select(0, rows), parent_offset] = rows.to(torch.int32)
+        if others:
+            out = out_table().lookup(parent_coords.index_select(0, rows),
+                                     deltas.to(device) * step)  # [n_c, len(others)], -1: absent
+            found_row, found_k = (out >= 0).nonzero(as_tuple=True)
+            columns = torch.tensor(others, dtype=torch.int64, device=device)
+            padded[out[found_row, found_k].long(), columns[found_k]] = rows[found_row].to(torch.int32)
     return KernelMap(padded, True, None, n_in, out_coords.shape[0], device)
+
+
+@functools.lru_cache(maxsize=64)
+def _offsets_by_residue(kernel_size: int, dim: int, stride: int) -> tuple:
+    """Per residue code (``sum r_a * stride^a``, r in [0, stride)^dim) the offsets of
+    :func:`kernel_offsets` order that an input of that residue pairs with: (the index of the one
+    whose output is the input's parent, or None; the indices of the others; their output's step
+    from the parent, int32 [len(others), dim] in units of the output stride)."""
+    offsets = _kernel_offsets(kernel_size, dim, 1, torch.device("cpu")).tolist()
+    table = []
+    for c in range(stride ** dim):
+        r = [(c // stride ** a) % stride for a in range(dim)]
+        parent_offset, others, deltas = None, [], []
+        for j, off in enumerate(offsets):
+            if any((o - v) % stride for o, v in zip(off, r)):
+                continue
+            delta = [(v - o) // stride for v, o in zip(r, off)]
+            if any(delta):
+                others.append(j)
+                deltas.append(delta)
+            else:
+                parent_offset = j
+        table.append((parent_offset, others,
+                      torch.tensor(deltas, dtype=torch.int32).reshape(len(others), dim)))
+    return tuple(table)
 
 
 def transposed_map(in_coords: torch.Tensor, out_table: HashTable, n_out: int, kernel_size: int,
