@@ -245,10 +245,12 @@ def read_counts(maps: list[KernelMap]) -> None:
     tables = [m for m in todo if m.padded is not None]
     if not tables:
         return
-    flat = torch.cat([(m.padded < m.n_partner).sum(0) for m in tables]).tolist()
+    # summed as float64 (exact to 2^53): on CPU twice as fast as the default int64 sum of bools
+    # (a [98k, 27] table: 6.9 against 13.7 ms on the 2-core box); on CUDA one reduction either way
+    flat = torch.cat([(m.padded < m.n_partner).sum(0, dtype=torch.float64) for m in tables]).tolist()
     start = 0
     for m in tables:
-        m._counts = tuple(flat[start:start + m.volume])
+        m._counts = tuple(int(c) for c in flat[start:start + m.volume])
         start += m.volume
 
 
