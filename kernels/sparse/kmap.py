@@ -357,18 +357,18 @@ def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
     n_in = in_coords.shape[0]
     padded = torch.full((out_coords.shape[0], kernel_size ** dim), n_in, dtype=torch.int32,
                         device=device)
-    for c, (parent_offset, others, deltas) in enumerate(_offsets_by_residue(kernel_size, dim, stride)):
+    for c, (parent_offset, columns, deltas) in enumerate(_offsets_by_residue(kernel_size, dim, stride)):
         rows = by_code[(ends[c - 1] if c else 0):ends[c]]
         if rows.numel() == 0:
             continue
         if parent_offset is not None:
             padded[parent.index_select(0, rows), parent_offset] = rows.to(torch.int32)
-        if others:
+        if columns.numel():
             out = out_table().lookup(parent_coords.index_select(0, rows),
-                                     deltas.to(device) * step)  # [n_c, len(others)], -1: absent
+                                     deltas.to(device) * step)  # [n_c, len(columns)], -1: absent
             found_row, found_k = (out >= 0).nonzero(as_tuple=True)
-            columns = torch.tensor(others, dtype=torch.int64, device=device)
-            padded[out[found_row, found_k].long(), columns[found_k]] = rows[found_row].to(torch.int32)
+            padded[out[found_row, found_k].long(), columns.to(device)[found_k]] = (
+                rows[found_row].to(torch.int32))
     return KernelMap(padded, True, None, n_in, out_coords.shape[0], device)
 
 
@@ -376,8 +376,8 @@ def strided_map_from_inputs(in_coords: torch.Tensor, parent: torch.Tensor,
 def _offsets_by_residue(kernel_size: int, dim: int, stride: int) -> tuple:
     """Per residue code (``sum r_a * stride^a``, r in [0, stride)^dim) the offsets of
     :func:`kernel_offsets` order that an input of that residue pairs with: (the index of the one
-    whose output is the input's parent, or None; the indices of the others; their output's step
-    from the parent, int32 [len(others), dim] in units of the output stride)."""
+    whose output is the input's parent, or None; the indices of the others, int64 [n]; their
+    output's step from the parent, int32 [n, dim] in units of the output stride), on the CPU."""
     offsets = _kernel_offsets(kernel_size, dim, 1, torch.device("cpu")).tolist()
     table = []
     for c in range(stride ** dim):
@@ -392,7 +392,7 @@ def _offsets_by_residue(kernel_size: int, dim: int, stride: int) -> tuple:
                 deltas.append(delta)
             else:
                 parent_offset = j
-        table.append((parent_offset, others,
+        table.append((parent_offset, torch.tensor(others, dtype=torch.int64),
                       torch.tensor(deltas, dtype=torch.int32).reshape(len(others), dim)))
     return tuple(table)
 
