@@ -327,9 +327,10 @@ def main(argv=None):
         profiled.append(("train step (ours)", lambda: ours_step(False)))
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step))
-        built = model._network_input(batch)
-        host_profiled = [("train step (ours)", lambda: ours_step(False)),
-                         ("train step on built maps (ours)", lambda: ours_step(False, built))]
+        if args.host_profile:
+            built = model._network_input(batch)
+            host_profiled = [("train step (ours)", lambda: ours_step(False)),
+                             ("train step on built maps (ours)", lambda: ours_step(False, built))]
         if args.phases:
             rows += _phase_rows(collate_batch, model._network_input, lambda x: ours_step(False, x),
                                 peer_step if peer is not None else None, args.batch, device,
