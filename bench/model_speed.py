@@ -192,6 +192,8 @@ def main(argv=None):
     for flag, text in switches.items():
         p.add_argument(flag, action="store_true", help=text)
     args = p.parse_args(argv)
+    if args.host_profile < 0:
+        p.error(f"--host-profile must be 0 (off) or a number of calls, got {args.host_profile}")
     device = torch.device(args.device)
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
     sparse_modules.FOLD_BATCHNORM = not args.no_fold
