@@ -138,7 +138,11 @@ def test_demo(tiny_model_path, tmp_path, capsys, monkeypatch):
     drawn = {}
     bev_png = plots.bev_png
     monkeypatch.setattr(plots, "bev_png", lambda *a, gt=None, **k: drawn.update(gt=gt) or bev_png(*a, gt=gt, **k))
+    from kernels import runtime
+    retained = []  # the CPU run keeps freed memory (recorded, not done: this is pytest's process)
+    monkeypatch.setattr(runtime, "retain_freed_memory", lambda: retained.append(True) or True)
     _predict(tiny_model_path, tmp_path, "--demo", "--seed", "5")
+    assert retained == [True]
     demo = generate_scene(5)
     assert f"demo: generated synthetic room {demo['name']}" in capsys.readouterr().out
     _check_outputs(tmp_path, demo["name"], demo["points"])

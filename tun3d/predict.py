@@ -298,6 +298,11 @@ def main(argv=None):
     except (FileNotFoundError, ValueError) as err:
         sys.exit(f"error: {err}")
     model = load_model(args.checkpoint, device)
+    if device.type == "cpu":
+        # freed memory kept for the next tensors rather than faulted in again: the demo's CPU
+        # predict took 207-276 ms instead of 276-356 (three runs each way, 2-core box)
+        from kernels.runtime import retain_freed_memory
+        retain_freed_memory()
     start = time.perf_counter()
     pred = model.predict(cloud)
     pred = {k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in pred.items()}
