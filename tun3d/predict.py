@@ -285,6 +285,12 @@ def main(argv=None):
     if not 0.0 <= args.min_score <= 1.0:
         sys.exit(f"error: --min-score must be a score between 0 and 1, got {args.min_score}")
     device = resolve_device(args.device)
+    if device.type == "cpu":
+        # freed memory kept for the next tensors rather than faulted in again (an image input's
+        # reconstruction too): the demo's CPU predict took 207-276 ms instead of 276-356 (three
+        # runs each way, 2-core box)
+        from kernels.runtime import retain_freed_memory
+        retain_freed_memory()
     if args.input is not None and os.path.isfile(args.input):
         clash = [p for p in output_paths(args.out, os.path.splitext(os.path.basename(args.input))[0])
                  if os.path.exists(p) and os.path.samefile(p, args.input)]
@@ -298,11 +304,6 @@ def main(argv=None):
     except (FileNotFoundError, ValueError) as err:
         sys.exit(f"error: {err}")
     model = load_model(args.checkpoint, device)
-    if device.type == "cpu":
-        # freed memory kept for the next tensors rather than faulted in again: the demo's CPU
-        # predict took 207-276 ms instead of 276-356 (three runs each way, 2-core box)
-        from kernels.runtime import retain_freed_memory
-        retain_freed_memory()
     start = time.perf_counter()
     pred = model.predict(cloud)
     pred = {k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in pred.items()}
