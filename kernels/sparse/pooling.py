@@ -12,16 +12,16 @@ import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
 from ..runtime import launch
+from .tile_conv import WARP_FLOAT_TYPES
 
 wp.set_module_options({"enable_backward": False})
 
-_TYPES = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16, torch.float32: wp.float32}
 MAX_VOLUME = 127  # offsets an int8 argmax holds
 
 
 @functools.cache
 def _window_max_kernel(dtype: torch.dtype):
-    t = _TYPES[dtype]
+    t = WARP_FLOAT_TYPES[dtype]
 
     @wp.kernel(module="unique")
     def window_max(feats: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
@@ -43,7 +43,7 @@ def _window_max_kernel(dtype: torch.dtype):
 
 @functools.cache
 def _window_max_grad_kernel(dtype: torch.dtype):
-    t = _TYPES[dtype]
+    t = WARP_FLOAT_TYPES[dtype]
 
     @wp.kernel(module="unique")
     def window_max_grad(grad_out: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
@@ -58,12 +58,13 @@ def _window_max_grad_kernel(dtype: torch.dtype):
 def every_kernel() -> list:
     """Every kernel of this module (each dtype): CUDA training's (a CPU run does not define them);
     ``python -m tun3d.precompile`` compiles them ahead of time."""
-    return [make(dtype) for dtype in _TYPES for make in (_window_max_kernel, _window_max_grad_kernel)]
+    return [make(dtype) for dtype in WARP_FLOAT_TYPES
+            for make in (_window_max_kernel, _window_max_grad_kernel)]
 
 
 def supports(feats: torch.Tensor, table: torch.Tensor) -> bool:
     """Whether the kernels here take feats [N, C] through table [n_out, K]."""
-    return feats.dtype in _TYPES and feats.dim() == 2 and table.shape[1] <= MAX_VOLUME
+    return feats.dtype in WARP_FLOAT_TYPES and feats.dim() == 2 and table.shape[1] <= MAX_VOLUME
 
 
 def window_max(feats: torch.Tensor, table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

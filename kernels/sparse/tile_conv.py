@@ -35,7 +35,8 @@ MAX_CHANNELS = 128    # the block's tiles (rows x C_in, C_in x cols, rows x cols
 TILE_COLS = 64        # output channels per block (C_out a multiple of it splits; else one block takes all)
 BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before its atomic add
 
-_WARP_DTYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
+# the float dtypes the tile kernels (and kernels.sparse.pooling's) take, with their Warp types
+WARP_FLOAT_TYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
 # no adjoints (bf16 tile_matmul has none; autograd is torch's); loops stay loops: an unrolled loop
 # gives every iteration its own shared-memory tiles (27 offsets x 128 channels would not fit); the
@@ -53,7 +54,7 @@ class TileTable(NamedTuple):
 
 def supports(c_in: int, c_out: int, dtype: torch.dtype) -> bool:
     """Whether the tile kernels take a conv of these channels and dtype."""
-    return max(c_in, c_out) <= MAX_CHANNELS and dtype in _WARP_DTYPES
+    return max(c_in, c_out) <= MAX_CHANNELS and dtype in WARP_FLOAT_TYPES
 
 
 def _cols(c_dst: int) -> int:
@@ -66,7 +67,7 @@ def _cols(c_dst: int) -> int:
 def _kernel(scatter: bool, volume: int, c_src: int, c_dst: int, dtype: torch.dtype):
     """The tile kernel of one direction, offset count, channel pair and dtype (compiled once):
     block (b, j) computes the ``_cols(c_dst)`` output channels j of block b of centres."""
-    t = _WARP_DTYPES[dtype]
+    t = WARP_FLOAT_TYPES[dtype]
     rows, cols = TILE_ROWS, _cols(c_dst)
     if scatter:
         @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
@@ -107,7 +108,7 @@ def _weight_grad_kernel(gather_inputs: bool, c_in: int, c_out: int, dtype: torch
     channels j, as in :func:`_kernel`) over the ``BLOCKS_PER_CHUNK`` blocks of centres of its chunk,
     then adds the sum to ``grad_w[k]`` atomically. The inputs are gathered through nbr when the
     centres are the outputs (``gather_inputs``), else the output gradients are."""
-    t = _WARP_DTYPES[dtype]
+    t = WARP_FLOAT_TYPES[dtype]
     rows, cols, chunk_blocks = TILE_ROWS, _cols(c_out), BLOCKS_PER_CHUNK
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS)
