@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 import kernels.sparse as sp
 import kernels.sparse.functional as spf
+import kernels.sparse.tensor as sp_tensor
 
 B, G = 2, 6  # batch items, dense grid cells per axis
 
@@ -459,6 +460,28 @@ def test_union_add_matches_dict(device):
     torch.testing.assert_close((a + c).feats, out.feats)
     with pytest.raises(ValueError, match="strides"):
         a + sp.SparseTensor(fb, cb, 1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_warp_union_add_matches_the_index_add_way(device, dtype, monkeypatch):
+    # rows.add_rows (a copy of a, then b's rows added without atomics) against cat + index_add_:
+    # the same bits forward (each overlapping row one rounded sum) and the same gradients
+    fa, ca = random_sparse(device, 6, 2, seed=9, dtype=torch.float32)
+    fb, cb = random_sparse(device, 6, 2, seed=10, dtype=torch.float32)
+    results = {}
+    for warp in (True, False):
+        monkeypatch.setitem(sp_tensor.WARP_UNION_ADD, device.type, warp)
+        a_feats = fa.to(dtype).requires_grad_(True)
+        b_feats = fb.to(dtype).requires_grad_(True)
+        a = sp.SparseTensor(a_feats, ca, 2)
+        out = a + sp.SparseTensor(b_feats, cb, 2, manager=a.manager)
+        probe = torch.randn(out.feats.shape, generator=torch.Generator().manual_seed(3)).to(device, dtype)
+        (out.feats * probe).sum().backward()
+        results[warp] = (out.feats.detach(), a_feats.grad, b_feats.grad)
+    shared = {tuple(r) for r in ca.tolist()} & {tuple(r) for r in cb.tolist()}
+    assert 0 < len(shared) < len(cb)  # rows added to a's and new rows alike
+    for got, want in zip(results[True], results[False]):
+        assert got.dtype == dtype and torch.equal(got, want)
 
 
 def test_cat_and_replace(device):

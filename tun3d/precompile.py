@@ -32,12 +32,14 @@ def run_pipeline_once(config: str, seed: int = 0) -> None:
     """One prediction and one training step (forward + backward) of ``config``'s network on a
     small generated room, on the CPU: creates (and compiles for CPU) the kernels they launch."""
     import kernels.nms, kernels.raycast, kernels.tsdf, kernels.voxelization  # noqa: F401  (their modules)
-    from kernels.sparse import mma_conv, pooling
+    from kernels.sparse import mma_conv, pooling, rows
     from tun3d.data.synthetic.generator import generate_scene
 
-    # CUDA's own (fp16 / bf16 training convs, training max pools): the CPU run never defines them
+    # CUDA's own (fp16 / bf16 training convs, training max pools, union-adds): the CPU run never
+    # defines them
     mma_conv.every_kernel()
     pooling.every_kernel()
+    rows.every_kernel()
 
     scene = generate_scene(seed, max_points=4000)
     model = TUN3D.from_config(config)

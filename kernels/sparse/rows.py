@@ -9,6 +9,9 @@ launch and its bytes) per source. The Warp kernel needs rows of whole 32-bit wor
 32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count) and a source whose
 gradient autograd does not record (a conv's gathers run inside its autograd Function; a max
 pool's in training do not); other gathers (fp64 among them) take the other way. Which layouts ask for the kernel is ``functional.WARP_GATHER_LAYOUTS``.
+
+``add_rows(out, src, index, n_kept)`` adds each row of src into row ``index[j]`` of out in one Warp
+kernel, without atomics (the indices are distinct): a union-add's second operand.
 """
 # (no ``from __future__ import annotations``: Warp evaluates the kernels' annotations, which name
 # a variable of the enclosing factory)
@@ -103,4 +106,48 @@ def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill:
         b = min(index.shape[0], a + step)
         launch(kernel, (b - a) * row_words, [words_in, index[a:b], fill_word, words_out[a:b]],
                src_source.device)
+    return out
+
+
+# float dtypes :func:`add_rows` takes
+_ADD_TYPES = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16, torch.float32: wp.float32}
+
+
+@functools.cache
+def _add_rows_kernel(dtype: torch.dtype):
+    t = _ADD_TYPES[dtype]
+
+    @wp.kernel(module="unique")
+    def add_rows_kernel(src: wp.array2d(dtype=t), index: wp.array(dtype=wp.int32), n_kept: int,
+                        out: wp.array2d(dtype=t)):
+        j, c = wp.tid()
+        o = index[j]
+        value = src[j, c]
+        if o < n_kept:
+            value = out[o, c] + value
+        out[o, c] = value
+    return add_rows_kernel
+
+
+def every_kernel() -> list:
+    """The :func:`add_rows` kernels (each dtype): CUDA's union-adds (a CPU run does not define
+    them); ``python -m tun3d.precompile`` compiles them ahead of time."""
+    return [_add_rows_kernel(dtype) for dtype in _ADD_TYPES]
+
+
+def supports_add(out: torch.Tensor, src: torch.Tensor) -> bool:
+    """Whether :func:`add_rows` takes these tensors: one float dtype of :data:`_ADD_TYPES`, one
+    device, 2D with the same channels."""
+    return (out.dtype == src.dtype and out.dtype in _ADD_TYPES and out.device == src.device
+            and out.dim() == src.dim() == 2 and out.shape[1] == src.shape[1])
+
+
+def add_rows(out: torch.Tensor, src: torch.Tensor, index: torch.Tensor, n_kept: int) -> torch.Tensor:
+    """In place, returns ``out`` [M, C] (contiguous): for each row j of ``src`` [R, C],
+    ``out[index[j]] = out[index[j]] + src[j]`` where ``index[j] < n_kept``, else ``= src[j]``
+    (the row's old value, e.g. uninitialised memory, is not read). ``index`` int32 [R] holds
+    distinct rows of out (no two src rows meet: no atomics, each sum rounded once)."""
+    if src.shape[0]:
+        launch(_add_rows_kernel(src.dtype), tuple(src.shape), [src.contiguous(), index, int(n_kept), out],
+               src.device)
     return out

@@ -20,7 +20,15 @@ import torch
 
 from ..runtime import check_same_device, check_tensor
 from . import kmap as _kmap
+from . import rows
 from .hashing import HashTable, coordinate_bounds, pack, unpack
+
+# per device type, whether a union-add of one float dtype runs on the Warp kernel of
+# :func:`kernels.sparse.rows.add_rows` (a copy and one kernel forward, a row gather backward)
+# rather than a concatenation with zeros and an ``index_add_`` (atomic adds; on an H200 the neck's
+# largest in a batch-16 fp16 step, 541,548 x 128, took 0.59 ms forward and 0.33 backward). Off
+# on CPU (Warp runs one thread there).
+WARP_UNION_ADD = {"cuda": True, "cpu": False}
 
 
 class _CoordSet:
@@ -207,14 +215,14 @@ class CoordinateManager:
 
     def union(self, a_key: int, b_key: int) -> tuple[int, torch.Tensor]:
         """Key of the union of two sets (A's rows first, then B's new rows) and B's row indices
-        in it (int64 [N_B])."""
+        in it (int32 [N_B])."""
         def build():
             a, b = self._sets[a_key], self._sets[b_key]
             new_rows, b_to_out = _kmap.union_index(self.table(a_key), a.coords.shape[0], b.coords)
             coords = torch.cat([a.coords, b.coords.index_select(0, new_rows)])
             bounds = (None if a.bounds is None or b.bounds is None else
                       (min(a.bounds[0], b.bounds[0]), max(a.bounds[1], b.bounds[1])))
-            return self.register(coords, a.stride, bounds), b_to_out
+            return self.register(coords, a.stride, bounds), b_to_out.int()
         return self._cached(("union", a_key, b_key), build)
 
     def bev(self, key: int) -> tuple[int, torch.Tensor, torch.Tensor]:
@@ -381,8 +389,11 @@ class SparseTensor:
         check_same_device(self=self.feats, other=other.feats)
         other_key = self.manager.register(other.coords, other.stride)
         key, b_to_out = self.manager.union(self.coord_key, other_key)
-        dtype = torch.promote_types(self.feats.dtype, other.feats.dtype)
         n_out = self.manager.coords(key).shape[0]
+        if WARP_UNION_ADD.get(self.device.type, False) and rows.supports_add(self.feats, other.feats):
+            return SparseTensor._derived(_UnionAdd.apply(self.feats, other.feats, b_to_out, n_out),
+                                         self.manager, key)
+        dtype = torch.promote_types(self.feats.dtype, other.feats.dtype)
         feats = torch.cat([self.feats.to(dtype), self.feats.new_zeros(
             n_out - self.feats.shape[0], self.feats.shape[1], dtype=dtype)])
         # in place: the cat is a fresh tensor, and no backward reads it
@@ -402,6 +413,31 @@ class SparseTensor:
             0, inverse, self.feats.to(acc))
         means = (sums / counts.unsqueeze(1).to(acc)).to(self.feats.dtype)
         return SparseTensor._derived(means, self.manager, key, inverse)
+
+
+class _UnionAdd(torch.autograd.Function):
+    """a [N_a, C], b [N_b, C] (one dtype), b_to_out int32 [N_b] (b's distinct rows in the union,
+    a's rows first) -> [n_out, C]: a's rows, b's added at b_to_out (:func:`rows.add_rows`; the
+    union's rows past a's are all b's). Backward: a's gradient is the output gradient's first
+    N_a rows, b's its rows b_to_out."""
+
+    @staticmethod
+    def forward(ctx, a, b, b_to_out, n_out):
+        out = a.new_empty(n_out, a.shape[1])
+        out[:a.shape[0]].copy_(a)
+        ctx.save_for_backward(b_to_out)
+        ctx.n_a = a.shape[0]
+        return rows.add_rows(out, b, b_to_out, a.shape[0])
+
+    @staticmethod
+    def backward(ctx, grad):
+        (b_to_out,) = ctx.saved_tensors
+        grad_a = grad[:ctx.n_a] if ctx.needs_input_grad[0] else None
+        grad_b = None
+        if ctx.needs_input_grad[1]:
+            grad = grad.contiguous()
+            grad_b = rows.gather_rows(rows.source(grad, warp=True), grad.shape[0], b_to_out)
+        return grad_a, grad_b, None, None
 
 
 def sum_dtype(dtype: torch.dtype) -> torch.dtype:
