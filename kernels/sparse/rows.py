@@ -21,6 +21,7 @@ import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
 from ..runtime import launch
+from .tile_conv import WARP_FLOAT_TYPES
 
 wp.set_module_options({"enable_backward": False})  # copies: no adjoints to compile
 
@@ -109,13 +110,11 @@ def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill:
     return out
 
 
-# float dtypes :func:`add_rows` takes
-_ADD_TYPES = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16, torch.float32: wp.float32}
 
 
 @functools.cache
 def _add_rows_kernel(dtype: torch.dtype):
-    t = _ADD_TYPES[dtype]
+    t = WARP_FLOAT_TYPES[dtype]
 
     @wp.kernel(module="unique")
     def add_rows_kernel(src: wp.array2d(dtype=t), index: wp.array(dtype=wp.int32), n_kept: int,
@@ -132,13 +131,13 @@ def _add_rows_kernel(dtype: torch.dtype):
 def every_kernel() -> list:
     """The :func:`add_rows` kernels (each dtype): CUDA's union-adds (a CPU run does not define
     them); ``python -m tun3d.precompile`` compiles them ahead of time."""
-    return [_add_rows_kernel(dtype) for dtype in _ADD_TYPES]
+    return [_add_rows_kernel(dtype) for dtype in WARP_FLOAT_TYPES]
 
 
 def supports_add(out: torch.Tensor, src: torch.Tensor) -> bool:
-    """Whether :func:`add_rows` takes these tensors: one float dtype of :data:`_ADD_TYPES`, one
-    device, 2D with the same channels."""
-    return (out.dtype == src.dtype and out.dtype in _ADD_TYPES and out.device == src.device
+    """Whether :func:`add_rows` takes these tensors: one float dtype of
+    :data:`~kernels.sparse.tile_conv.WARP_FLOAT_TYPES`, one device, 2D with the same channels."""
+    return (out.dtype == src.dtype and out.dtype in WARP_FLOAT_TYPES and out.device == src.device
             and out.dim() == src.dim() == 2 and out.shape[1] == src.shape[1])
 
 

@@ -35,7 +35,8 @@ MAX_CHANNELS = 128    # the block's tiles (rows x C_in, C_in x cols, rows x cols
 TILE_COLS = 64        # output channels per block (C_out a multiple of it splits; else one block takes all)
 BLOCKS_PER_CHUNK = 16  # blocks of centres one weight-gradient block sums before its atomic add
 
-# the float dtypes the tile kernels (and kernels.sparse.pooling's) take, with their Warp types
+# the float dtypes the tile kernels (and those of kernels.sparse.pooling and rows.add_rows) take,
+# with their Warp types
 WARP_FLOAT_TYPES = {torch.float32: wp.float32, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
 # no adjoints (bf16 tile_matmul has none; autograd is torch's); loops stay loops: an unrolled loop
