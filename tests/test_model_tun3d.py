@@ -496,3 +496,27 @@ def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypat
         grads.append([p.grad for p in m.parameters()])
     assert built[-2][0] == built[-2][1] > 20 and built[-1] == (0, 0)  # planned, then fresh
     assert all(torch.equal(a, b) for a, b in zip(*grads))
+
+
+def test_a_prepared_batch_trains_as_its_scenes(scene):
+    """``prepare`` collates and builds the kernel maps once; the forward on the prepared batch
+    builds none and gives the bits (losses and gradients) of a forward on the scenes."""
+    other = {k: v for k, v in generate_scene(5, shape="rect", max_points=3000,
+                                              points_spacing=0.03).items() if k in KEYS}
+    model = _tiny().train()
+    model([other])  # a plan to build from
+    torch.manual_seed(1)
+    batch = model.prepare([scene, other])
+    manager = batch.network_input.manager
+    built = manager.misses
+    assert built > 20 and model.prepare(batch) is batch and manager.misses == built
+    results = []
+    for inputs in (batch, [scene, other]):
+        model.zero_grad(set_to_none=True)
+        torch.manual_seed(1)  # the same random voxel colours for the scenes' own collate
+        loss = model(inputs)["loss"]
+        loss.backward()
+        results.append((loss.detach(), [p.grad.clone() for p in model.parameters()]))
+    assert manager.misses == built  # the prepared forward found every structure built
+    assert torch.equal(results[0][0], results[1][0])
+    assert all(torch.equal(a, b) for a, b in zip(results[0][1], results[1][1]))

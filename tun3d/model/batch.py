@@ -22,7 +22,8 @@ class Batch:
     boxes: B float32 [G_b,6]; labels: B int64 [G_b]; walls: B float32 [W_b,4,3];
     scenes: the B input dicts (for names, dataset and classes);
     coord_bounds: ``(lo, hi)``, the smallest / largest value of each coords column (python ints,
-    from the voxelization), or None if unknown.
+    from the voxelization), or None if unknown;
+    network_input: the input tensor with its kernel maps built (``TUN3D.prepare``), or None.
     """
     coords: torch.Tensor
     feats: torch.Tensor
@@ -33,6 +34,7 @@ class Batch:
     scenes: list
     voxel_size: float
     coord_bounds: tuple | None = None
+    network_input: SparseTensor | None = None
 
     def __len__(self):
         return len(self.points)

@@ -106,14 +106,27 @@ class TUN3D(nn.Module):
         return collate(batch, self.config.voxel_size, self.config.color_mean,
                        reduce="random" if self.training else "first", device=device)
 
+    def prepare(self, batch) -> Batch:
+        """``batch`` collated onto the model's device (as ``forward`` would) with its network
+        input built (``Batch.network_input``, see :meth:`_network_input`): the part of a step in
+        which the host waits for the device. ``training.run`` prepares the next batch on another
+        thread and CUDA stream while the current step runs."""
+        batch = self._batch(batch)
+        if batch.network_input is None:
+            batch.network_input = self._network_input(batch)
+        return batch
+
     def _network_input(self, batch: Batch) -> SparseTensor:
         """The batch's input tensor, its manager holding every kernel map, downsampling, union and
         BEV projection the last forward built, in that order (``CoordinateManager.build_plan``):
         on CUDA the host waits for the device (sizes of new sets and pair lists) only here,
-        before the first conv, and the forward's convs are queued without a wait."""
-        x = batch.sparse_tensor()
-        if BUILD_MAPS_FIRST:
-            x.manager.build_plan(self._coord_plan)
+        before the first conv, and the forward's convs are queued without a wait. A prepared
+        batch's own (:meth:`prepare`)."""
+        x = batch.network_input
+        if x is None:
+            x = batch.sparse_tensor()
+            if BUILD_MAPS_FIRST:
+                x.manager.build_plan(self._coord_plan)
         self._coord_plan = x.manager.plan  # this forward's, completed by what it builds itself
         return x
 
