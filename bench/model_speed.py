@@ -19,6 +19,7 @@ from bench.timing import (AMP_DTYPES, autocast, median_p90, print_host_profile, 
 from kernels.sparse import functional as sparse_functional
 from kernels.sparse import mma_conv
 from kernels.sparse import modules as sparse_modules
+from training.run import prepared_batches
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
 from tun3d.model import tun3d as tun3d_module
@@ -61,6 +62,16 @@ def _layouts(text: str) -> tuple:
 
 def timed(fn, device, repeats, warmup=3):
     return median_p90(times_ms(fn, device, repeats, warmup))
+
+
+def prepared_ahead_ms(prepare, step, scenes, device, repeats, steps=8):
+    """Median and p90 ms per step over passes of ``steps`` batches of ``scenes``, each batch
+    prepared (``prepare(scenes)``) on a background thread during the step before
+    (``training.run.prepared_batches``, as the training loop does) and passed to ``step``."""
+    def one_pass():
+        for _, prepared in prepared_batches([scenes] * steps, prepare, device):
+            step(prepared)
+    return median_p90([t / steps for t in times_ms(one_pass, device, repeats, warmup=1)])
 
 
 def peak_memory(fn, device):
@@ -326,6 +337,15 @@ def main(argv=None):
             peer_mem = peak_memory(peer_step, device)
             peer_step_t = timed(peer_step, device, max(3, args.repeats // 3), warmup=2)
         rows.append((f"train step (net fwd+bwd+AdamW), batch {args.batch}", *surrogate, peer_step_t))
+        ahead_repeats = max(2, args.repeats // 10)
+        rows.append((f"train step, next batch prepared during it (ours: collate + kernel maps, "
+                     f"spconv: collate), batch {args.batch}",
+                     *prepared_ahead_ms(lambda s: model.prepare(collate(s, model.config.voxel_size, device=device)),
+                                        lambda b: ours_step(False, b.network_input), scenes, device,
+                                        ahead_repeats),
+                     None if peer is None else prepared_ahead_ms(
+                         lambda s: collate(s, model.config.voxel_size, device=device), peer_step,
+                         scenes, device, ahead_repeats)))
         profiled.append(("train step (ours)", lambda: ours_step(False)))
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step))

@@ -323,3 +323,51 @@ def test_the_fused_training_optimizer_steps_as_torchs_default_adamw():
     for a, b, p0 in zip(fused, default, start):
         assert not torch.equal(a, p0)                       # the steps moved the parameters
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)  # one fp32 update, another order
+
+
+def test_prepared_batches_prepare_the_next_batch_during_the_step():
+    import threading
+    started = {i: threading.Event() for i in range(3)}
+
+    def prepare(item):
+        started[item].set()
+        return (item * 10, threading.current_thread().name)
+
+    out = []
+    for item, (value, thread) in run.prepared_batches(range(3), prepare, torch.device("cpu")):
+        out.append((item, value))
+        assert thread.startswith("prepare") and thread != threading.current_thread().name
+        if item < 2:  # the next batch's prepare runs while this batch's step would
+            assert started[item + 1].wait(timeout=30)
+    assert out == [(0, 0), (1, 10), (2, 20)]
+    assert list(run.prepared_batches([], prepare, torch.device("cpu"))) == []
+
+    def failing(item):
+        if item == 1:
+            raise ValueError("bad scene 1")
+        return item
+    batches = run.prepared_batches(range(3), failing, torch.device("cpu"))
+    assert next(batches) == (0, 0)
+    with pytest.raises(ValueError, match="bad scene 1"):
+        next(batches)
+
+
+def test_preparing_ahead_trains_as_preparing_in_the_step(tmp_path):
+    losses = []
+    for extra in ([], ["--no-prepare-ahead"]):
+        out = str(tmp_path / f"run{len(losses)}")
+        run.main(TINY + ["--out", out, "--max-steps", "2", "--repeat", "2"] + extra)
+        losses.append([(r["step"], r["loss"]) for r in _log(out) if "loss" in r])
+    assert len(losses[0]) == 2 and losses[0] == losses[1]
+
+
+def test_out_of_memory_in_a_prepare_names_its_batch(tmp_path, monkeypatch):
+    def prepare(self, batch):
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 3.00 GiB")
+
+    monkeypatch.setattr(TUN3D, "prepare", prepare)
+    with pytest.raises(SystemExit) as exc:
+        run.main(TINY + ["--out", str(tmp_path)])
+    message = str(exc.value)
+    assert "out of memory at step 1 on a batch of 2 scenes" in message
+    assert "Tried to allocate 3.00 GiB" in message

@@ -7,7 +7,8 @@ Defaults follow the authors' recipe: AdamW lr 1e-3, weight decay 1e-4, 12 epochs
 8 and 11, gradient clipping at L2 norm 10, batch 16, the dataset repeated (``--repeat``) per epoch.
 Every epoch writes ``<out>/last.pt`` atomically (``--resume`` continues its schedule), logs JSONL to
 ``<out>/log.jsonl`` (one record per step: lr, loss terms, grad norm, ``data_s`` spent waiting for the
-loader and ``step_s`` for forward, backward and optimizer; one per epoch with the means; TensorBoard
+loader and for the batch's prepare (collate and kernel maps, made on a background thread during the
+step before unless ``--no-prepare-ahead``) and ``step_s`` for forward, backward and optimizer; one per epoch with the means; TensorBoard
 too when installed) and, every ``--val-every`` epochs, evaluates mAP and layout F1 on the validation
 split. Started by ``torchrun``, it trains with DDP (NCCL on GPU, gloo on CPU), shards the data,
 synchronises BatchNorm and lets rank 0 alone write files.
@@ -17,11 +18,13 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import itertools
 import json
 import math
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -82,6 +85,9 @@ def parse_args(argv=None):
                         "start fresh); its config must be the run's")
     p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     p.add_argument("--no-amp", action="store_true", help="disable mixed precision on GPU")
+    p.add_argument("--no-prepare-ahead", action="store_true",
+                   help="collate each batch and build its kernel maps in its own step, not on a "
+                        "background thread during the step before")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--synthetic-train", type=int, default=200, help="synthetic: training scenes")
     p.add_argument("--synthetic-val", type=int, default=50, help="synthetic: validation scenes")
@@ -280,6 +286,16 @@ def out_of_memory_message(err: BaseException, scenes: list, step: int, args) -> 
             f"{cap}. ({reason})")
 
 
+def exit_on_out_of_memory(run, scenes: list, step: int, args):
+    """``run()``; where it runs out of memory, exit with :func:`out_of_memory_message`."""
+    try:
+        return run()
+    except (RuntimeError, MemoryError) as err:
+        if not is_out_of_memory(err):
+            raise
+        sys.exit(out_of_memory_message(err, scenes, step, args))
+
+
 def fit_schedule(budget_min: float, spent_min: float, epoch_min: float, done: int, epochs: int,
                  milestones: list) -> tuple[int, list]:
     """The epoch count and milestones that end a run within ``budget_min`` minutes: ``done`` epochs
@@ -337,12 +353,61 @@ def build_optimizer(params, lr: float, weight_decay: float) -> torch.optim.AdamW
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
 
 
-def train_step(net, optimizer, scenes: list, use_amp: bool, clip: float) -> tuple[float, float, dict]:
-    """One optimizer step on a batch of scene dicts (bf16 autocast when ``use_amp``, gradients
-    clipped to L2 norm ``clip``); returns the loss, the gradient norm before clipping and the loss
-    terms, read back together once (each read-back stalls the host until the device is idle)."""
+def prepared_batches(batches, prepare, device: torch.device):
+    """``(item, prepare(item))`` for each item of ``batches`` (for training, scene lists and
+    ``TUN3D.prepare``: collated on ``device``, kernel maps built), each prepared on a background
+    thread while the caller's step on the one before runs: the host's waits for the device in a
+    prepare (the sizes of new voxel sets and pair lists) leave the step's launches going.
+
+    On CUDA the prepares run on a stream of their own, so those waits are for their own work, not
+    for the queued step, and the caller's stream waits for a prepare before its batch is handed
+    out. A handed-out batch's memory (allocated on the prepare stream, which the caching allocator
+    would give to the next prepare as soon as the batch is freed) is held here until the work the
+    caller queued before asking for the next batch has finished."""
+    stream = torch.cuda.Stream(device) if device.type == "cuda" else None
+    in_use = collections.deque()  # (batch, event after the caller's work on it)
+
+    def run(item):
+        with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
+            batch = prepare(item)
+            ready = stream.record_event() if stream is not None else None
+        return item, batch, ready
+
+    def handed_out(future):
+        item, batch, ready = future.result()
+        if ready is not None:
+            torch.cuda.current_stream(device).wait_event(ready)
+        return item, batch
+
+    def release(batch):
+        if stream is None:
+            return
+        in_use.append((batch, torch.cuda.current_stream(device).record_event()))
+        while in_use and in_use[0][1].query():
+            in_use.popleft()
+
+    with ThreadPoolExecutor(1, thread_name_prefix="prepare") as pool:
+        try:
+            futures = (pool.submit(run, item) for item in batches)
+            pending = next(futures, None)
+            while pending is not None:
+                following = next(futures, None)  # its prepare runs during this batch's step
+                item, batch = handed_out(pending)
+                yield item, batch
+                release(batch)
+                pending = following
+        finally:
+            for _, done in in_use:
+                done.synchronize()
+
+
+def train_step(net, optimizer, batch, use_amp: bool, clip: float) -> tuple[float, float, dict]:
+    """One optimizer step on a batch (scene dicts or a ``Batch``, e.g. from
+    :func:`prepared_batches`; bf16 autocast when ``use_amp``, gradients clipped to L2 norm
+    ``clip``); returns the loss, the gradient norm before clipping and the loss terms, read back
+    together once (each read-back stalls the host until the device is idle)."""
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
-        losses = net(scenes)
+        losses = net(batch)
     total = losses["loss"]
     optimizer.zero_grad(set_to_none=True)
     total.backward()
@@ -426,18 +491,20 @@ def main(argv=None):
         set_epoch(loader, sampler, train_sets, epoch)
         net.train()
         sums, count = {}, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{args.epochs}", disable=not ddp.main,
-                   dynamic_ncols=True, file=sys.stdout)
+        prepared = itertools.count(step)  # the step each prepared batch is for
+
+        def prepare(scenes):
+            return exit_on_out_of_memory(lambda: model.prepare(scenes), scenes, next(prepared), args)
+        batches = (((scenes, prepare(scenes)) for scenes in loader) if args.no_prepare_ahead
+                   else prepared_batches(loader, prepare, ddp.device))
+        bar = tqdm(batches, total=len(loader), desc=f"epoch {epoch + 1}/{args.epochs}",
+                   disable=not ddp.main, dynamic_ncols=True, file=sys.stdout)
         step_end = time.time()
-        for scenes in bar:
+        for scenes, batch in bar:
             tick = time.time()
-            data_s = tick - step_end  # waiting for the loader
-            try:
-                loss, grad_norm, values = train_step(net, optimizer, scenes, use_amp, args.clip)
-            except (RuntimeError, MemoryError) as err:
-                if not is_out_of_memory(err):
-                    raise
-                sys.exit(out_of_memory_message(err, scenes, step, args))
+            data_s = tick - step_end  # waiting for the loader and the batch's prepare
+            loss, grad_norm, values = exit_on_out_of_memory(
+                lambda: train_step(net, optimizer, batch, use_amp, args.clip), scenes, step, args)
             if not math.isfinite(loss):
                 names = ", ".join(s["name"] for s in scenes)
                 sys.exit(f"error: non-finite loss {loss} at step {step + 1} (scenes {names})")
