@@ -371,3 +371,22 @@ def test_out_of_memory_in_a_prepare_names_its_batch(tmp_path, monkeypatch):
     message = str(exc.value)
     assert "out of memory at step 1 on a batch of 2 scenes" in message
     assert "Tried to allocate 3.00 GiB" in message
+
+
+def test_prepared_batches_on_the_device_give_the_losses_of_preparing_in_the_step(device):
+    """On CUDA the prepares run on another stream: the losses of batches prepared ahead equal the
+    losses of the same batches prepared in the step (same seeds for the random voxel colours)."""
+    from tun3d.data.synthetic import generate_scene
+    scenes = [generate_scene(s, shape="rect", max_points=3000, points_spacing=0.03) for s in range(4)]
+    for s in scenes:
+        s["points"] = torch.as_tensor(s["points"])
+    batches = [scenes[:2], scenes[2:], scenes[1:3]]
+    torch.manual_seed(0)
+    model = TUN3D.from_config("synthetic_small").to(device).train()
+    losses = []
+    for ahead in (True, False):
+        torch.manual_seed(1)
+        items = (run.prepared_batches(batches, model.prepare, torch.device(device)) if ahead
+                 else ((b, model.prepare(b)) for b in batches))
+        losses.append(torch.stack([model(batch)["loss"].detach() for _, batch in items]).cpu())
+    torch.testing.assert_close(losses[0], losses[1], rtol=1e-5, atol=0)
