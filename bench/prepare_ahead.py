@@ -2,7 +2,7 @@
 their own batch: what ``training.run.prepared_batches`` saves a step.
 
     python -m bench.prepare_ahead [--device cuda] [--config scannet] [--batch 16] [--steps 8]
-                                  [--rounds 2]
+                                  [--rounds 2] [--switch-intervals S ...]
 
 Both run ``training.run.train_step`` (TUN3D losses, bf16 autocast on CUDA, gradients clipped,
 fused AdamW, one read-back per step) over the same ``--steps`` batches of generated scenes held on
@@ -15,6 +15,7 @@ pass over the batches divided by the steps, per pass) and the ratio.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import torch
@@ -36,6 +37,9 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=100_000, help="points per generated scene")
     p.add_argument("--steps", type=int, default=8, help="batches per pass (default 8)")
     p.add_argument("--rounds", type=int, default=2, help="timed passes per way (default 2)")
+    p.add_argument("--switch-intervals", type=float, nargs="*", default=[], metavar="S",
+                   help="also time the ahead way under these sys.setswitchinterval values "
+                        "(seconds; how long a thread holds the GIL while the other waits for it)")
     args = p.parse_args(argv)
     if min(args.batch, args.steps, args.rounds) < 1 or args.points < 100:
         p.error("--batch, --steps and --rounds must be positive and --points at least 100")
@@ -60,7 +64,18 @@ def main(argv=None) -> int:
         for _, batch in prepared_batches(batches, model.prepare, device):
             train_step(model, optimizer, batch, use_amp, 10.0)
 
+    def under_interval(interval):
+        def run():
+            default = sys.getswitchinterval()
+            sys.setswitchinterval(interval)
+            try:
+                ahead()
+            finally:
+                sys.setswitchinterval(default)
+        return run
+
     ways = {"in the step": in_the_step, "ahead": ahead}
+    ways.update({f"ahead, switch interval {i * 1e3:g} ms": under_interval(i) for i in args.switch_intervals})
     per_step = {name: [] for name in ways}
     for name, run in ways.items():
         run()  # warm-up: compiles, the allocator's pools, the maps' plan

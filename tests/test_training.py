@@ -352,7 +352,8 @@ def test_prepared_batches_prepare_the_next_batch_during_the_step():
         next(batches)
 
 
-def test_preparing_ahead_trains_as_preparing_in_the_step(tmp_path):
+def test_preparing_ahead_trains_as_preparing_in_the_step(tmp_path, monkeypatch):
+    monkeypatch.setitem(run.PREPARE_AHEAD, "cpu", True)  # off on CPUs by default
     losses = []
     for extra in ([], ["--no-prepare-ahead"]):
         out = str(tmp_path / f"run{len(losses)}")

@@ -7,9 +7,9 @@ Defaults follow the authors' recipe: AdamW lr 1e-3, weight decay 1e-4, 12 epochs
 8 and 11, gradient clipping at L2 norm 10, batch 16, the dataset repeated (``--repeat``) per epoch.
 Every epoch writes ``<out>/last.pt`` atomically (``--resume`` continues its schedule), logs JSONL to
 ``<out>/log.jsonl`` (one record per step: lr, loss terms, grad norm, ``data_s`` spent waiting for the
-loader and for the batch's prepare (collate and kernel maps, made on a background thread during the
-step before unless ``--no-prepare-ahead``) and ``step_s`` for forward, backward and optimizer; one per epoch with the means; TensorBoard
-too when installed) and, every ``--val-every`` epochs, evaluates mAP and layout F1 on the validation
+loader and for the batch's prepare (collate and kernel maps; on a GPU made on a background thread
+during the step before unless ``--no-prepare-ahead``) and ``step_s`` for forward, backward and
+optimizer; one per epoch with the means; TensorBoard too when installed) and, every ``--val-every`` epochs, evaluates mAP and layout F1 on the validation
 split. Started by ``torchrun``, it trains with DDP (NCCL on GPU, gloo on CPU), shards the data,
 synchronises BatchNorm and lets rank 0 alone write files.
 """
@@ -86,8 +86,8 @@ def parse_args(argv=None):
     p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     p.add_argument("--no-amp", action="store_true", help="disable mixed precision on GPU")
     p.add_argument("--no-prepare-ahead", action="store_true",
-                   help="collate each batch and build its kernel maps in its own step, not on a "
-                        "background thread during the step before")
+                   help="on a GPU, collate each batch and build its kernel maps in its own step, "
+                        "not on a background thread during the step before (on a CPU always so)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--synthetic-train", type=int, default=200, help="synthetic: training scenes")
     p.add_argument("--synthetic-val", type=int, default=50, help="synthetic: validation scenes")
@@ -353,6 +353,12 @@ def build_optimizer(params, lr: float, weight_decay: float) -> torch.optim.AdamW
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
 
 
+# per device type: whether the training loop prepares each batch during the step before
+# (prepared_batches). On a CPU the prepare's work competes with the step's for the same cores and
+# there are no device waits to hide (CPU box, synthetic_small, batch 2: 787 ms a step against 755)
+PREPARE_AHEAD = {"cuda": True, "cpu": False}
+
+
 def prepared_batches(batches, prepare, device: torch.device):
     """``(item, prepare(item))`` for each item of ``batches`` (for training, scene lists and
     ``TUN3D.prepare``: collated on ``device``, kernel maps built), each prepared on a background
@@ -495,8 +501,9 @@ def main(argv=None):
 
         def prepare(scenes):
             return exit_on_out_of_memory(lambda: model.prepare(scenes), scenes, next(prepared), args)
-        batches = (((scenes, prepare(scenes)) for scenes in loader) if args.no_prepare_ahead
-                   else prepared_batches(loader, prepare, ddp.device))
+        ahead = PREPARE_AHEAD.get(ddp.device.type, False) and not args.no_prepare_ahead
+        batches = (prepared_batches(loader, prepare, ddp.device) if ahead
+                   else ((scenes, prepare(scenes)) for scenes in loader))
         bar = tqdm(batches, total=len(loader), desc=f"epoch {epoch + 1}/{args.epochs}",
                    disable=not ddp.main, dynamic_ncols=True, file=sys.stdout)
         step_end = time.time()
