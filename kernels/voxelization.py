@@ -109,7 +109,9 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
         batch: optional int [N] scene index of every point (several scenes in one call); default 0.
         reduce: ``"mean"`` (differentiable w.r.t. features, deterministic), ``"first"`` (the feature of
             the voxel's first point in input order) or ``"random"`` (one random point per voxel, like
-            MinkowskiEngine's RANDOM_SUBSAMPLE; ``generator`` makes it reproducible).
+            MinkowskiEngine's RANDOM_SUBSAMPLE: a random permutation of the points ranks them,
+            drawn on ``generator``'s device, a CPU one giving the same voxels on any device; by
+            default on the points' device by its torch generator, which ``torch.manual_seed`` seeds).
         return_bounds: also return ``(lo, hi)``, python int lists [4]: the smallest and largest
             value of each coords column (the host read of them voxelize makes anyway; for an empty
             cloud all zeros), e.g. for ``kernels.sparse.SparseTensor.from_unique``.
@@ -155,8 +157,10 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
     cells = cells.to(torch.int64)
     keys = _cell_keys(cells, [int(v) for v in lo], [int(v) for v in hi])
 
-    if reduce == "random":
-        priority = torch.randperm(n, generator=generator, device="cpu").to(device, torch.int32)
+    if reduce == "random":  # drawn on the generator's device: the points' by default
+        priority = torch.randperm(n, generator=generator,
+                                  device=device if generator is None else generator.device)
+        priority = priority.to(device, torch.int32)
     else:
         priority = torch.arange(n, dtype=torch.int32, device=device)
     capacity = 1 << max(4, (2 * n - 1).bit_length())

@@ -76,6 +76,13 @@ def test_random_reduction_picks_a_member_point(device):
     assert torch.equal(chosen, again)
     first = kernels.voxelize(pts, 0.05, feats, reduce="first")[1][:, 0].long()
     assert not torch.equal(chosen, first)
+    # without a generator: drawn on the points' device, seeded by torch.manual_seed
+    drawn = []
+    for _ in range(2):
+        torch.manual_seed(5)
+        drawn.append(kernels.voxelize(pts, 0.05, feats, reduce="random")[1][:, 0].long())
+    assert torch.equal(drawn[0], drawn[1]) and not torch.equal(drawn[0], first)
+    assert torch.equal(inverse[drawn[0]], torch.arange(len(coords), device=device))
 
 
 def test_mean_is_deterministic_and_large(device):
