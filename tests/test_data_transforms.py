@@ -84,6 +84,11 @@ def test_orient_walls_hand_computed():
         T.orient_walls(np.zeros((2, 3, 3)), np.zeros(2))
     with pytest.raises(ValueError, match="centroid"):
         T.orient_walls(wall, np.zeros(4))
+    # one centroid per wall (several scenes' walls at once): each wall by its own
+    both = T.orient_walls(np.concatenate([wall, wall]), np.array([[0.0, 0.0], [1.0, -5.0]]))
+    np.testing.assert_array_equal(both, np.concatenate([T.orient_walls(wall, np.zeros(2)), out]))
+    with pytest.raises(ValueError, match="one per wall"):
+        T.orient_walls(np.concatenate([wall] * 3), np.zeros((2, 2)))
 
 
 def test_reader_scene_is_oriented():

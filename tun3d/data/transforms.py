@@ -26,7 +26,8 @@ QUAD_KEYS = ("walls", "horizontal", "doors", "windows")
 def orient_walls(walls, centroid):
     """THE wall-orientation rule (reference LayoutOrientation) -> float32 [W,4,3].
 
-    walls [W,4,3] (any vertex order), centroid [2] or [3] (scene centre; only xy is used).
+    walls [W,4,3] (any vertex order), centroid [2] or [3] (scene centre; only xy is used), or one
+    per wall, [W,2] or [W,3] (the walls of several scenes at once).
     Output ``[a_bottom, b_bottom, a_top, b_top]``: the two lowest vertices are the floor pair,
     ``a_top`` is the upper vertex nearest (xy) to ``a_bottom``, and walking a -> b the centroid is
     on the right (or on the line): cross_z(b - a, centroid - a) <= 0.
@@ -34,9 +35,12 @@ def orient_walls(walls, centroid):
     walls = np.asarray(walls, dtype=np.float32)
     if walls.ndim != 3 or walls.shape[1:] != (4, 3):
         raise ValueError(f"walls must have shape [W, 4, 3], got {walls.shape}")
-    centroid = np.asarray(centroid, dtype=np.float64).reshape(-1)
-    if centroid.shape[0] not in (2, 3):
-        raise ValueError(f"centroid must have 2 or 3 entries, got {centroid.shape[0]}")
+    centroid = np.asarray(centroid, dtype=np.float64)
+    if centroid.ndim == 1:
+        centroid = centroid[None]
+    if centroid.ndim != 2 or centroid.shape[1] not in (2, 3) or centroid.shape[0] not in (1, len(walls)):
+        raise ValueError(f"centroid must have 2 or 3 entries, one row or one per wall, got shape "
+                         f"{centroid.shape} for {len(walls)} walls")
     if not len(walls):
         return walls.copy()
     order = np.argsort(walls[:, :, 2], axis=1, kind="stable")
@@ -50,7 +54,7 @@ def orient_walls(walls, centroid):
     top = np.where((crossed < straight)[:, None, None], top[:, ::-1], top)
     # centroid strictly on the left of a -> b: swap a and b (bottom and top together)
     d = bottom[:, 1, :2] - bottom[:, 0, :2]
-    c = centroid[None, :2] - bottom[:, 0, :2]
+    c = centroid[:, :2] - bottom[:, 0, :2]
     left = (d[:, 0] * c[:, 1] - d[:, 1] * c[:, 0]) > 0
     bottom = np.where(left[:, None, None], bottom[:, ::-1], bottom)
     top = np.where(left[:, None, None], top[:, ::-1], top)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 import kernels
@@ -75,6 +76,18 @@ def to_device(parts: list, dtype: torch.dtype, device: torch.device) -> torch.Te
     return out
 
 
+def _oriented(walls: list, points: list) -> list:
+    """Each scene's host walls float32 [W_b,4,3] put in the orientation convention around its
+    points' x-y mean (``orient_walls``): the means of the whole batch computed where the points
+    are and read back at once, the walls of every scene oriented in one call."""
+    counts = [len(w) for w in walls]
+    if not any(counts):
+        return walls
+    centres = torch.stack([p[:, :2].mean(0) for p in points]).cpu().numpy()  # [B,2]
+    oriented = orient_walls(torch.cat(walls).numpy(), np.repeat(centres, counts, axis=0))
+    return list(torch.from_numpy(oriented).split(counts))
+
+
 def _as_scene_list(scenes) -> list:
     """A list of scene dicts, or ``tun3d.data.collate``'s dict of per-scene lists -> list of dicts."""
     if isinstance(scenes, dict):
@@ -111,20 +124,17 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
         sizes.append(pts.shape[0])
         boxes.append(_host_tensor(scene.get("boxes"), torch.float32, (6,)))
         labels.append(_host_tensor(scene.get("labels"), torch.int64, ()))
-        scene_walls = _host_tensor(scene.get("walls"), torch.float32, (4, 3))
-        if scene_walls.shape[0]:
-            centre = pts[:, :2].float().mean(0).cpu().numpy()  # a read-back only for device points
-            scene_walls = _host_tensor(orient_walls(scene_walls.numpy(), centre), torch.float32, (4, 3))
-        walls.append(scene_walls)
+        walls.append(_host_tensor(scene.get("walls"), torch.float32, (4, 3)))
         if boxes[-1].shape[0] != labels[-1].shape[0]:
             raise ValueError(f"scene {b}: {boxes[-1].shape[0]} boxes but {labels[-1].shape[0]} labels")
     points_all = to_device(clouds, torch.float32, device)
-    boxes, labels, walls = (
-        list(to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
-        for parts in (boxes, labels, walls))
     xyz = points_all[:, :3].contiguous()
     rgb = (points_all[:, 3:6] - color_mean) / 255.0
     points = list(xyz.split(sizes))
+    walls = _oriented(walls, points)
+    boxes, labels, walls = (
+        list(to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
+        for parts in (boxes, labels, walls))
     batch = torch.cat([torch.full((n,), b, dtype=torch.int64, device=device) for b, n in enumerate(sizes)])
     coords, feats, _, bounds = kernels.voxelize(xyz, voxel_size, features=rgb, batch=batch,
                                                 reduce=reduce, generator=generator,
