@@ -301,7 +301,10 @@ def main(argv=None):
                 peer_eval(to_spconv(one.coords, feats, 1))
         peer_fwd = timed(peer_forward, device, args.repeats)
     rows.append(("backbone+neck+heads forward, 1 scene", *ours_fwd, peer_fwd))
-    profiled = [("forward (ours)", fwd)] + ([("forward (spconv)", peer_forward)] if peer is not None else [])
+    # (what, function, training mode it was timed in) for --profile; --host-profile's training steps
+    profiled = [("forward (ours)", fwd, False)] + (
+        [("forward (spconv)", peer_forward, False)] if peer is not None else [])
+    host_profiled = []
 
     if not args.no_train:
         model.train()
@@ -346,13 +349,13 @@ def main(argv=None):
                      None if peer is None else prepared_ahead_ms(
                          lambda s: collate(s, model.config.voxel_size, device=device), peer_step,
                          scenes, device, ahead_repeats)))
-        profiled.append(("train step (ours)", lambda: ours_step(False)))
+        profiled.append(("train step (ours)", lambda: ours_step(False), True))
         if peer is not None:
-            profiled.append(("train step (spconv)", peer_step))
+            profiled.append(("train step (spconv)", peer_step, True))
         if args.host_profile:
             built = model._network_input(batch)
-            host_profiled = [("train step (ours)", lambda: ours_step(False)),
-                             ("train step on built maps (ours)", lambda: ours_step(False, built))]
+            host_profiled = [("train step (ours)", lambda: ours_step(False), True),
+                             ("train step on built maps (ours)", lambda: ours_step(False, built), True)]
         if args.phases:
             rows += _phase_rows(collate_batch, model._network_input, lambda x: ours_step(False, x),
                                 peer_step if peer is not None else None, args.batch, device,
@@ -366,16 +369,26 @@ def main(argv=None):
         peer_s = f"{peer_t[0]:.2f}" if peer_t else "-"
         ratio = f"{peer_t[0] / med:.2f}x" if peer_t else "-"
         print(f"| {name} | {med:.2f} | {p90:.2f} | {peer_s} | {ratio} |")
+    def in_their_modes(entries):
+        """(what, fn) of each (what, fn, training), the models first set to the mode it was timed
+        in (the training rows leave them in training mode)."""
+        for what, fn, training in entries:
+            model.train(training)
+            if peer is not None:
+                peer.train(training)
+            yield what, fn
+
     if args.syncs and device.type == "cuda":
-        for what, fn in [("predict", predict)] + [entry for entry in profiled if entry[0].endswith("(ours)")]:
+        for what, fn in in_their_modes([("predict", predict, False)]
+                                       + [e for e in profiled if e[0].endswith("(ours)")]):
             print_syncs(fn, what)
     if args.host_profile:
-        for what, fn in [("predict", predict), ("forward (ours)", fwd)] + (
-                [] if args.no_train else host_profiled):
+        for what, fn in in_their_modes([("predict", predict, False), ("forward (ours)", fwd, False)]
+                                       + host_profiled):
             print_host_profile(fn, device, args.host_profile, what)
     if args.profile:
         _name_layout_ranges()
-    for what, fn in profiled if args.profile else ():
+    for what, fn in in_their_modes(profiled if args.profile else []):
         print_profile(fn, device, args.profile, what, ranges="conv ")
 
 
