@@ -252,11 +252,14 @@ def test_set_milestones_counts_the_ones_already_passed():
         assert optimizer.param_groups[0]["lr"] == pytest.approx(lr)
 
 
-def test_out_of_memory_names_the_batch(tmp_path, monkeypatch):
-    def forward(self, batch):
+@pytest.mark.parametrize("method, ahead", [("forward", False), ("prepare", False), ("prepare", True)])
+def test_out_of_memory_names_the_batch(tmp_path, monkeypatch, method, ahead):
+    # in the step, or in the batch's prepare (on the background thread where ``ahead``)
+    def out_of_memory(self, batch):
         raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
 
-    monkeypatch.setattr(TUN3D, "forward", forward)
+    monkeypatch.setattr(TUN3D, method, out_of_memory)
+    monkeypatch.setitem(run.PREPARE_AHEAD, "cpu", ahead)
     with pytest.raises(SystemExit) as exc:
         run.main(TINY + ["--out", str(tmp_path)])
     message = str(exc.value)
@@ -361,17 +364,6 @@ def test_preparing_ahead_trains_as_preparing_in_the_step(tmp_path, monkeypatch):
         losses.append([(r["step"], r["loss"]) for r in _log(out) if "loss" in r])
     assert len(losses[0]) == 2 and losses[0] == losses[1]
 
-
-def test_out_of_memory_in_a_prepare_names_its_batch(tmp_path, monkeypatch):
-    def prepare(self, batch):
-        raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 3.00 GiB")
-
-    monkeypatch.setattr(TUN3D, "prepare", prepare)
-    with pytest.raises(SystemExit) as exc:
-        run.main(TINY + ["--out", str(tmp_path)])
-    message = str(exc.value)
-    assert "out of memory at step 1 on a batch of 2 scenes" in message
-    assert "Tried to allocate 3.00 GiB" in message
 
 
 def test_prepared_batches_on_the_device_give_the_losses_of_preparing_in_the_step(device):
