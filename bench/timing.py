@@ -105,8 +105,9 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
 
 
 def print_host_profile(fn, device, n: int, what: str, top: int = 25) -> float:
-    """Run ``fn`` ``n`` times under cProfile and print, per call, the functions with the most own
-    and cumulative host time (ms) and their calls; returns the wall time per call (ms, profiled).
+    """Run ``fn`` once (caches built on first use, e.g. a kernel map's row orders), then ``n``
+    times under cProfile, and print, per call, the functions with the most own and cumulative host
+    time (ms) and their calls; returns the wall time per call (ms, profiled).
     On CUDA a function's time includes the host's waits for the device inside it (none where
     ``fn`` queues its work without reading anything back: then the printout is the host's cost
     of queueing it)."""
@@ -114,6 +115,7 @@ def print_host_profile(fn, device, n: int, what: str, top: int = 25) -> float:
     import pstats
     device = torch.device(device)
     profiler = cProfile.Profile()
+    fn()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     start = time.perf_counter()

@@ -48,7 +48,7 @@ def test_print_host_profile_lists_the_calls_per_call(capsys):
     calls = []
     wall = print_host_profile(lambda: calls.append(_host_profiled_work(20_000)), "cpu", 3, "work")
     out = capsys.readouterr().out
-    assert len(calls) == 3 and wall > 0
+    assert len(calls) == 4 and wall > 0  # one unprofiled warm-up call, three profiled
     assert "host profile, 3 x work under cProfile:" in out
     # the helper ran once per call: a count of 1, and it shows in both tables
     rows = [l for l in out.splitlines() if l.endswith("_host_profiled_work")]
