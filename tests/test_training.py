@@ -353,6 +353,11 @@ def test_prepared_batches_prepare_the_next_batch_during_the_step():
     assert next(batches) == (0, 0)
     with pytest.raises(ValueError, match="bad scene 1"):
         next(batches)
+    # closed early (the training loop's break): the prepare under way ends, no thread is left
+    batches = run.prepared_batches(range(5), prepare, torch.device("cpu"))
+    next(batches)
+    batches.close()
+    assert not any(t.name.startswith("prepare") for t in threading.enumerate())
 
 
 def test_preparing_ahead_trains_as_preparing_in_the_step(tmp_path, monkeypatch):

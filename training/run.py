@@ -533,6 +533,7 @@ def main(argv=None):
                            or bool(args.fit_minutes and spent + minutes > args.fit_minutes))
             if stop:
                 break
+        batches.close()  # after a break: the next batch's prepare finishes before validation runs
         completed = count == len(loader)
         if completed:
             scheduler.step()
