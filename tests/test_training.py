@@ -340,7 +340,10 @@ def test_prepared_batches_prepare_the_next_batch_during_the_step():
     for item, (value, thread) in run.prepared_batches(range(3), prepare, torch.device("cpu")):
         out.append((item, value))
         assert thread.startswith("prepare") and thread != threading.current_thread().name
-        if item < 2:  # the next batch's prepare runs while this batch's step would
+        if item == 0:  # the first step runs alone (it loads the kernels and records the plan)
+            time.sleep(0.05)
+            assert not started[1].is_set()
+        elif item < 2:  # later, the next batch's prepare runs while this batch's step would
             assert started[item + 1].wait(timeout=30)
     assert out == [(0, 0), (1, 10), (2, 20)]
     assert list(run.prepared_batches([], prepare, torch.device("cpu"))) == []

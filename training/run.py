@@ -365,11 +365,14 @@ def prepared_batches(batches, prepare, device: torch.device):
     thread while the caller's step on the one before runs: the host's waits for the device in a
     prepare (the sizes of new voxel sets and pair lists) leave the step's launches going.
 
-    On CUDA the prepares run on a stream of their own, so those waits are for their own work, not
-    for the queued step, and the caller's stream waits for a prepare before its batch is handed
-    out. A handed-out batch's memory (allocated on the prepare stream, which the caching allocator
-    would give to the next prepare as soon as the batch is freed) is held here until the work the
-    caller queued before asking for the next batch has finished."""
+    The first batch's step runs before the second prepare starts: it loads the kernels (Warp
+    loads a module without a lock: two threads must not load one at once) and records the plan of
+    kernel maps that later prepares build (``TUN3D.prepare``). On CUDA the prepares run on a
+    stream of their own, so their waits are for their own work, not for the queued step, and the
+    caller's stream waits for a prepare before its batch is handed out. A handed-out batch's
+    memory (allocated on the prepare stream, which the caching allocator would give to the next
+    prepare as soon as the batch is freed) is held here until the work the caller queued before
+    asking for the next batch has finished."""
     stream = torch.cuda.Stream(device) if device.type == "cuda" else None
     in_use = collections.deque()  # (batch, event after the caller's work on it)
 
@@ -395,12 +398,14 @@ def prepared_batches(batches, prepare, device: torch.device):
     with ThreadPoolExecutor(1, thread_name_prefix="prepare") as pool:
         try:
             futures = (pool.submit(run, item) for item in batches)
-            pending = next(futures, None)
+            pending, first = next(futures, None), True
             while pending is not None:
-                following = next(futures, None)  # its prepare runs during this batch's step
+                following = None if first else next(futures, None)  # prepared during this step
                 item, batch = handed_out(pending)
                 yield item, batch
                 release(batch)
+                if first:  # the first step ran alone
+                    following, first = next(futures, None), False
                 pending = following
         finally:
             for _, done in in_use:
