@@ -9,9 +9,10 @@ Every epoch writes ``<out>/last.pt`` atomically (``--resume`` continues its sche
 ``<out>/log.jsonl`` (one record per step: lr, loss terms, grad norm, ``data_s`` spent waiting for the
 loader and for the batch's prepare (collate and kernel maps; on a GPU made on a background thread
 during the step before unless ``--no-prepare-ahead``) and ``step_s`` for forward, backward and
-optimizer; one per epoch with the means; TensorBoard too when installed) and, every ``--val-every`` epochs, evaluates mAP and layout F1 on the validation
-split. Started by ``torchrun``, it trains with DDP (NCCL on GPU, gloo on CPU), shards the data,
-synchronises BatchNorm and lets rank 0 alone write files.
+optimizer; one per epoch with the means; TensorBoard too when installed) and, every
+``--val-every`` epochs, evaluates mAP and layout F1 on the validation split. Started by
+``torchrun``, it trains with DDP (NCCL on GPU, gloo on CPU), shards the data, synchronises
+BatchNorm and lets rank 0 alone write files.
 """
 from __future__ import annotations
 
