@@ -21,7 +21,8 @@
 #             with its phases timed apart, then without the mma kernels and with the layout rules
 #             they had before MMA_MIN_FILL; batch 8 fp16 also with the earlier gather layout: 2^25-element
 #             blocks, index_select; ours alone in bf16, the training loop's dtype;
-#             synthetic_small batch 16)
+#             synthetic_small batch 16); the training loop's step with its batches prepared
+#             ahead against prepared in the step
 set -uo pipefail
 groups=("$@")
 [ ${#groups[@]} -gt 0 ] || { sed -n '2,/^set -uo/p' "$0" | sed '$d'; exit 2; }
@@ -80,6 +81,7 @@ for group in "${groups[@]}"; do
       run 200 train $speed --config scannet --repeats 3 --batch 8
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16
       run 200 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --phases  # the batch
+      run 150 train python -m bench.prepare_ahead --device cuda --config scannet --batch 16 --steps 8 --rounds 3
       run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma off
       run 100 train $speed --config scannet --repeats 3 --batch 16 --amp fp16 --mma-min-fill none none
       run 150 train $speed --config scannet --repeats 3 --batch 8 --amp fp16 --gather-block-elements 33554432 --warp-gather none
