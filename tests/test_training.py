@@ -266,6 +266,7 @@ def test_out_of_memory_names_the_batch(tmp_path, monkeypatch, method, ahead):
     assert "out of memory at step 1 on a batch of 2 scenes" in message
     assert message.count(" points)") == 2 and "--batch-size (now 2)" in message
     assert "--synthetic-points" in message and "Tried to allocate 2.00 GiB" in message
+    assert ("--no-prepare-ahead" in message) == ahead
     # other runtime errors are not taken for memory
     assert run.is_out_of_memory(RuntimeError("DefaultCPUAllocator: can't allocate memory: 8 GB"))
     assert not run.is_out_of_memory(RuntimeError("shapes do not match"))

@@ -276,25 +276,27 @@ def is_out_of_memory(err: BaseException) -> bool:
             phrase in text for phrase in ("out of memory", "can't allocate memory", "failed to allocate")))
 
 
-def out_of_memory_message(err: BaseException, scenes: list, step: int, args) -> str:
-    """What ran out of memory: the batch's scenes and their points, and what to lower."""
+def out_of_memory_message(err: BaseException, scenes: list, step: int, args, ahead: bool) -> str:
+    """What ran out of memory: the batch's scenes and their points, and what to lower (and, with
+    batches prepared ahead, that the next batch's memory is held during each step)."""
     sizes = ", ".join(f"{s['name']} ({len(s['points']):,} points)" for s in scenes)
     total = sum(len(s["points"]) for s in scenes)
     cap = "--synthetic-points" if args.dataset == "synthetic" else "fewer points per scene"
     reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
     return (f"error: out of memory at step {step + 1} on a batch of {len(scenes)} scenes, "
             f"{total:,} points in all: {sizes}. Lower --batch-size (now {args.batch_size}) or use "
-            f"{cap}. ({reason})")
+            f"{cap}{' or --no-prepare-ahead (a step holds the next batch too)' if ahead else ''}. "
+            f"({reason})")
 
 
-def exit_on_out_of_memory(run, scenes: list, step: int, args):
+def exit_on_out_of_memory(run, scenes: list, step: int, args, ahead: bool):
     """``run()``; where it runs out of memory, exit with :func:`out_of_memory_message`."""
     try:
         return run()
     except (RuntimeError, MemoryError) as err:
         if not is_out_of_memory(err):
             raise
-        sys.exit(out_of_memory_message(err, scenes, step, args))
+        sys.exit(out_of_memory_message(err, scenes, step, args, ahead))
 
 
 def fit_schedule(budget_min: float, spent_min: float, epoch_min: float, done: int, epochs: int,
@@ -504,10 +506,11 @@ def main(argv=None):
         net.train()
         sums, count = {}, 0
         prepared = itertools.count(step)  # the step each prepared batch is for
+        ahead = PREPARE_AHEAD.get(ddp.device.type, False) and not args.no_prepare_ahead
 
         def prepare(scenes):
-            return exit_on_out_of_memory(lambda: model.prepare(scenes), scenes, next(prepared), args)
-        ahead = PREPARE_AHEAD.get(ddp.device.type, False) and not args.no_prepare_ahead
+            return exit_on_out_of_memory(lambda: model.prepare(scenes), scenes, next(prepared),
+                                         args, ahead)
         batches = (prepared_batches(loader, prepare, ddp.device) if ahead
                    else ((scenes, prepare(scenes)) for scenes in loader))
         bar = tqdm(batches, total=len(loader), desc=f"epoch {epoch + 1}/{args.epochs}",
@@ -517,7 +520,8 @@ def main(argv=None):
             tick = time.time()
             data_s = tick - step_end  # waiting for the loader and the batch's prepare
             loss, grad_norm, values = exit_on_out_of_memory(
-                lambda: train_step(net, optimizer, batch, use_amp, args.clip), scenes, step, args)
+                lambda: train_step(net, optimizer, batch, use_amp, args.clip), scenes, step, args,
+                ahead)
             if not math.isfinite(loss):
                 names = ", ".join(s["name"] for s in scenes)
                 sys.exit(f"error: non-finite loss {loss} at step {step + 1} (scenes {names})")
