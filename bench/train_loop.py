@@ -5,7 +5,8 @@ process.
     python -m bench.train_loop [--device cuda] [--workers 12] [--steps 80] [--batch 16]
                                [--main-threads N] [--worker-nice N]
 
-The run uses ``training.run``'s own loader and step (``build_loaders``, ``train_step``) on a
+The run uses ``training.run``'s own loader, step and batch prepares (``build_loaders``,
+``train_step``, ``prepared_batches`` where ``PREPARE_AHEAD`` has it: on GPUs) on a
 generated synthetic tree of ``--scenes`` rooms (made once under ``--root``), repeated so that an
 epoch has about ``--steps`` steps. First one epoch straight from the loader, timed per step: the
 steps of its last ``workers x prefetch`` batches run after the workers have made everything and are
@@ -27,8 +28,8 @@ import torch
 
 import training.run as training_run
 from bench.timing import median_p90
-from training.run import (Dist, build_loaders, data_roots, limit_host_threads, parse_args, set_epoch,
-                          shared_points, train_step)
+from training.run import (Dist, build_loaders, data_roots, limit_host_threads, parse_args,
+                          prepared_batches, set_epoch, shared_points, train_step)
 from tun3d.model import TUN3D
 
 
@@ -58,13 +59,18 @@ def cgroup_throttled_ms() -> float | None:
         return None
 
 
-def timed_steps(net, optimizer, batches, use_amp) -> list:
-    """Per step over ``batches``, from the batch's arrival to the step's read-back: (wall ms, page
-    faults, involuntary context switches, CPU ms) of this process."""
+def timed_steps(model, optimizer, batches, use_amp) -> list:
+    """Per step over ``batches``, taken as ``training.run``'s loop takes them (each prepared
+    during the step before where ``PREPARE_AHEAD`` says so), from the batch's arrival to the
+    step's read-back: (wall ms, page faults, involuntary context switches, CPU ms) of this
+    process."""
+    device = next(model.parameters()).device
+    items = (prepared_batches(batches, model.prepare, device)
+             if training_run.PREPARE_AHEAD.get(device.type, False) else ((s, s) for s in batches))
     steps = []
-    for scenes in batches:
+    for _, batch in items:
         before, start = process_counters(), time.perf_counter()
-        train_step(net, optimizer, scenes, use_amp, clip=10.0)  # ends with a read-back
+        train_step(model, optimizer, batch, use_amp, clip=10.0)  # ends with a read-back
         wall = (time.perf_counter() - start) * 1e3
         steps.append((wall, *(b - a for a, b in zip(before, process_counters()))))
     return steps
@@ -130,7 +136,9 @@ def main():
     idle, idle_throttle = throttled_during(lambda: timed_steps(model, optimizer, preloaded, use_amp))
 
     card = torch.cuda.get_device_name(dist.device) if dist.device.type == "cuda" else "CPU"
-    print(f"{card}; {args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training "
+    ahead = training_run.PREPARE_AHEAD.get(dist.device.type, False)
+    print(f"{card}; batches prepared {'ahead' if ahead else 'in the step'}; "
+          f"{args.workers} workers (niceness +{training_run.LOADER_WORKER_NICENESS}), training "
           f"process {torch.get_num_threads()} threads, batch {args.batch} x {args.points} points, "
           f"amp={use_amp}, {len(loader)} steps per epoch")
     quota = (cgroup_file("cpu.max") or "no cgroup v2").strip()
