@@ -10,7 +10,8 @@ the host (as the loader hands them over): "in the step" collates and builds the 
 each step, "ahead" gets ``(scenes, batch)`` from ``prepared_batches``, which prepares the next
 batch (``TUN3D.prepare``) while the step runs (on CUDA on its own stream). The two alternate per
 round after one warm-up pass each; reported are the median and p90 ms per step (the wall time of the
-pass over the batches divided by the steps, per pass) and the ratio.
+pass over the batches divided by the steps, per pass), on CUDA the peak memory of the warm-up
+pass, and the ratio.
 """
 from __future__ import annotations
 
@@ -77,8 +78,13 @@ def main(argv=None) -> int:
     ways = {"in the step": in_the_step, "ahead": ahead}
     ways.update({f"ahead, switch interval {i * 1e3:g} ms": under_interval(i) for i in args.switch_intervals})
     per_step = {name: [] for name in ways}
-    for name, run in ways.items():
-        run()  # warm-up: compiles, the allocator's pools, the maps' plan
+    peak_mib = {}
+    for name, run in ways.items():  # warm-up (compiles, the allocator's pools, the maps' plan)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        run()
+        if device.type == "cuda":
+            peak_mib[name] = torch.cuda.max_memory_allocated(device) / 2**20
     for _ in range(args.rounds):
         for name, run in ways.items():
             started = time.perf_counter()
@@ -87,9 +93,10 @@ def main(argv=None) -> int:
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     print(f"{card}, {args.config}, {args.steps} steps of {args.batch} x {args.points} points "
           f"({'bf16' if use_amp else 'fp32'}), {args.rounds} passes each")
-    print("| batch prepared | ms per step, median | p90 |\n|---|---|---|")
+    print("| batch prepared | ms per step, median | p90 | peak memory (MiB) |\n|---|---|---|---|")
     for name, times in per_step.items():
-        print(f"| {name} | {median_p90(times)[0]:.2f} | {median_p90(times)[1]:.2f} |")
+        peak = f"{peak_mib[name]:.0f}" if name in peak_mib else "-"
+        print(f"| {name} | {median_p90(times)[0]:.2f} | {median_p90(times)[1]:.2f} | {peak} |")
     ratio = median_p90(per_step["in the step"])[0] / median_p90(per_step["ahead"])[0]
     print(f"in the step / ahead: {ratio:.2f}x")
     return 0
