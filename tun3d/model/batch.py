@@ -76,6 +76,11 @@ def to_device(parts: list, dtype: torch.dtype, device: torch.device) -> torch.Te
     return out
 
 
+def _each_to_device(parts: list, device: torch.device) -> list:
+    """Host tensors [n_i, ...] of one dtype -> the same on ``device`` (one copy, :func:`to_device`)."""
+    return list(to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
+
+
 def _oriented(walls: list, points: list) -> list:
     """Each scene's host walls float32 [W_b,4,3] put in the orientation convention around its
     points' x-y mean (``orient_walls``): the means of the whole batch computed where the points
@@ -131,13 +136,12 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
     xyz = points_all[:, :3].contiguous()
     rgb = (points_all[:, 3:6] - color_mean) / 255.0
     points = list(xyz.split(sizes))
-    walls = _oriented(walls, points)
-    boxes, labels, walls = (
-        list(to_device(parts, parts[0].dtype, device).split([len(p) for p in parts]))
-        for parts in (boxes, labels, walls))
+    boxes, labels = (_each_to_device(parts, device) for parts in (boxes, labels))
     batch = torch.cat([torch.full((n,), b, dtype=torch.int64, device=device) for b, n in enumerate(sizes)])
     coords, feats, _, bounds = kernels.voxelize(xyz, voxel_size, features=rgb, batch=batch,
                                                 reduce=reduce, generator=generator,
                                                 return_bounds=True)
+    # after the voxelization: the centres' read-back then waits for little more than its own
+    walls = _each_to_device(_oriented(walls, points), device)
     return Batch(coords, feats, points, boxes, labels, walls, list(scenes), float(voxel_size),
                  bounds)
