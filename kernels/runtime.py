@@ -177,6 +177,10 @@ def _stream_for(device: torch.device):
 # per thread: (kernel, device, block_dim) -> the recorded ``wp.Launch`` that later launches of
 # the kernel replay with new arguments and dimensions (skips wp.launch's argument packing)
 _recorded = threading.local()
+# held over every ``wp.launch`` (a kernel's first launch per thread, and each generic one): Warp
+# loads a kernel's module on its first launch without a lock of its own, and two threads must not
+# load modules at once (e.g. a training step and the next batch's prepare, training.run)
+_loading = threading.Lock()
 
 
 def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
@@ -241,14 +245,15 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
 
 
 def _launch_now(kernel, dim, args, device, stream, block_dim, record: bool):
-    """``wp.launch`` (``wp.launch_tiled`` with ``block_dim``); with ``record``, the recorded
-    ``wp.Launch`` instead of a launch."""
+    """``wp.launch`` (``wp.launch_tiled`` with ``block_dim``), one thread at a time (``_loading``);
+    with ``record``, the recorded ``wp.Launch`` instead of a launch."""
     wp = warp()
-    if block_dim is None:
-        return wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device), stream=stream,
-                         record_cmd=record)
-    return wp.launch_tiled(kernel, dim=dim, inputs=args, device=warp_device(device), stream=stream,
-                           block_dim=block_dim, record_cmd=record)
+    with _loading:
+        if block_dim is None:
+            return wp.launch(kernel, dim=dim, inputs=args, device=warp_device(device),
+                             stream=stream, record_cmd=record)
+        return wp.launch_tiled(kernel, dim=dim, inputs=args, device=warp_device(device),
+                               stream=stream, block_dim=block_dim, record_cmd=record)
 
 
 def supported_cuda_archs() -> list[int]:

@@ -138,6 +138,39 @@ def test_launch_replays_the_recorded_command_with_new_arguments(device):
         assert mask[:, 0].tolist() == bits, threshold
 
 
+def test_first_launches_from_two_threads_take_turns(monkeypatch):
+    """Warp loads a kernel's module on its first launch, without a lock: first launches (and
+    generic ones) from several threads run one at a time, and each gives its result."""
+    import threading
+    import time
+
+    wp = runtime.warp()
+    inside, most = [0], [0]
+    warp_launch = wp.launch
+
+    def counting(*args, **kwargs):
+        inside[0] += 1
+        most[0] = max(most[0], inside[0])
+        time.sleep(0.05)  # time for another thread to come in, were it let
+        try:
+            return warp_launch(*args, **kwargs)
+        finally:
+            inside[0] -= 1
+
+    monkeypatch.setattr(wp, "launch", counting)
+    results = []
+
+    def first_walk():  # a thread's first launch of the kernel records it (runtime._recorded)
+        results.append(_walk(5, [(0, 4)], "cpu").tolist())
+
+    threads = [threading.Thread(target=first_walk) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert results == [[1, 1, 1, 1, 0]] * 3 and most[0] == 1
+
+
 def test_launch_views_strided_tensors_and_replays_equal_dimensions_with_new_tensors(device):
     """Each replay writes its tensors' pointers, shapes and byte strides into the command (a
     strided view, a contiguous copy, another strided view), also when the dimensions repeat."""
