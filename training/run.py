@@ -368,9 +368,9 @@ def prepared_batches(batches, prepare, device: torch.device):
     thread while the caller's step on the one before runs: the host's waits for the device in a
     prepare (the sizes of new voxel sets and pair lists) leave the step's launches going.
 
-    The first batch's step runs before the second prepare starts: it loads the kernels (Warp
-    loads a module without a lock: two threads must not load one at once) and records the plan of
-    kernel maps that later prepares build (``TUN3D.prepare``). On CUDA the prepares run on a
+    The first batch's step runs before the second prepare starts: it records the plan of kernel
+    maps that later prepares build (``TUN3D.prepare``) and loads the kernels the two threads will
+    share (their first launches also take turns, ``kernels.runtime``). On CUDA the prepares run on a
     stream of their own, so their waits are for their own work, not for the queued step, and the
     caller's stream waits for a prepare before its batch is handed out. A handed-out batch's
     memory (allocated on the prepare stream, which the caching allocator would give to the next
