@@ -110,8 +110,6 @@ def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill:
     return out
 
 
-
-
 @functools.cache
 def _add_rows_kernel(dtype: torch.dtype):
     t = WARP_FLOAT_TYPES[dtype]
