@@ -112,8 +112,7 @@ class TUN3D(nn.Module):
         which the host waits for the device. ``training.run`` prepares the next batch on another
         thread and CUDA stream while the current step runs."""
         batch = self._batch(batch)
-        if batch.network_input is None:
-            batch.network_input = self._network_input(batch)
+        batch.network_input = self._network_input(batch)  # a prepared batch's own, kept
         return batch
 
     def _network_input(self, batch: Batch) -> SparseTensor:
