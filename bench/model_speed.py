@@ -84,10 +84,25 @@ def peak_memory(fn, device):
     return torch.cuda.max_memory_allocated(device) / 2**20
 
 
-def _surrogate_loss(outputs) -> torch.Tensor:
+def surrogate_loss(outputs) -> torch.Tensor:
     """Both sides' training loss: the mean squares of every head output (the network and its
     backward alone). ``outputs``: per level a pair of head outputs."""
     return sum((a.float() ** 2).mean() + (b.float() ** 2).mean() for a, b in outputs)
+
+
+def head_outputs(model, x) -> list:
+    """Per level the detection head's pair of outputs on the network input ``x`` (our side of the
+    surrogate step: backbone, neck and heads, without the layout head and the decoding)."""
+    return [model.det_head(level) for level in model.neck(model.backbone(x))]
+
+
+def optimizer_step(loss_fn, optimizer, amp) -> None:
+    """One training step: ``loss_fn()`` under ``amp``, its backward and the optimizer's step."""
+    with amp:
+        loss = loss_fn()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
 
 
 def _phase_rows(batch, network_input, ours_step, peer_step, n, device, repeats) -> list:
@@ -266,11 +281,8 @@ def main(argv=None):
             model.predict(scenes[0]["points"])
     rows.append(("predict (voxelize+net+NMS), 1 scene", *timed(predict, device, args.repeats), None))
 
-    def ours_heads(x):  # x: the network input (its manager holds the maps built so far)
-        return [model.det_head(level) for level in model.neck(model.backbone(x))]
-
     def ours_forward(batch):  # as in TUN3D._run: the maps of the last forward built first
-        return ours_heads(model._network_input(batch))
+        return head_outputs(model, model._network_input(batch))
 
     def fwd():
         with torch.no_grad(), amp:
@@ -314,14 +326,11 @@ def main(argv=None):
         batch = collate_batch()
 
         def ours_step(real_loss, x=None):  # x: a network input built beforehand (--phases)
-            with amp:
-                if real_loss:
-                    loss = model(batch)["loss"]
-                else:  # the same surrogate as the peer: the network and its backward alone
-                    loss = _surrogate_loss(ours_forward(collate_batch()) if x is None else ours_heads(x))
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            optim.step()
+            if real_loss:
+                optimizer_step(lambda: model(batch)["loss"], optim, amp)
+            else:  # the same surrogate as the peer: the network and its backward alone
+                optimizer_step(lambda: surrogate_loss(ours_forward(collate_batch()) if x is None
+                                                       else head_outputs(model, x)), optim, amp)
         mem = peak_memory(lambda: ours_step(False), device)
         surrogate = timed(lambda: ours_step(False), device, max(3, args.repeats // 3), warmup=2)
         peer_step_t, peer_mem = None, float("nan")
@@ -330,13 +339,10 @@ def main(argv=None):
             peer_optim = torch.optim.AdamW(peer.parameters(), lr=1e-4)
 
             def peer_step(b=None):  # b: a batch collated beforehand (--phases)
-                with amp:
-                    if b is None:
-                        b = collate_batch()
-                    loss = _surrogate_loss(peer(to_spconv(b.coords, b.feats, len(scenes))))
-                peer_optim.zero_grad(set_to_none=True)
-                loss.backward()
-                peer_optim.step()
+                def loss():
+                    collated = collate_batch() if b is None else b
+                    return surrogate_loss(peer(to_spconv(collated.coords, collated.feats, len(scenes))))
+                optimizer_step(loss, peer_optim, amp)
             peer_mem = peak_memory(peer_step, device)
             peer_step_t = timed(peer_step, device, max(3, args.repeats // 3), warmup=2)
         rows.append((f"train step (net fwd+bwd+AdamW), batch {args.batch}", *surrogate, peer_step_t))

@@ -23,7 +23,7 @@ import importlib
 
 import torch
 
-from bench.model_speed import _surrogate_loss
+from bench.model_speed import surrogate_loss, head_outputs, optimizer_step
 from bench.timing import AMP_DTYPES, autocast, device_ms, median_p90, times_ms
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
@@ -114,11 +114,7 @@ def main(argv=None) -> int:
     collated = collate(scenes, model.config.voxel_size, device=device)
 
     def step(x):
-        with amp:
-            loss = _surrogate_loss([model.det_head(level) for level in model.neck(model.backbone(x))])
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        optimizer_step(lambda: surrogate_loss(head_outputs(model, x)), optimizer, amp)
 
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
     print(f"{card}, {args.config}, batch {args.batch} x {args.points} points, "
