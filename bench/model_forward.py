@@ -189,12 +189,14 @@ def _conv_arithmetic(model, scenes, device, for_training: bool, time_repeats: in
     convs that need a gradient): n_out, K, C_in, C_out, fill (pairs / (K x n_out)), GFLOP of the
     pairs that exist and of what the layout multiplies (padded and gather layouts: every K x
     centre slot, misses as zero rows), and for the pair path the bytes it gathers and scatters
-    (pairs x (C_in + C_out) x 4, fp32). The convs are found in one predict; their maps are then
+    (pairs x (C_in + C_out) x 4, fp32), and for 16-bit gather-layout convs of whole 64-channel
+    blocks the forward's GFLOP on the mma kernels (:func:`~kernels.sparse.mma_conv.multiplied_rows`:
+    the offsets a block of sorted rows has no partner at skipped; "-" otherwise). The convs are found in one predict; their maps are then
     built for the batch from its plan, without running a conv. ``time_repeats`` > 0: then
     :func:`_time_layouts` of each conv.
     """
     import collections
-    from kernels.sparse import functional
+    from kernels.sparse import functional, mma_conv
     convs, record = [], functional._conv_forward
 
     def recording(feats, weight, kernel_map, *args):
@@ -217,11 +219,11 @@ def _conv_arithmetic(model, scenes, device, for_training: bool, time_repeats: in
     with torch.no_grad():
         manager = model._network_input(batch).manager
     dtype = functional.compute_dtype(torch.empty(0, device=device))
-    totals = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
+    totals = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0, 0.0])
     print(f"convs of one forward over {len(scenes)} scene(s), {len(batch.coords):,} voxels, "
           f"{'training' if for_training else 'inference'} layouts in {dtype}:")
     print(f"{'layout':<8}{'n_out':>9}{'K':>4}{'C_in':>6}{'C_out':>6}{'fill':>6}{'GFLOP':>9}"
-          f"{'computed':>10}{'pair MB':>9}")
+          f"{'computed':>10}{'pair MB':>9}{'mma':>9}")
     batch_convs = []
     for kernel_map, (k, c_in, c_out) in convs:
         name, index = names[id(kernel_map)]
@@ -233,17 +235,22 @@ def _conv_arithmetic(model, scenes, device, for_training: bool, time_repeats: in
         slots = {"padded": m.n_out if m.centre_is_out else m.n_in, "gather": m.n_out}.get(layout)
         computed = useful if slots is None else 2 * m.volume * slots * c_in * c_out
         moved = m.n_pairs * (c_in + c_out) * 4 if layout == "pairs" else 0
+        on_mma = (layout == "gather" and dtype.itemsize == 2 and c_in % mma_conv.CHANNEL_MULTIPLE == 0
+                  and c_out % mma_conv.CHANNEL_MULTIPLE == 0)
+        mma = 2 * mma_conv.multiplied_rows(m.out_table, m.out_order, m.n_in) * c_in * c_out if on_mma else 0
         print(f"{layout:<8}{m.n_out:>9}{k:>4}{c_in:>6}{c_out:>6}{fill:>6.2f}{useful / 1e9:>9.2f}"
-              f"{computed / 1e9:>10.2f}{moved / 1e6:>9.1f}")
+              f"{computed / 1e9:>10.2f}{moved / 1e6:>9.1f}" + (f"{mma / 1e9:>9.2f}" if on_mma else f"{'-':>9}"))
         for key in (layout, "all"):
             t = totals[key]
             t[0] += 1
             t[1] += useful / 1e9
             t[2] += computed / 1e9
             t[3] += moved / 1e9
-    for key, (n, useful, computed, moved) in totals.items():
+            t[4] += mma / 1e9
+    for key, (n, useful, computed, moved, mma) in totals.items():
         print(f"{key}: {n} convs, {useful:.1f} GFLOP of pairs, {computed:.1f} GFLOP computed"
-              + (f", {moved:.2f} GB gathered + scattered" if moved else ""))
+              + (f", {moved:.2f} GB gathered + scattered" if moved else "")
+              + (f", {mma:.1f} GFLOP on the mma kernels" if mma else ""))
     if time_repeats:
         _time_layouts(batch_convs, dtype, for_training, time_repeats, device)
 

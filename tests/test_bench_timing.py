@@ -156,12 +156,15 @@ def test_model_forward_counts_the_cuda_path_on_cpu(capsys):
     assert unplanned["host read-backs"]["forward"] == cuda_phases["host read-backs"]["maps"]
 
 
-def test_model_forward_conv_arithmetic(capsys):
+@pytest.mark.parametrize("amp", [None, "fp16"])
+def test_model_forward_conv_arithmetic(capsys, amp):
     """bench.model_forward --convs: one row per conv of the network, totals that add up, layouts
-    that never compute less than the pairs that exist; training layouts of a two-scene batch."""
+    that never compute less than the pairs that exist; training layouts of a two-scene batch; in
+    fp16 with CUDA's layout choices the mma kernels' multiplies of the gather layout's 64-channel
+    convs."""
     from bench.model_forward import main
     main(["--config", "synthetic_small", "--points", "3000", "--repeats", "1", "--convs", "2",
-          "--train-layouts"])
+          "--train-layouts"] + (["--amp", amp, "--choices-of", "cuda"] if amp else []))
     out = capsys.readouterr().out.splitlines()
     start = next(i for i, line in enumerate(out) if line.startswith("layout"))
     rows = [line.split() for line in out[start + 1:] if line.split()[0] in ("pairs", "padded", "gather")
@@ -171,6 +174,10 @@ def test_model_forward_conv_arithmetic(capsys):
     assert "over 2 scene(s)" in out[start - 1] and "training layouts" in out[start - 1]
     for row in rows:
         assert float(row[7]) >= float(row[6]) >= 0  # computed >= GFLOP of existing pairs
+        assert row[9] == "-" or float(row[9]) >= float(row[6])  # the mma kernels' multiplies, too
+    on_mma = [r for r in rows if r[9] != "-"]
+    assert bool(on_mma) == (amp == "fp16") and all(r[0] == "gather" for r in on_mma)
+    assert ("GFLOP on the mma kernels" in total) == (amp == "fp16")
     # rows print 2 decimals, the total 1
     assert abs(sum(float(r[6]) for r in rows) - float(total.split()[3])) <= 0.005 * len(rows) + 0.05
 

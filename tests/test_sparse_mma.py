@@ -157,6 +157,19 @@ def test_small_grids_take_smaller_blocks_to_keep_every_sm_busy(monkeypatch):
     assert mma_conv._grad_chunk_rows(20_000, 27, cuda) == mma_conv.GRAD_CHUNK_ROWS
 
 
+def test_multiplied_rows_counts_a_block_of_rows_per_offset_one_of_them_has_a_partner():
+    n_src = 50
+    table = torch.full((300, 4), n_src, dtype=torch.int32)  # n_src and -1: misses
+    table[:128, 0] = 7                           # block 0 (rows 0-127): offset 0
+    table[128:, 1] = -1
+    table[150, 2], table[200, 1] = 49, 3         # block 1 (rows 128-255): offsets 2 and 1
+    table[299, 3] = 49                           # block 2 (rows 256-299): offset 3
+    order = torch.arange(300, dtype=torch.int32)
+    assert mma_conv.multiplied_rows(table, order, n_src) == (1 + 2 + 1) * mma_conv.GEMM_ROWS
+    reversed_order = order.flip(0)               # blocks of rows 299-172 (offsets 3, 1), 171-44 (2, 0), 43-0 (0)
+    assert mma_conv.multiplied_rows(table, reversed_order, n_src) == (2 + 2 + 1) * mma_conv.GEMM_ROWS
+
+
 def _voxels(device, channels: int, seed: int = 0) -> sp.SparseTensor:
     """~1000 voxels of 2 batch items on a 12^3 grid at tensor stride 2."""
     gen = torch.Generator().manual_seed(seed)

@@ -469,6 +469,16 @@ def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) ->
     return _arch(_device_index(device)) >= MIN_CUDA_ARCH
 
 
+def multiplied_rows(table: torch.Tensor, order: torch.Tensor, n_src: int) -> int:
+    """The rows :func:`gather_gemm` multiplies for ``table`` (int32 [M, K]; entries outside
+    [0, n_src) are misses) with its rows in ``order``: GEMM_ROWS for each block of rows and
+    offset at which one of the block's rows has a partner (the kernel skips the others), on any
+    device; waits for it."""
+    hit = ((table >= 0) & (table < n_src)).index_select(0, order.long())
+    hit = torch.cat([hit, hit.new_zeros(-hit.shape[0] % GEMM_ROWS, hit.shape[1])])
+    return int(hit.view(-1, GEMM_ROWS, hit.shape[1]).any(1).sum()) * GEMM_ROWS
+
+
 def _rows_problem(rows: tuple, device: torch.device) -> str | None:
     """Why the kernels cannot take ``rows`` (tensors [N, C] read as operands, on ``device``), or
     None: fp16 / bf16 on a CUDA GPU of compute capability 8.0 or newer, channels multiples of 64,
