@@ -235,8 +235,7 @@ def _conv_arithmetic(model, scenes, device, for_training: bool, time_repeats: in
         slots = {"padded": m.n_out if m.centre_is_out else m.n_in, "gather": m.n_out}.get(layout)
         computed = useful if slots is None else 2 * m.volume * slots * c_in * c_out
         moved = m.n_pairs * (c_in + c_out) * 4 if layout == "pairs" else 0
-        on_mma = (layout == "gather" and dtype.itemsize == 2 and c_in % mma_conv.CHANNEL_MULTIPLE == 0
-                  and c_out % mma_conv.CHANNEL_MULTIPLE == 0)
+        on_mma = layout == "gather" and mma_conv.supports_channels(c_in, c_out, dtype)
         mma = 2 * mma_conv.multiplied_rows(m.out_table, m.out_order, m.n_in) * c_in * c_out if on_mma else 0
         print(f"{layout:<8}{m.n_out:>9}{k:>4}{c_in:>6}{c_out:>6}{fill:>6.2f}{useful / 1e9:>9.2f}"
               f"{computed / 1e9:>10.2f}{moved / 1e6:>9.1f}" + (f"{mma / 1e9:>9.2f}" if on_mma else f"{'-':>9}"))

@@ -461,10 +461,16 @@ def _arch(device_index: int) -> int:
     return 10 * major + minor
 
 
+def supports_channels(c_in: int, c_out: int, dtype: torch.dtype) -> bool:
+    """Whether the kernels here take a conv of these channels and dtype (16-bit, whole blocks of
+    CHANNEL_MULTIPLE channels), on whichever GPU :func:`supports` them."""
+    return dtype in _TYPES and c_in % CHANNEL_MULTIPLE == 0 and c_out % CHANNEL_MULTIPLE == 0
+
+
 def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) -> bool:
     """Whether the kernels here take a conv of these channels and dtype on ``device`` (a CUDA GPU
     of compute capability 8.0 or newer)."""
-    if device.type != "cuda" or dtype not in _TYPES or c_in % CHANNEL_MULTIPLE or c_out % CHANNEL_MULTIPLE:
+    if device.type != "cuda" or not supports_channels(c_in, c_out, dtype):
         return False
     return _arch(_device_index(device)) >= MIN_CUDA_ARCH
 
