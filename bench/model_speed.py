@@ -321,8 +321,8 @@ def main(argv=None):
     if not args.no_train:
         model.train()
         optim = torch.optim.AdamW(model.parameters(), lr=1e-4)
-        def collate_batch():
-            return collate(scenes, model.config.voxel_size, device=device)
+        def collate_batch(batch_scenes=scenes):
+            return collate(batch_scenes, model.config.voxel_size, device=device)
         batch = collate_batch()
 
         def ours_step(real_loss, x=None):  # x: a network input built beforehand (--phases)
@@ -349,12 +349,11 @@ def main(argv=None):
         ahead_repeats = max(2, args.repeats // 10)
         rows.append((f"train step, next batch prepared during it (ours: collate + kernel maps, "
                      f"spconv: collate), batch {args.batch}",
-                     *prepared_ahead_ms(lambda s: model.prepare(collate(s, model.config.voxel_size, device=device)),
+                     *prepared_ahead_ms(lambda s: model.prepare(collate_batch(s)),
                                         lambda b: ours_step(False, b.network_input), scenes, device,
                                         ahead_repeats),
-                     None if peer is None else prepared_ahead_ms(
-                         lambda s: collate(s, model.config.voxel_size, device=device), peer_step,
-                         scenes, device, ahead_repeats)))
+                     None if peer is None else prepared_ahead_ms(collate_batch, peer_step, scenes,
+                                                                 device, ahead_repeats)))
         profiled.append(("train step (ours)", lambda: ours_step(False), True))
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step, True))
