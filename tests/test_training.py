@@ -374,7 +374,6 @@ def test_preparing_ahead_trains_as_preparing_in_the_step(tmp_path, monkeypatch):
     assert len(losses[0]) == 2 and losses[0] == losses[1]
 
 
-
 def test_prepared_batches_on_the_device_give_the_losses_of_preparing_in_the_step(device):
     """On CUDA the prepares run on another stream: the losses of batches prepared ahead equal the
     losses of the same batches prepared in the step (same seeds for the random voxel colours)."""
