@@ -95,7 +95,8 @@ def main(argv=None):
                              "(seeds from --seed; the convs found in one forward over the first, "
                              "only the maps built for the batch): its layout, fill, "
                              "multiply-adds of the pairs that exist and of what the layout computes, "
-                             "and the pair path's gathered plus scattered bytes")
+                             "the pair path's gathered plus scattered bytes and, in 16-bit, the "
+                             "mma kernels' multiplies of the gather layout's 64-channel convs")
     parser.add_argument("--train-layouts", action="store_true",
                         help="with --convs: the layouts the tables choose for convs that need a "
                              "gradient (a training step's), not inference's")
