@@ -16,6 +16,7 @@ import torch
 
 from .hashing import hash_slot
 from .runtime import check_positive, check_same_device, check_tensor, launch, warp
+from .sparse.rows import select_rows
 
 wp = warp()
 
@@ -177,7 +178,7 @@ def voxelize(points: torch.Tensor, voxel_size: float, features: torch.Tensor | N
     rank = torch.empty(capacity, dtype=torch.int64, device=device)
     rank[slot_of.index_select(0, leaders)] = torch.arange(n_vox, device=device)
     inverse = rank.index_select(0, slot_of)
-    coords = cells.index_select(0, leaders).to(torch.int32)
+    coords = select_rows(cells.to(torch.int32), leaders)
 
     if reduce == "mean":
         counts = torch.bincount(inverse, minlength=n_vox)

@@ -947,6 +947,23 @@ def test_gather_rows_kernel_on_unaligned_rows(device):
         assert torch.equal(rows.gather_rows(source, 40, index), ref)
 
 
+@pytest.mark.parametrize("dtype,channels", [(torch.int32, 4), (torch.float16, 3), (torch.int64, 4)])
+def test_select_rows_equals_index_select(device, monkeypatch, dtype, channels):
+    # coordinate rows (int32 x4: 16 bytes) take the Warp row gather on CUDA; rows it cannot copy
+    # (odd fp16, 64-bit values) and CPU rows take index_select; every way gives its rows, an
+    # empty index none
+    from kernels.sparse import rows
+    gen = torch.Generator().manual_seed(channels)
+    src = torch.randint(-1000, 1000, (50, channels), generator=gen).to(device, dtype)
+    index = torch.randint(0, 50, (400,), generator=gen).to(device)
+    kernel_calls = []
+    gather_rows = rows.gather_rows
+    monkeypatch.setattr(rows, "gather_rows", lambda *a, **k: kernel_calls.append(1) or gather_rows(*a, **k))
+    assert torch.equal(rows.select_rows(src, index), src.index_select(0, index))
+    assert rows.select_rows(src, index[:0]).shape == (0, channels)
+    assert bool(kernel_calls) == (device.type == "cuda" and dtype == torch.int32)
+
+
 @pytest.mark.parametrize("layout", ["padded", "gather"])
 def test_convs_equal_with_and_without_the_row_gather_kernel(device, monkeypatch, request, layout):
     # a strided conv, a submanifold conv and a max pool through the padded / gather layouts give

@@ -74,18 +74,33 @@ def _fill_word(dtype: torch.dtype, value: float, word: torch.dtype) -> int:
     return int(torch.full((per_word,), value, dtype=dtype).view(word).item())
 
 
+def _warp_takes(src: torch.Tensor) -> bool:
+    """Whether the Warp kernel can gather rows of ``src`` [n, C]: 16- or 32-bit values in non-empty
+    rows of whole 32-bit words, contiguous, and no gradient for autograd to record (the kernel
+    has none)."""
+    return (not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
+            and src.element_size() <= 4 and src.shape[1] > 0
+            and src.shape[1] * src.element_size() % 4 == 0 and src.data_ptr() % 4 == 0)
+
+
 def source(src: torch.Tensor, fill: float = 0.0, warp: bool = False) -> torch.Tensor:
     """What :func:`gather_rows` reads for ``src`` [n, C]: src itself where the Warp kernel gathers
-    (``warp`` asked for it; 16- or 32-bit floats in non-empty rows of whole 32-bit words; no
-    gradient for autograd to record, which the kernel has not), else src with a row of ``fill``
-    appended (the row misses index). Made once, it serves every gather from src (e.g. one per
-    block of output rows)."""
-    if (warp
-            and not (src.requires_grad and torch.is_grad_enabled()) and src.is_contiguous()
-            and src.element_size() <= 4 and src.shape[1] > 0
-            and src.shape[1] * src.element_size() % 4 == 0 and src.data_ptr() % 4 == 0):
+    (``warp`` asked for it and :func:`_warp_takes`), else src with a row of ``fill`` appended
+    (the row misses index). Made once, it serves every gather from src (e.g. one per block of
+    output rows)."""
+    if warp and _warp_takes(src):
         return src
     return torch.cat([src, _fill_row(src.shape[1], src.dtype, src.device, fill)])
+
+
+def select_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``src.index_select(0, index)`` (src [n, C], index int [R] in [0, n)), on CUDA in the Warp
+    kernel where it takes src's rows: for rows of 16 or 32 bytes (coordinates) ATen's gather gives
+    each row a CUDA block of its own. H200, 2026-12-24: the voxelization's 1.57M coordinate rows of
+    a 16-scene batch took 0.95 ms that way, the union of the neck's 450k new rows 0.27 ms."""
+    if src.device.type != "cuda" or not _warp_takes(src):
+        return src.index_select(0, index)
+    return gather_rows(src, src.shape[0], index.to(torch.int32))
 
 
 def gather_rows(src_source: torch.Tensor, n_src: int, index: torch.Tensor, fill: float = 0.0,

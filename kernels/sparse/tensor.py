@@ -219,7 +219,7 @@ class CoordinateManager:
         def build():
             a, b = self._sets[a_key], self._sets[b_key]
             new_rows, b_to_out = _kmap.union_index(self.table(a_key), a.coords.shape[0], b.coords)
-            coords = torch.cat([a.coords, b.coords.index_select(0, new_rows)])
+            coords = torch.cat([a.coords, rows.select_rows(b.coords, new_rows)])
             bounds = (None if a.bounds is None or b.bounds is None else
                       (min(a.bounds[0], b.bounds[0]), max(a.bounds[1], b.bounds[1])))
             return self.register(coords, a.stride, bounds), b_to_out.int()
