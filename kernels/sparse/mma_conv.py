@@ -12,13 +12,13 @@ NVRTC like any Warp kernel):
 - :func:`gather_gemm`: ``out[m] = sum_k src[table[m, k]] @ weight_t[k].T`` (+ a bias, then a ReLU,
   if asked: inference's folded conv + BatchNorm + ReLU in one kernel), a block of 128 rows x 64 or
   128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked in
-  steps of 32 channels, each step's partner rows and weights copied into shared memory by
-  ``cp.async`` ``PIPELINE_STAGES - 1`` steps ahead of their multiply (a ring of that many steps'
-  tiles in dynamic shared memory, fragments read by ``ldmatrix``), each row's partners read an
-  offset ahead of the copies that use them;
+  steps of ``GEMM_STEP_CHANNELS`` channels, each step's partner rows and weights copied into
+  shared memory by ``cp.async`` a few steps ahead of their multiply (a ring of those steps'
+  tiles in dynamic shared memory, fragments read by ``ldmatrix``), each row's
+  partners read an offset ahead of the copies that use them;
 - :func:`weight_grad`: ``grad[k] = sum_m a[m]^T b[m]`` where one of ``a`` / ``b`` is read through
   ``table[:, k]`` (the other at row m), a 64 or 128 square block of ``grad[k]`` per CUDA block over
-  one chunk of rows, in steps of 32 rows (64 for 64 x 64 blocks) copied by ``cp.async`` into the
+  one chunk of rows, in steps of ``GRAD_STEP_ROWS`` rows copied by ``cp.async`` into the
   same kind of ring, a step's rows read two issues and their partners one issue ahead of its
   copies; the chunks' partial sums are added by torch (deterministic, no atomics).
 
@@ -40,8 +40,10 @@ from ..runtime import launch, require_cuda_arch
 CHANNEL_MULTIPLE = 64   # C_src, C_dst of every GEMM here are multiples of this
 THREADS = 256           # per CUDA block, both kernels: 8 warps
 GEMM_ROWS = 128         # gather_gemm's block: 128 rows x 64 or 128 output channels
-PIPELINE_STAGES = 4     # steps of tiles both kernels keep in flight (dynamic shared memory)
-GEMM_TILE_ROW = 40      # halves a tile row in shared memory: 32 channels + 8 of padding
+GEMM_STEP_CHANNELS = 64  # gather_gemm's step: this many channels of one offset (32 or 64)
+GRAD_STEP_ROWS = 64     # weight_grad's step: this many rows (32 or 64)
+MAX_STAGES = 4          # steps of tiles a kernel keeps in flight at most (dynamic shared memory)
+BLOCK_SHARED_BYTES = 108 * 1024  # ... in at most this much a block: two blocks fit an SM's 228 KiB
 GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums at most (partial sums: M / this x K x C x C fp32)
 MIN_GRAD_CHUNK_ROWS = 512  # ... and at least, where fewer blocks would leave SMs idle
 MIN_BLOCKS_PER_SM = 2   # a grid of fewer blocks takes smaller ones: gather_gemm 64 output channels,
@@ -109,13 +111,18 @@ for (int s = 0; s < steps; ++s) {
 """
 
 # out[m] = sum_k src[table[m, k]] @ weight_t[k].T for the block (mb, nb): rows order[mb * 128 ..],
-# output channels nb * BN ..; 8 warps as 4 (rows) x 2 (channels). Per step 32 channels of one
-# offset: thread t copies vector t % 4 (8 channels) of rows t / 4 and t / 4 + 64, and of output
-# channel t / 4's (and t / 4 + 64's) weights, STAGES - 1 steps ahead (one cp.async group a step;
-# a miss copies zeros); a step none of the rows has a partner in is not multiplied. Tiles stored
-# [row][32 + 8 halves] (the 8 of padding put the 8 rows of each ldmatrix on distinct banks), read
-# into fragments by ldmatrix.
+# output channels nb * BN ..; 8 warps as 4 (rows) x 2 (channels). Per step KC (32 or 64) channels
+# of one offset: a row's KC / 8 vectors of 8 channels are copied by KC / 8 consecutive threads,
+# thread t copying vector t % (KC / 8) of rows t / (KC / 8) + p * RSTEP (RSTEP = 2048 / KC rows
+# apart, p < 128 / RSTEP) and of the output channels' weights likewise, STAGES - 1 steps ahead
+# (one cp.async group a step; a miss copies zeros); a step none of the rows has a partner in is
+# not multiplied. Tiles stored [row][KC + 8 halves] (the 8 of padding put the 8 rows of each
+# ldmatrix on distinct banks), read into fragments by ldmatrix.
 _GATHER_GEMM = _MMA + """
+#define LD (KC + 8)
+#define VPR (KC / 8)
+#define RSTEP (256 / VPR)
+#define RP (128 / RSTEP)
 // STAGES steps of tiles in the dynamic shared memory the kernel reserved (``tile_empty``)
 extern __shared__ __align__(16) unsigned short gemm_tiles[];
 unsigned short* a_tiles = gemm_tiles;                       // [STAGES][128 * LD]
@@ -129,17 +136,22 @@ __syncthreads();
 const int n_src = src.shape[0], c_src = src.shape[1];
 const int m_rows = table.shape[0], volume = table.shape[1], c_dst = out.shape[1];
 const int wm = (warp_id >> 1) * 32, wn = (warp_id & 1) * (BN / 2);
-const int row = threadIdx.x >> 2, vec = threadIdx.x & 3;
-const int m0 = block_rows[row], m1 = block_rows[row + 64];
-const int row_vecs = c_src >> 3, chunks = c_src >> 5, steps = volume * chunks;
+const int row = threadIdx.x / VPR, vec = threadIdx.x % VPR;
+const int row_vecs = c_src >> 3, chunks = c_src / KC, steps = volume * chunks;
 const uint4* src_v = reinterpret_cast<const uint4*>(src.data);
 const uint4* w_v = reinterpret_cast<const uint4*>(weight_t.data);
 const int* tab = reinterpret_cast<const int*>(table.data);
-// the partners of rows m0, m1 at the offset of the step issued next (i0, i1) and at the offset
-// after it (n0, n1), read an offset ahead of the copies that use them
+// rows rows_p[p] of this thread's copies; their partners at the offset of the step issued next
+// (partner[p]) and at the offset after it (next_partner[p]), read an offset ahead of the copies
+// that use them
 #define PARTNER(m, kk) ((m) >= 0 && (kk) < volume ? tab[(size_t)(m) * volume + (kk)] : -1)
-int i0 = PARTNER(m0, 0), i1 = PARTNER(m1, 0), n0 = PARTNER(m0, 1), n1 = PARTNER(m1, 1);
-int k = 0, chunk = 0, issued = 0;  // the offset and the 32 channels of step ``issued``, issued next
+int rows_p[RP], partner[RP], next_partner[RP];
+_Pragma("unroll") for (int p = 0; p < RP; ++p) {
+    rows_p[p] = block_rows[row + p * RSTEP];
+    partner[p] = PARTNER(rows_p[p], 0);
+    next_partner[p] = PARTNER(rows_p[p], 1);
+}
+int k = 0, chunk = 0, issued = 0;  // the offset and the KC channels of step ``issued``, issued next
 unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a partner in step t
 // the copies of step ``issued`` into its stage (a miss copies 16 zero bytes), one commit group a
 // call (empty past the last step: the group count stays one a step)
@@ -148,25 +160,26 @@ unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a 
         const int stage = issued % STAGES;                                                       \\
         int has = 0;                                                                             \\
         if (issued < steps) {                                                                    \\
-            const int v = chunk * 4 + vec;                                                       \\
-            const bool p0 = i0 >= 0 && i0 < n_src, p1 = i1 >= 0 && i1 < n_src;                  \\
-            has = p0 || p1;                                                                      \\
+            const int v = chunk * VPR + vec;                                                     \\
             unsigned short* a_st = a_tiles + stage * (128 * LD);                                 \\
             unsigned short* b_st = b_tiles + stage * (BN * LD);                                  \\
-            CP_ASYNC16(a_st + row * LD + vec * 8, p0 ? src_v + (size_t)i0 * row_vecs + v : src_v, \\
-                       p0 ? 16 : 0);                                                             \\
-            CP_ASYNC16(a_st + (row + 64) * LD + vec * 8,                                         \\
-                       p1 ? src_v + (size_t)i1 * row_vecs + v : src_v, p1 ? 16 : 0);              \\
+            _Pragma("unroll") for (int p = 0; p < RP; ++p) {                                     \\
+                const bool hit = partner[p] >= 0 && partner[p] < n_src;                          \\
+                has |= hit;                                                                      \\
+                CP_ASYNC16(a_st + (row + p * RSTEP) * LD + vec * 8,                              \\
+                           hit ? src_v + (size_t)partner[p] * row_vecs + v : src_v,              \\
+                           hit ? 16 : 0);                                                        \\
+            }                                                                                    \\
             const size_t wk = (size_t)(mirror ? volume - 1 - k : k) * c_dst + nb * BN;          \\
-            _Pragma("unroll") for (int h = 0; h < BN / 64; ++h)                                  \\
-                CP_ASYNC16(b_st + (row + 64 * h) * LD + vec * 8,                                 \\
-                           w_v + (wk + row + 64 * h) * row_vecs + v, 16);                        \\
+            _Pragma("unroll") for (int h = 0; h < BN / RSTEP; ++h)                               \\
+                CP_ASYNC16(b_st + (row + RSTEP * h) * LD + vec * 8,                              \\
+                           w_v + (wk + row + RSTEP * h) * row_vecs + v, 16);                     \\
             if (++chunk == chunks && ++k < volume) {                                             \\
                 chunk = 0;                                                                       \\
-                i0 = n0;                                                                         \\
-                i1 = n1;                                                                         \\
-                n0 = PARTNER(m0, k + 1);                                                         \\
-                n1 = PARTNER(m1, k + 1);                                                         \\
+                _Pragma("unroll") for (int p = 0; p < RP; ++p) {                                 \\
+                    partner[p] = next_partner[p];                                                \\
+                    next_partner[p] = PARTNER(rows_p[p], k + 1);                                 \\
+                }                                                                                \\
             }                                                                                    \\
         }                                                                                        \\
         ISSUED();                                                                                \\
@@ -174,7 +187,7 @@ unsigned has_bits = 0;  // bit (t % STAGES): whether a row of this thread has a 
 """ + _PIPELINE + """    if (busy) {
         const unsigned short* a_tile = a_tiles + (s % STAGES) * (128 * LD);
         const unsigned short* b_tile = b_tiles + (s % STAGES) * (BN * LD);
-        _Pragma("unroll") for (int ks = 0; ks < 32; ks += 16) {
+        _Pragma("unroll") for (int ks = 0; ks < KC; ks += 16) {
             // a: matrix q of af[i] holds rows + 8 (q % 2), channels + 8 (q / 2); b (stored
             // [output channel][channel]): matrix q holds bf[j + q / 2][q % 2]
             _Pragma("unroll") for (int i = 0; i < MI; ++i)
@@ -220,12 +233,15 @@ _Pragma("unroll") for (int j = 0; j < NJ; ++j) {
     }
 }
 #undef PARTNER
+#undef LD
+#undef VPR
+#undef RSTEP
+#undef RP
 """
 
 # partial[chunk, k] (the TA x TB block tile (ta, tb) of C_a x C_b) = sum over the chunk's rows m
 # of a_row(m)^T b_row(m), one of them read through table[m, k]; 8 warps as 2 (C_a) x 4 (C_b).
-# Per step ROWS rows of both (64 for tiles of 64 x 64, whose steps would otherwise hold few
-# multiplies per barrier; 32 for wider tiles, whose shared tiles would not fit), stored as they are ([row][channel], padded by 8
+# Per step ROWS (GRAD_STEP_ROWS) rows of both, stored as they are ([row][channel], padded by 8
 # halves), and read into mma fragments transposed by ldmatrix (.trans): the rows are the sum's
 # dimension.
 _WEIGHT_GRAD = _MMA + """
@@ -393,8 +409,14 @@ def _grad_chunk_rows(m_rows: int, blocks_per_chunk: int, device: torch.device) -
     return max(MIN_GRAD_CHUNK_ROWS, min(GRAD_CHUNK_ROWS, -(-rows // 64) * 64))
 
 
+def _stages(stage_bytes: int) -> int:
+    """Steps of tiles of ``stage_bytes`` a kernel keeps in flight: the most, up to MAX_STAGES, that
+    fit BLOCK_SHARED_BYTES."""
+    return max(2, min(MAX_STAGES, BLOCK_SHARED_BYTES // stage_bytes))
+
+
 @functools.cache
-def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
+def _gather_gemm_kernel(dtype: torch.dtype, cols: int, step_channels: int):
     t, mma_type = _TYPES[dtype]
 
     def gather_gemm_block(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
@@ -402,10 +424,13 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
                           bias: wp.array(dtype=t), relu: int, mirror: int, out: wp.array2d(dtype=t),
                           mb: int, nb: int): ...
 
-    constants = {"BN": cols, "MI": 2, "NJ": cols // 16, "STAGES": PIPELINE_STAGES, "LD": GEMM_TILE_ROW}
+    # the snippet's tiles: steps of 128 rows and ``cols`` weight rows, each row ``step_channels``
+    # halves + 8 of padding, 2 bytes a half
+    stage_bytes = (GEMM_ROWS + cols) * (step_channels + 8) * 2
+    stages = _stages(stage_bytes)
+    constants = {"BN": cols, "MI": 2, "NJ": cols // 16, "STAGES": stages, "KC": step_channels}
     block = _native(_GATHER_GEMM, mma_type, constants, gather_gemm_block)
-    # the snippet's tiles: STAGES steps of 128 rows and ``cols`` weight rows, 2 bytes a half
-    tile_words = PIPELINE_STAGES * (GEMM_ROWS + cols) * GEMM_TILE_ROW * 2 // 4
+    tile_words = stages * stage_bytes // 4
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def gather_gemm(src: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
@@ -419,7 +444,7 @@ def _gather_gemm_kernel(dtype: torch.dtype, cols: int):
 
 
 @functools.cache
-def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
+def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int, rows: int):
     t, mma_type = _TYPES[dtype]
 
     def weight_grad_block(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t),
@@ -427,12 +452,13 @@ def _weight_grad_kernel(dtype: torch.dtype, tile_a: int, tile_b: int):
                           gather_a: int, mirror: int, chunk_rows: int,
                           partial: wp.array4d(dtype=wp.float32), k: int, tile: int, chunk: int): ...
 
-    rows = 64 if tile_a == tile_b == 64 else 32
+    # the snippet's tiles: steps of ``rows`` rows of both operands (8 halves of padding each)
+    stage_bytes = rows * (tile_a + 8 + tile_b + 8) * 2
+    stages = _stages(stage_bytes)
     constants = {"TA": tile_a, "TB": tile_b, "MI": tile_a // 32, "NJ": tile_b // 32, "ROWS": rows,
-                 "STAGES": PIPELINE_STAGES}
+                 "STAGES": stages}
     block = _native(_WEIGHT_GRAD, mma_type, constants, weight_grad_block)
-    # the snippet's tiles: STAGES steps of ``rows`` rows of both operands (8 halves of padding each)
-    tile_words = PIPELINE_STAGES * rows * (tile_a + 8 + tile_b + 8) * 2 // 4
+    tile_words = stages * stage_bytes // 4
 
     @wp.kernel(module="unique", module_options=_MODULE_OPTIONS, launch_bounds=(THREADS, 2))
     def weight_grad(a: wp.array2d(dtype=t), b: wp.array2d(dtype=t), table: wp.array2d(dtype=wp.int32),
@@ -450,8 +476,8 @@ def every_kernel() -> list:
     defines them; ``python -m tun3d.precompile`` compiles them ahead of time."""
     tiles = (64, 128)
     return [kernel for dtype in _TYPES
-            for kernel in ([_gather_gemm_kernel(dtype, cols) for cols in tiles]
-                           + [_weight_grad_kernel(dtype, a, b) for a in tiles for b in tiles])]
+            for kernel in ([_gather_gemm_kernel(dtype, cols, GEMM_STEP_CHANNELS) for cols in tiles]
+                           + [_weight_grad_kernel(dtype, a, b, GRAD_STEP_ROWS) for a in tiles for b in tiles])]
 
 
 @functools.lru_cache(maxsize=16)
@@ -546,7 +572,7 @@ def gather_gemm(src: torch.Tensor, table: torch.Tensor, weight_t: torch.Tensor,
     row_blocks = -(-table.shape[0] // GEMM_ROWS)
     cols = _gemm_cols(row_blocks, c_dst, src.device)
     grid = (row_blocks, c_dst // cols)
-    launch(_gather_gemm_kernel(src.dtype, cols), grid,
+    launch(_gather_gemm_kernel(src.dtype, cols, GEMM_STEP_CHANNELS), grid,
            [src, table, order, weight_t, bias.reshape(-1).contiguous(), int(relu), int(mirror), out],
            src.device, block_dim=THREADS)
     return out
@@ -557,8 +583,8 @@ def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, order: to
     """float32 [K, C_a, C_b]: ``grad[k] = sum_m a_m^T b_m`` over the table's rows m, with
     ``a_m = a[table[m, k]]``, ``b_m = b[m]`` when ``gather_a``, else ``a_m = a[m]``, ``b_m =
     b[table[m, k]]`` (misses: zero rows); with ``mirror`` that sum lands in ``grad[K-1-k]``.
-    a [N_a, C_a], b [N_b, C_b], table int32 [M, K]; order as in :func:`gather_gemm` (steps of 32
-    of its rows without a partner are skipped)."""
+    a [N_a, C_a], b [N_b, C_b], table int32 [M, K]; order as in :func:`gather_gemm` (steps of
+    GRAD_STEP_ROWS of its rows without a partner are skipped)."""
     _check(table, order, a, b)
     m_rows, volume = table.shape
     tile_a, tile_b = _tile(a.shape[1]), _tile(b.shape[1])
@@ -566,7 +592,7 @@ def weight_grad(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, order: to
     chunk_rows = _grad_chunk_rows(m_rows, volume * tiles, a.device)
     chunks = max(1, -(-m_rows // chunk_rows))
     partial = torch.empty(chunks, volume, a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
-    launch(_weight_grad_kernel(a.dtype, tile_a, tile_b), (chunks, tiles, volume),
+    launch(_weight_grad_kernel(a.dtype, tile_a, tile_b, GRAD_STEP_ROWS), (chunks, tiles, volume),
            [a, b, table, order, int(gather_a), int(mirror), chunk_rows, partial], a.device,
            block_dim=THREADS)
     return partial.sum(0)
