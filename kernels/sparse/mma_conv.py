@@ -42,6 +42,10 @@ THREADS = 256           # per CUDA block, both kernels: 8 warps
 GEMM_ROWS = 128         # gather_gemm's block: 128 rows x 64 or 128 output channels
 GEMM_STEP_CHANNELS = 64  # gather_gemm's step: this many channels of one offset (32 or 64)
 GRAD_STEP_ROWS = 64     # weight_grad's step: this many rows (32 or 64)
+# (64 and 64: twice the multiplies a barrier and vote of 32. H200, 2026-12-24, `bench.step_ab` on
+# the `scannet` batch-16 fp16 step: 48.96 ms of device time a step against 53.05 with 32 channels
+# and 52.13 with 32 rows; `bench.mma_conv --against` the 32 / 32 module: forward 1.12-1.34x,
+# weight gradient of 128 channels 1.18-1.25x, of 64 channels about even)
 MAX_STAGES = 4          # steps of tiles a kernel keeps in flight at most (dynamic shared memory)
 BLOCK_SHARED_BYTES = 108 * 1024  # ... in at most this much a block: two blocks fit an SM's 228 KiB
 GRAD_CHUNK_ROWS = 8192  # rows one weight_grad block sums at most (partial sums: M / this x K x C x C fp32)

@@ -97,7 +97,9 @@ def select_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """``src.index_select(0, index)`` (src [n, C], index int [R] in [0, n)), on CUDA in the Warp
     kernel where it takes src's rows: for rows of 16 or 32 bytes (coordinates) ATen's gather gives
     each row a CUDA block of its own. H200, 2026-12-24: the voxelization's 1.57M coordinate rows of
-    a 16-scene batch took 0.95 ms that way, the union of the neck's 450k new rows 0.27 ms."""
+    a 16-scene batch took 0.95 ms that way, the union of the neck's 450k new rows 0.27 ms; a
+    training prepare of that batch (collate + kernel maps) had 1.97-2.20 ms of device time with
+    the Warp kernel against 2.90-3.07 without."""
     if src.device.type != "cuda" or not _warp_takes(src):
         return src.index_select(0, index)
     return gather_rows(src, src.shape[0], index.to(torch.int32))
