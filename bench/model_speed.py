@@ -39,16 +39,20 @@ def _fill_or_none(text: str):
 
 def _name_layout_ranges() -> None:
     """Wrap each conv layout's forward and backward (``sparse_functional._LAYOUT_FUNCTIONS``) in a
-    profiler range ``conv <layout> forward|backward``, so that ``--profile`` sums our convs' time
-    per layout (a few microseconds of host time per conv more: only for the profiled runs)."""
-    def ranged(name, fn):
-        def run(*args):
+    profiler range ``conv <layout> forward|backward <N_in>><N_out> K<volume> <C_in>><C_out>``, so
+    that ``--profile`` sums our convs' time per layout and map size (a few microseconds of host
+    time per conv more: only for the profiled runs)."""
+    def ranged(layout, what, fn):
+        def run(feats, *args):  # (feats, w, map, ...) forward, (feats, grad_out, w, map, ...) backward
+            w, kernel_map = (args[0], args[1]) if what == "forward" else (args[1], args[2])
+            name = (f"conv {layout} {what} {kernel_map.n_in}>{kernel_map.n_out} K{w.shape[0]} "
+                    f"{w.shape[1]}>{w.shape[2]}")
             with torch.profiler.record_function(name):
-                return fn(*args)
+                return fn(feats, *args)
         return run
     for layout, (forward, backward) in list(sparse_functional._LAYOUT_FUNCTIONS.items()):
-        sparse_functional._LAYOUT_FUNCTIONS[layout] = (ranged(f"conv {layout} forward", forward),
-                                                       ranged(f"conv {layout} backward", backward))
+        sparse_functional._LAYOUT_FUNCTIONS[layout] = (ranged(layout, "forward", forward),
+                                                       ranged(layout, "backward", backward))
 
 
 def _layouts(text: str) -> tuple:
@@ -189,7 +193,9 @@ def main(argv=None):
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
-                        "time, our convs' time per layout, launches and copies per call")
+                        "time, each conv's time (on CUDA the device time of the kernels launched "
+                        "in it: ours by layout, map size and channels, the peer's by rows and "
+                        "channels), launches and copies per call")
     p.add_argument("--host-profile", type=int, default=0, metavar="N",
                    help="after the timings, cProfile N calls of each of ours: predict, forward, the "
                         "training step, and the step on a batch whose kernel maps are built (no "
@@ -393,6 +399,9 @@ def main(argv=None):
             print_host_profile(fn, device, args.host_profile, what)
     if args.profile:
         _name_layout_ranges()
+        if peer is not None:
+            from bench.spconv_peer import name_conv_ranges
+            name_conv_ranges()
     for what, fn in in_their_modes(profiled if args.profile else []):
         print_profile(fn, device, args.profile, what, ranges="conv ")
 

@@ -12,6 +12,8 @@ Only importable where spconv is installed (``bench/README.md`` says how it is st
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -86,6 +88,26 @@ class SpconvTR3D(nn.Module):
         x = _union_add(self.up_1(out_1), l2)
         out_0 = self.out[0](self.lateral[0](x))
         return [(self.cls(o.features), self.reg(o.features)) for o in (out_0, out_1)]
+
+
+def name_conv_ranges() -> None:
+    """Wrap spconv's conv function (``SparseImplicitGemmFunction``, every conv of the peer) in
+    profiler ranges ``conv spconv forward|backward <N_in> rows K<volume> <C_in>><C_out>``, named
+    like ours in ``bench.model_speed --profile`` (a few microseconds of host time per conv more:
+    only for the profiled runs)."""
+    gemm = spF.SparseImplicitGemmFunction
+    forward, backward = gemm.forward, gemm.backward
+
+    def ranged_forward(ctx, features, filters, *args):
+        volume = math.prod(filters.shape[1:-1])  # filters [C_out, *kernel, C_in]
+        ctx.range_name = f"{features.shape[0]} rows K{volume} {filters.shape[-1]}>{filters.shape[0]}"
+        with torch.profiler.record_function(f"conv spconv forward {ctx.range_name}"):
+            return forward(ctx, features, filters, *args)
+
+    def ranged_backward(ctx, *grads):
+        with torch.profiler.record_function(f"conv spconv backward {ctx.range_name}"):
+            return backward(ctx, *grads)
+    gemm.forward, gemm.backward = staticmethod(ranged_forward), staticmethod(ranged_backward)
 
 
 def _union_add(a, b):

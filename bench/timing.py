@@ -2,8 +2,12 @@
 their ``--amp`` choice."""
 from __future__ import annotations
 
+import bisect
 import collections
+import json
+import os
 import statistics
+import tempfile
 import time
 import warnings
 
@@ -65,12 +69,48 @@ def device_ms(fn, device, n: int) -> float:
     return _kernels_ms(prof.key_averages()) / n
 
 
+def range_device_ms(trace_events: list, prefix: str) -> dict:
+    """{name: (device ms, calls)} of the ``record_function`` ranges whose names start with
+    ``prefix``, from a chrome trace's ``traceEvents`` (``export_chrome_trace``): a kernel counts
+    for each range on whose host thread, within whose span, its launch ran. Those launch-to-kernel
+    links (``correlation``) take in Warp's driver-API launches (``cuLaunchKernel``), which the
+    profiler's op tree charges to no op or range (a range's ``device_time_total`` misses them)."""
+    kernel_us = {e["args"]["correlation"]: e["dur"] for e in trace_events
+                 if e.get("cat") == "kernel" and "correlation" in e.get("args", {})}
+    launches = collections.defaultdict(list)  # host thread -> sorted [(launch time, kernel us)]
+    for e in trace_events:
+        if e.get("cat") in ("cuda_runtime", "cuda_driver"):
+            kernel = kernel_us.get(e.get("args", {}).get("correlation"))
+            if kernel is not None:
+                launches[e["tid"]].append((e["ts"], kernel))
+    for times in launches.values():
+        times.sort()
+    spans = {}
+    for e in trace_events:
+        if e.get("cat") == "user_annotation" and e["name"].startswith(prefix):
+            times = launches.get(e["tid"], [])
+            first = bisect.bisect_left(times, (e["ts"], -1.0))
+            last = bisect.bisect_right(times, (e["ts"] + e["dur"], float("inf")))
+            ms, calls = spans.get(e["name"], (0.0, 0))
+            spans[e["name"]] = (ms + sum(k for _, k in times[first:last]) / 1e3, calls + 1)
+    return spans
+
+
+def _trace_events(prof) -> list:
+    """A finished profile's chrome trace events (through a temporary file)."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "trace.json")
+        prof.export_chrome_trace(path)
+        with open(path) as f:
+            return json.load(f)["traceEvents"]
+
+
 def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> None:
     """Run ``fn`` ``n`` times under the torch profiler and print its top ops (by self device time
     on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
     synchronisation calls per call. ``what`` names one call in the printout. ``ranges``: also the
-    time (device time on CUDA) and count per call of the ``record_function`` ranges whose names
-    start with it, children included."""
+    time (on CUDA the device time of the kernels launched in them, :func:`range_device_ms`) and
+    count per call of the ``record_function`` ranges whose names start with it, children included."""
     from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)
@@ -91,12 +131,14 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
     if device.type == "cuda":
         print(f"device time {_kernels_ms(events) / n:.2f} ms per {what} against {wall_ms:.2f} ms "
               "wall (profiled)")
-    if ranges is not None:  # the host-side event of each range: the kernels it launched
-        total = "device_time_total" if device.type == "cuda" else "cpu_time_total"
-        spans = sorted((e for e in events if e.key.startswith(ranges) and e.device_type == DeviceType.CPU),
-                       key=lambda e: -getattr(e, total))
-        for e in spans:
-            print(f"{e.key}: {getattr(e, total) / 1e3 / n:.2f} ms in {e.count / n:.0f} calls per {what}")
+    if ranges is not None:
+        if device.type == "cuda":
+            spans = range_device_ms(_trace_events(prof), ranges)
+        else:
+            spans = {e.key: (e.cpu_time_total / 1e3, e.count) for e in events
+                     if e.key.startswith(ranges) and e.device_type == DeviceType.CPU}
+        for name, (ms, calls) in sorted(spans.items(), key=lambda kv: -kv[1][0]):
+            print(f"{name}: {ms / n:.2f} ms in {calls / n:.0f} calls per {what}")
     calls = {e.key: e.count for e in events}
     for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
                 "cudaDeviceSynchronize"):

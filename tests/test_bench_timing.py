@@ -1,12 +1,14 @@
 """bench.timing: the wall-clock helpers, the profiler printout and the --amp autocast the bench
 scripts share."""
 import pathlib
+import re
 import warnings
 
 import pytest
 import torch
 
-from bench.timing import autocast, median_p90, print_host_profile, print_profile, print_syncs, times_ms
+from bench.timing import (autocast, median_p90, print_host_profile, print_profile, print_syncs,
+                          range_device_ms, times_ms)
 
 
 def test_times_ms_runs_warmup_then_repeats():
@@ -35,6 +37,29 @@ def test_print_profile_sums_named_ranges(capsys):
     print_profile(twice, "cpu", 3, "call", ranges="step ")
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("step doubling:"))
     assert line.endswith("in 2 calls per call") and float(line.split()[2]) > 0
+
+
+def test_range_device_ms_charges_each_range_the_kernels_launched_in_it():
+    # a trace of two ranges on host thread 1 (one nested in the other) and one on thread 2: a
+    # kernel counts where its launch ran (a runtime or, as Warp's, a driver-API launch), a launch
+    # outside every range or of another prefix counts nowhere
+    def launch(cat, tid, ts, correlation):
+        return {"cat": cat, "tid": tid, "ts": ts, "dur": 1, "args": {"correlation": correlation}}
+
+    def kernel(correlation, dur):
+        return {"cat": "kernel", "tid": 7, "ts": 1000 + correlation, "dur": dur,
+                "args": {"correlation": correlation}}
+
+    def span(name, tid, ts, dur):
+        return {"cat": "user_annotation", "name": name, "tid": tid, "ts": ts, "dur": dur}
+    events = [span("conv a", 1, 0, 100), span("conv b", 1, 10, 20), span("conv a", 2, 0, 100),
+              span("other", 1, 0, 100),
+              launch("cuda_runtime", 1, 5, 1), launch("cuda_driver", 1, 15, 2),
+              launch("cuda_runtime", 1, 150, 3), launch("cuda_driver", 2, 50, 4),
+              kernel(1, 1000), kernel(2, 2000), kernel(3, 4000), kernel(4, 8000),
+              {"cat": "gpu_user_annotation", "name": "conv a", "tid": 7, "ts": 0, "dur": 1e6}]
+    spans = range_device_ms(events, "conv ")
+    assert spans == {"conv a": (1.0 + 2.0 + 8.0, 2), "conv b": (2.0, 1)}
 
 
 def _host_profiled_work(n):
@@ -247,6 +272,21 @@ def test_model_speed_times_the_training_steps_phases(capsys, monkeypatch):
                           "phase: step on a collated batch (ours: maps built before), batch 2"]
     for median, p90, peer, ratio in rows.values():
         assert 0 < float(median) <= float(p90) and peer == "-" and ratio == "- |"
+
+
+def test_model_speed_profile_names_each_conv_by_layout_and_map(capsys, monkeypatch):
+    """bench.model_speed --profile: our convs' ranges are named by layout, direction, map sizes
+    and channels, each with its time and calls (CPU: host time; no timing assertion)."""
+    from bench.model_speed import main
+    from kernels.sparse import functional
+    monkeypatch.setattr(functional, "_LAYOUT_FUNCTIONS", dict(functional._LAYOUT_FUNCTIONS))  # unwrapped after
+    main(["--device", "cpu", "--config", "synthetic_small", "--points", "2000", "--batch", "2",
+          "--repeats", "1", "--profile", "1"])
+    spans = [line for line in capsys.readouterr().out.splitlines() if line.startswith("conv ")]
+    names = {line.split(":")[0] for line in spans}
+    assert any(re.fullmatch(r"conv \w+ forward \d+>\d+ K27 3>\d+", name) for name in names)  # the stem
+    assert any(re.fullmatch(r"conv \w+ backward \d+>\d+ K\d+ \d+>\d+", name) for name in names)
+    assert all(re.search(r": \d+\.\d\d ms in [1-9]\d* calls per ", line) for line in spans)
 
 
 # ptxas -v's report of one kernel (CUDA 13), as bench.kernel_resources reads it
