@@ -43,7 +43,7 @@ def _name_layout_ranges() -> None:
     that ``--profile`` sums our convs' time per layout and map size (a few microseconds of host
     time per conv more: only for the profiled runs)."""
     def ranged(layout, what, fn):
-        def run(feats, *args):  # (feats, w, map, ...) forward, (feats, grad_out, w, map, ...) backward
+        def run(feats, *args):  # forward (feats, w, map, ...), backward (feats, grad_out, w, map, ...)
             w, kernel_map = (args[0], args[1]) if what == "forward" else (args[1], args[2])
             name = (f"conv {layout} {what} {kernel_map.n_in}>{kernel_map.n_out} K{w.shape[0]} "
                     f"{w.shape[1]}>{w.shape[2]}")

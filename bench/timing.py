@@ -110,7 +110,8 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
     on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
     synchronisation calls per call. ``what`` names one call in the printout. ``ranges``: also the
     time (on CUDA the device time of the kernels launched in them, :func:`range_device_ms`) and
-    count per call of the ``record_function`` ranges whose names start with it, children included."""
+    count per call of the ``record_function`` ranges whose names start with it, children
+    included."""
     from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)

@@ -13,9 +13,9 @@ NVRTC like any Warp kernel):
   if asked: inference's folded conv + BatchNorm + ReLU in one kernel), a block of 128 rows x 64 or
   128 output channels per CUDA block (256 threads), the K offsets and C_src channels walked in
   steps of ``GEMM_STEP_CHANNELS`` channels, each step's partner rows and weights copied into
-  shared memory by ``cp.async`` a few steps ahead of their multiply (a ring of those steps'
-  tiles in dynamic shared memory, fragments read by ``ldmatrix``), each row's
-  partners read an offset ahead of the copies that use them;
+  shared memory by ``cp.async`` a few steps ahead of their multiply (a ring of those steps' tiles
+  in dynamic shared memory, fragments read by ``ldmatrix``), each row's partners read an offset
+  ahead of the copies that use them;
 - :func:`weight_grad`: ``grad[k] = sum_m a[m]^T b[m]`` where one of ``a`` / ``b`` is read through
   ``table[:, k]`` (the other at row m), a 64 or 128 square block of ``grad[k]`` per CUDA block over
   one chunk of rows, in steps of ``GRAD_STEP_ROWS`` rows copied by ``cp.async`` into the
@@ -481,7 +481,8 @@ def every_kernel() -> list:
     tiles = (64, 128)
     return [kernel for dtype in _TYPES
             for kernel in ([_gather_gemm_kernel(dtype, cols, GEMM_STEP_CHANNELS) for cols in tiles]
-                           + [_weight_grad_kernel(dtype, a, b, GRAD_STEP_ROWS) for a in tiles for b in tiles])]
+                           + [_weight_grad_kernel(dtype, a, b, GRAD_STEP_ROWS)
+                              for a in tiles for b in tiles])]
 
 
 @functools.lru_cache(maxsize=16)
