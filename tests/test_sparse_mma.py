@@ -157,6 +157,17 @@ def test_small_grids_take_smaller_blocks_to_keep_every_sm_busy(monkeypatch):
     assert mma_conv._grad_chunk_rows(20_000, 27, cuda) == mma_conv.GRAD_CHUNK_ROWS
 
 
+def test_stages_keep_the_deepest_ring_that_lets_two_blocks_share_an_sm():
+    # a tile ring of up to MAX_STAGES steps in BLOCK_SHARED_BYTES; two blocks of that ring, their
+    # static shared memory (at most 1.5 KiB) and the 1 KiB CUDA reserves a block fit an SM's 228 KiB
+    assert 2 * (mma_conv.BLOCK_SHARED_BYTES + 1536 + 1024) <= 228 * 1024
+    gemm_step = (mma_conv.GEMM_ROWS + 128) * (64 + 8) * 2     # 128 columns, 64 channels a step
+    assert mma_conv._stages(gemm_step) == 3 and 3 * gemm_step <= mma_conv.BLOCK_SHARED_BYTES
+    assert mma_conv._stages((mma_conv.GEMM_ROWS + 64) * (64 + 8) * 2) == 4
+    assert mma_conv._stages((mma_conv.GEMM_ROWS + 128) * (32 + 8) * 2) == mma_conv.MAX_STAGES
+    assert mma_conv._stages(mma_conv.BLOCK_SHARED_BYTES) == 2  # the pipeline's two, past the budget
+
+
 def test_multiplied_rows_counts_a_block_of_rows_per_offset_one_of_them_has_a_partner():
     n_src = 50
     table = torch.full((300, 4), n_src, dtype=torch.int32)  # n_src and -1: misses

@@ -415,7 +415,8 @@ def _grad_chunk_rows(m_rows: int, blocks_per_chunk: int, device: torch.device) -
 
 def _stages(stage_bytes: int) -> int:
     """Steps of tiles of ``stage_bytes`` a kernel keeps in flight: the most, up to MAX_STAGES, that
-    fit BLOCK_SHARED_BYTES."""
+    fit BLOCK_SHARED_BYTES, and at least the two its pipeline needs (past that budget if need be:
+    then one block an SM)."""
     return max(2, min(MAX_STAGES, BLOCK_SHARED_BYTES // stage_bytes))
 
 
