@@ -6,9 +6,13 @@
 row is not a whole number of those), a word per thread of a 1D launch, and writes the fill
 itself; else ``index_select`` reads src with a fill row appended, which costs a copy of src (a
 launch and its bytes) per source. The Warp kernel needs rows of whole 32-bit words of 16- or
-32-bit floats (every fp32 row; fp16 / bf16 rows of an even channel count) and a source whose
-gradient autograd does not record (a conv's gathers run inside its autograd Function; a max
-pool's in training do not); other gathers (fp64 among them) take the other way. Which layouts ask for the kernel is ``functional.WARP_GATHER_LAYOUTS``.
+32-bit values (every fp32 or int32 row; fp16 / bf16 rows of an even channel count) and a source
+whose gradient autograd does not record (a conv's gathers run inside its autograd Function; a max
+pool's in training do not); other gathers (fp64 among them) take the other way. Which layouts ask
+for the kernel is ``functional.WARP_GATHER_LAYOUTS``.
+
+``select_rows(src, index)`` is ``index_select`` without misses, on that kernel on CUDA where it
+takes src's rows (coordinates, whose 16-byte rows ATen's gather copies slowly).
 
 ``add_rows(out, src, index, n_kept)`` adds each row of src into row ``index[j]`` of out in one Warp
 kernel, without atomics (the indices are distinct): a union-add's second operand.
