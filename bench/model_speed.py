@@ -198,8 +198,9 @@ def main(argv=None):
                         "channels), launches and copies per call")
     p.add_argument("--host-profile", type=int, default=0, metavar="N",
                    help="after the timings, cProfile N calls of each of ours: predict, forward, the "
-                        "training step, and the step on a batch whose kernel maps are built (no "
-                        "host wait in it: its host cost of queueing the work); per call, the "
+                        "training step, the step on a batch whose kernel maps are built (no host "
+                        "wait in it: its host cost of queueing the work) and the building of those "
+                        "maps from a collated batch; per call, the "
                         "functions with the most own and cumulative host time")
     p.add_argument("--gather-min-fill", type=_fill_or_none, default=None, metavar="F",
                    help="run our training convs whose kernel maps fill at least F of their output "
@@ -366,7 +367,9 @@ def main(argv=None):
         if args.host_profile:
             built = model._network_input(batch)
             host_profiled = [("train step (ours)", lambda: ours_step(False), True),
-                             ("train step on built maps (ours)", lambda: ours_step(False, built), True)]
+                             ("train step on built maps (ours)", lambda: ours_step(False, built), True),
+                             ("kernel maps of a collated batch (ours)",
+                              lambda: model._network_input(batch), True)]
         if args.phases:
             rows += _phase_rows(collate_batch, model._network_input, lambda x: ours_step(False, x),
                                 peer_step if peer is not None else None, args.batch, device,

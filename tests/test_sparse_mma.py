@@ -311,13 +311,14 @@ def test_out_order_groups_the_outputs_by_their_offsets_with_a_partner():
     assert len(torch.unique(masks)) > 1  # a real sort, not the identity on equal masks
 
 
-def test_row_orders_sort_by_the_first_62_offsets_and_keep_ties_in_row_order():
-    """The order's key is a 64-bit mask of the first 62 offsets: rows that differ only at later
-    offsets tie, and ties keep their row order (a stable sort)."""
-    miss = 9
-    table = torch.full((5, 64), miss, dtype=torch.int32)
-    table[0, 3] = table[1, 62] = table[2, 0] = table[3, 63] = table[4, 3] = 0
-    # keys: 8, 0 (offset 62 ignored), 1, 0 (offset 63 ignored), 8
+def test_row_orders_sort_by_their_first_offsets_and_keep_ties_in_row_order():
+    """The order's key is a mask of the first ``ORDER_KEY_OFFSETS`` offsets: rows that differ
+    only at later offsets tie, and ties keep their row order (a stable sort)."""
+    miss, last = 9, kmap.ORDER_KEY_OFFSETS - 1
+    table = torch.full((5, kmap.ORDER_KEY_OFFSETS + 2), miss, dtype=torch.int32)
+    table[0, 3] = table[1, last + 1] = table[2, 0] = table[3, last + 2] = table[4, 3] = 0
+    table[[0, 4], last] = 0  # the last offset that counts: the highest bit of the key
+    # keys: 2^last + 8, 0 (offset last+1 ignored), 1, 0 (offset last+2 ignored), 2^last + 8
     assert kmap._sorted_by_offsets(table, miss).tolist() == [1, 3, 2, 0, 4]
 
 

@@ -214,23 +214,30 @@ def _invert_table(padded: wp.array2d(dtype=wp.int32), n_partner: wp.int32,
         out[p, k] = m
 
 
+# offsets a row order's key holds: a bit each in an int32 key (a sort of 32-bit keys takes half the
+# radix passes of 64-bit ones: 0.9 ms of a batch-16 training step's 55 ms of device time on an
+# H200); kernels of more offsets sort by their first 31
+ORDER_KEY_OFFSETS = 31
+
+
 @wp.kernel
-def _offset_keys(table: wp.array2d(dtype=wp.int32), miss: wp.int32, keys: wp.array(dtype=wp.int64)):
+def _offset_keys(table: wp.array2d(dtype=wp.int32), miss: wp.int32, keys: wp.array(dtype=wp.int32)):
     """``keys[m]``: bit k set where row m has a partner at offset k (``table[m, k] < miss``), for
-    the first 62 offsets."""
+    the first :data:`ORDER_KEY_OFFSETS` offsets."""
     m = wp.tid()
-    key = wp.int64(0)
-    for k in range(wp.min(table.shape[1], 62)):
+    key = wp.int32(0)
+    for k in range(wp.min(table.shape[1], ORDER_KEY_OFFSETS)):
         if table[m, k] < miss:
-            key = key | (wp.int64(1) << wp.int64(k))
+            key = key | (wp.int32(1) << wp.int32(k))
     keys[m] = key
 
 
 def _sorted_by_offsets(table: torch.Tensor, miss: int) -> torch.Tensor:
     """int32 [M]: the rows of ``table`` (int32 [M, K], ``miss`` where a row has no partner) in the
-    order of their offsets with a partner, read as a binary number (the first 62 offsets sort;
-    stable: rows keep their order within a set of offsets)."""
-    keys = torch.empty(table.shape[0], dtype=torch.int64, device=table.device)
+    order of their offsets with a partner, read as a binary number (the first
+    :data:`ORDER_KEY_OFFSETS` offsets sort; stable: rows keep their order within a set of
+    offsets)."""
+    keys = torch.empty(table.shape[0], dtype=torch.int32, device=table.device)
     launch(_offset_keys, table.shape[0], [table, int(miss), keys], table.device)
     return torch.argsort(keys, stable=True).int()
 
