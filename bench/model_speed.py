@@ -10,15 +10,19 @@ p90 milliseconds, the ratio peer / ours, and peak memory of the training steps.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import functools
 
 import torch
 
 from bench.timing import (AMP_DTYPES, autocast, median_p90, print_host_profile, print_profile,
                           print_syncs, times_ms)
 from kernels.sparse import functional as sparse_functional
+from kernels.sparse import kmap
 from kernels.sparse import mma_conv
 from kernels.sparse import modules as sparse_modules
+from kernels.sparse.tensor import _BUILDERS, CoordinateManager
 from training.run import prepared_batches
 from tun3d.data.synthetic import generate_scene
 from tun3d.model import TUN3D
@@ -37,12 +41,25 @@ def _fill_or_none(text: str):
         raise argparse.ArgumentTypeError(f"expected a fraction or 'none', got {text!r}") from None
 
 
-def _name_layout_ranges() -> None:
-    """Wrap each conv layout's forward and backward (``sparse_functional._LAYOUT_FUNCTIONS``) in a
-    profiler range ``conv <layout> forward|backward <N_in>><N_out> K<volume> <C_in>><C_out>``, so
-    that ``--profile`` sums our convs' time per layout and map size (a few microseconds of host
-    time per conv more: only for the profiled runs)."""
-    def ranged(layout, what, fn):
+def _ranged(name: str, fn):
+    """``fn`` run inside a profiler range ``name``."""
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with torch.profiler.record_function(name):
+            return fn(*args, **kwargs)
+    return run
+
+
+@contextlib.contextmanager
+def _named_ranges():
+    """Within it our work runs in profiler ranges (a few microseconds of host time each: only for
+    the profiled runs), which ``--profile`` times on the host and the device:
+    ``conv <layout> forward|backward <N_in>><N_out> K<volume> <C_in>><C_out>`` for each conv
+    layout's forward and backward (``sparse_functional._LAYOUT_FUNCTIONS``), ``maps <builder>``
+    for each of the coordinate manager's builders (kernel maps, downsamplings, unions, hash
+    tables) and ``maps row order``, ``maps inverted table``, ``maps read counts`` for what the
+    convs derive from the maps on first use. Everything is unwrapped on leaving."""
+    def ranged_layout(layout, what, fn):
         def run(feats, *args):  # forward (feats, w, map, ...), backward (feats, grad_out, w, map, ...)
             w, kernel_map = (args[0], args[1]) if what == "forward" else (args[1], args[2])
             name = (f"conv {layout} {what} {kernel_map.n_in}>{kernel_map.n_out} K{w.shape[0]} "
@@ -50,9 +67,23 @@ def _name_layout_ranges() -> None:
             with torch.profiler.record_function(name):
                 return fn(feats, *args)
         return run
-    for layout, (forward, backward) in list(sparse_functional._LAYOUT_FUNCTIONS.items()):
-        sparse_functional._LAYOUT_FUNCTIONS[layout] = (ranged(layout, "forward", forward),
-                                                       ranged(layout, "backward", backward))
+    layouts = dict(sparse_functional._LAYOUT_FUNCTIONS)
+    for layout, (forward, backward) in layouts.items():
+        sparse_functional._LAYOUT_FUNCTIONS[layout] = (ranged_layout(layout, "forward", forward),
+                                                       ranged_layout(layout, "backward", backward))
+    wrapped = [(CoordinateManager, builder, f"maps {builder}") for builder, _ in _BUILDERS.values()]
+    wrapped += [(CoordinateManager, "table", "maps table"), (kmap, "_sorted_by_offsets", "maps row order"),
+                (kmap.KernelMap, "_partners_table", "maps inverted table"),
+                (kmap, "read_counts", "maps read counts")]
+    saved = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in wrapped]
+    for owner, attr, name in wrapped:
+        setattr(owner, attr, _ranged(name, getattr(owner, attr)))
+    try:
+        yield
+    finally:
+        sparse_functional._LAYOUT_FUNCTIONS.update(layouts)
+        for owner, attr, fn in saved:
+            setattr(owner, attr, fn)
 
 
 def _layouts(text: str) -> tuple:
@@ -193,9 +224,10 @@ def main(argv=None):
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timings, profile N forwards and N training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
-                        "time, each conv's time (on CUDA the device time of the kernels launched "
-                        "in it: ours by layout, map size and channels, the peer's by rows and "
-                        "channels), launches and copies per call")
+                        "time, the host time and (CUDA) the device time of the kernels launched "
+                        "in each conv (ours by layout, map size and channels, the peer's by rows "
+                        "and channels), in each of our kernel-map builders and derivations and in "
+                        "the collate, launches and copies per call")
     p.add_argument("--host-profile", type=int, default=0, metavar="N",
                    help="after the timings, cProfile N calls of each of ours: predict, forward, the "
                         "training step, the step on a batch whose kernel maps are built (no host "
@@ -329,7 +361,8 @@ def main(argv=None):
         model.train()
         optim = torch.optim.AdamW(model.parameters(), lr=1e-4)
         def collate_batch(batch_scenes=scenes):
-            return collate(batch_scenes, model.config.voxel_size, device=device)
+            with torch.profiler.record_function("collate"):  # a range for --profile
+                return collate(batch_scenes, model.config.voxel_size, device=device)
         batch = collate_batch()
 
         def ours_step(real_loss, x=None):  # x: a network input built beforehand (--phases)
@@ -401,12 +434,12 @@ def main(argv=None):
                                        + host_profiled):
             print_host_profile(fn, device, args.host_profile, what)
     if args.profile:
-        _name_layout_ranges()
         if peer is not None:
             from bench.spconv_peer import name_conv_ranges
             name_conv_ranges()
-    for what, fn in in_their_modes(profiled if args.profile else []):
-        print_profile(fn, device, args.profile, what, ranges="conv ")
+        with _named_ranges():
+            for what, fn in in_their_modes(profiled):
+                print_profile(fn, device, args.profile, what, ranges=("conv ", "maps ", "collate"))
 
 
 if __name__ == "__main__":

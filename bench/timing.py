@@ -69,11 +69,12 @@ def device_ms(fn, device, n: int) -> float:
     return _kernels_ms(prof.key_averages()) / n
 
 
-def range_device_ms(trace_events: list, prefix: str) -> dict:
-    """{name: (device ms, calls)} of the ``record_function`` ranges whose names start with
-    ``prefix``, from a chrome trace's ``traceEvents`` (``export_chrome_trace``): a kernel counts
-    for each range on whose host thread, within whose span, its launch ran. Those launch-to-kernel
-    links (``correlation``) take in Warp's driver-API launches (``cuLaunchKernel``), which the
+def range_times(trace_events: list, prefixes: str | tuple) -> dict:
+    """{name: (host ms, device ms, calls)} of the ``record_function`` ranges whose names start
+    with ``prefixes`` (one or a tuple), from a chrome trace's ``traceEvents``
+    (``export_chrome_trace``), children included. Host: the ranges' spans on their host thread.
+    Device: the kernels launched within those spans on that thread. Those launch-to-kernel links
+    (``correlation``) take in Warp's driver-API launches (``cuLaunchKernel``), which the
     profiler's op tree charges to no op or range (a range's ``device_time_total`` misses them)."""
     kernel_us = {e["args"]["correlation"]: e["dur"] for e in trace_events
                  if e.get("cat") == "kernel" and "correlation" in e.get("args", {})}
@@ -87,12 +88,13 @@ def range_device_ms(trace_events: list, prefix: str) -> dict:
         times.sort()
     spans = {}
     for e in trace_events:
-        if e.get("cat") == "user_annotation" and e["name"].startswith(prefix):
+        if e.get("cat") == "user_annotation" and e["name"].startswith(prefixes):
             times = launches.get(e["tid"], [])
             first = bisect.bisect_left(times, (e["ts"], -1.0))
             last = bisect.bisect_right(times, (e["ts"] + e["dur"], float("inf")))
-            ms, calls = spans.get(e["name"], (0.0, 0))
-            spans[e["name"]] = (ms + sum(k for _, k in times[first:last]) / 1e3, calls + 1)
+            host, device, calls = spans.get(e["name"], (0.0, 0.0, 0))
+            spans[e["name"]] = (host + e["dur"] / 1e3,
+                                device + sum(k for _, k in times[first:last]) / 1e3, calls + 1)
     return spans
 
 
@@ -105,13 +107,14 @@ def _trace_events(prof) -> list:
             return json.load(f)["traceEvents"]
 
 
-def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> None:
+def print_profile(fn, device, n: int, what: str, ranges: str | tuple | None = None) -> None:
     """Run ``fn`` ``n`` times under the torch profiler and print its top ops (by self device time
     on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
     synchronisation calls per call. ``what`` names one call in the printout. ``ranges``: also the
-    time (on CUDA the device time of the kernels launched in them, :func:`range_device_ms`) and
-    count per call of the ``record_function`` ranges whose names start with it, children
-    included."""
+    host time, on CUDA the device time (:func:`range_times`), and the count per call of the
+    ``record_function`` ranges whose names start with it (one prefix or a tuple), children
+    included, the ranges with the most time first: where a range's host time exceeds its device
+    time, the device waited for the host there."""
     from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)
@@ -134,12 +137,14 @@ def print_profile(fn, device, n: int, what: str, ranges: str | None = None) -> N
               "wall (profiled)")
     if ranges is not None:
         if device.type == "cuda":
-            spans = range_device_ms(_trace_events(prof), ranges)
+            spans = range_times(_trace_events(prof), ranges)
         else:
-            spans = {e.key: (e.cpu_time_total / 1e3, e.count) for e in events
+            spans = {e.key: (e.cpu_time_total / 1e3, None, e.count) for e in events
                      if e.key.startswith(ranges) and e.device_type == DeviceType.CPU}
-        for name, (ms, calls) in sorted(spans.items(), key=lambda kv: -kv[1][0]):
-            print(f"{name}: {ms / n:.2f} ms in {calls / n:.0f} calls per {what}")
+        for name, (host, dev, calls) in sorted(spans.items(),
+                                               key=lambda kv: -max(kv[1][0], kv[1][1] or 0.0)):
+            on_device = "" if dev is None else f", device {dev / n:.2f} ms"
+            print(f"{name}: host {host / n:.2f} ms{on_device} in {calls / n:.0f} calls per {what}")
     calls = {e.key: e.count for e in events}
     for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
                 "cudaDeviceSynchronize"):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from bench.timing import (autocast, median_p90, print_host_profile, print_profile, print_syncs,
-                          range_device_ms, times_ms)
+                          range_times, times_ms)
 
 
 def test_times_ms_runs_warmup_then_repeats():
@@ -34,12 +34,12 @@ def test_print_profile_sums_named_ranges(capsys):
         for _ in range(2):
             with torch.profiler.record_function("step doubling"):
                 (x * 2).sum()
-    print_profile(twice, "cpu", 3, "call", ranges="step ")
+    print_profile(twice, "cpu", 3, "call", ranges=("step ", "other"))
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("step doubling:"))
-    assert line.endswith("in 2 calls per call") and float(line.split()[2]) > 0
+    assert line.endswith("in 2 calls per call") and float(line.split()[3]) > 0  # host ms
 
 
-def test_range_device_ms_charges_each_range_the_kernels_launched_in_it():
+def test_range_times_charges_each_range_its_span_and_the_kernels_launched_in_it():
     # a trace of two ranges on host thread 1 (one nested in the other) and one on thread 2: a
     # kernel counts where its launch ran (a runtime or, as Warp's, a driver-API launch), a launch
     # outside every range or of another prefix counts nowhere
@@ -58,8 +58,9 @@ def test_range_device_ms_charges_each_range_the_kernels_launched_in_it():
               launch("cuda_runtime", 1, 150, 3), launch("cuda_driver", 2, 50, 4),
               kernel(1, 1000), kernel(2, 2000), kernel(3, 4000), kernel(4, 8000),
               {"cat": "gpu_user_annotation", "name": "conv a", "tid": 7, "ts": 0, "dur": 1e6}]
-    spans = range_device_ms(events, "conv ")
-    assert spans == {"conv a": (1.0 + 2.0 + 8.0, 2), "conv b": (2.0, 1)}
+    assert range_times(events, "conv ") == {"conv a": (0.2, 1.0 + 2.0 + 8.0, 2),
+                                            "conv b": (0.02, 2.0, 1)}
+    assert set(range_times(events, ("conv b", "other"))) == {"conv b", "other"}
 
 
 def _host_profiled_work(n):
@@ -274,19 +275,26 @@ def test_model_speed_times_the_training_steps_phases(capsys, monkeypatch):
         assert 0 < float(median) <= float(p90) and peer == "-" and ratio == "- |"
 
 
-def test_model_speed_profile_names_each_conv_by_layout_and_map(capsys, monkeypatch):
+def test_model_speed_profile_names_each_conv_and_map_builder(capsys):
     """bench.model_speed --profile: our convs' ranges are named by layout, direction, map sizes
-    and channels, each with its time and calls (CPU: host time; no timing assertion)."""
+    and channels, the kernel maps' builders and derivations and the collate by what they build,
+    each with its host time and calls (CPU: no device time; no timing assertion); the wrapped
+    functions are restored afterwards."""
     from bench.model_speed import main
-    from kernels.sparse import functional
-    monkeypatch.setattr(functional, "_LAYOUT_FUNCTIONS", dict(functional._LAYOUT_FUNCTIONS))  # unwrapped after
+    from kernels.sparse import functional, kmap
+    from kernels.sparse.tensor import CoordinateManager
+    before = (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts)
     main(["--device", "cpu", "--config", "synthetic_small", "--points", "2000", "--batch", "2",
           "--repeats", "1", "--profile", "1"])
-    spans = [line for line in capsys.readouterr().out.splitlines() if line.startswith("conv ")]
+    spans = [line for line in capsys.readouterr().out.splitlines()
+             if line.startswith(("conv ", "maps ", "collate"))]
     names = {line.split(":")[0] for line in spans}
     assert any(re.fullmatch(r"conv \w+ forward \d+>\d+ K27 3>\d+", name) for name in names)  # the stem
     assert any(re.fullmatch(r"conv \w+ backward \d+>\d+ K\d+ \d+>\d+", name) for name in names)
-    assert all(re.search(r": \d+\.\d\d ms in [1-9]\d* calls per ", line) for line in spans)
+    assert {"maps submanifold_map", "maps strided_map", "maps downsample", "maps table",
+            "maps read counts", "collate"} <= names
+    assert all(re.search(r": host \d+\.\d\d ms in [1-9]\d* calls per ", line) for line in spans)
+    assert (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts) == before
 
 
 # ptxas -v's report of one kernel (CUDA 13), as bench.kernel_resources reads it
