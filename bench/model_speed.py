@@ -58,7 +58,9 @@ def _named_ranges():
     layout's forward and backward (``sparse_functional._LAYOUT_FUNCTIONS``), ``maps <builder>``
     for each of the coordinate manager's builders (kernel maps, downsamplings, unions, hash
     tables) and ``maps row order``, ``maps inverted table``, ``maps read counts`` for what the
-    convs derive from the maps on first use. Everything is unwrapped on leaving."""
+    convs derive from the maps on first use; a predict's ``collate``, ``network`` (maps, backbone,
+    neck, heads) and ``decode detections`` / ``decode walls``. Everything is unwrapped on
+    leaving."""
     def ranged_layout(layout, what, fn):
         def run(feats, *args):  # forward (feats, w, map, ...), backward (feats, grad_out, w, map, ...)
             w, kernel_map = (args[0], args[1]) if what == "forward" else (args[1], args[2])
@@ -74,7 +76,10 @@ def _named_ranges():
     wrapped = [(CoordinateManager, builder, f"maps {builder}") for builder, _ in _BUILDERS.values()]
     wrapped += [(CoordinateManager, "table", "maps table"), (kmap, "_sorted_by_offsets", "maps row order"),
                 (kmap.KernelMap, "_partners_table", "maps inverted table"),
-                (kmap, "read_counts", "maps read counts")]
+                (kmap, "read_counts", "maps read counts"), (tun3d_module, "collate", "collate"),
+                (tun3d_module.TUN3D, "_run", "network"),
+                (tun3d_module, "postprocess_detections", "decode detections"),
+                (tun3d_module, "postprocess_walls", "decode walls")]
     saved = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in wrapped]
     for owner, attr, name in wrapped:
         setattr(owner, attr, _ranged(name, getattr(owner, attr)))
@@ -353,7 +358,7 @@ def main(argv=None):
         peer_fwd = timed(peer_forward, device, args.repeats)
     rows.append(("backbone+neck+heads forward, 1 scene", *ours_fwd, peer_fwd))
     # (what, function, training mode it was timed in) for --profile; --host-profile's training steps
-    profiled = [("forward (ours)", fwd, False)] + (
+    profiled = [("predict (ours)", predict, False), ("forward (ours)", fwd, False)] + (
         [("forward (spconv)", peer_forward, False)] if peer is not None else [])
     host_profiled = []
 
@@ -439,7 +444,8 @@ def main(argv=None):
             name_conv_ranges()
         with _named_ranges():
             for what, fn in in_their_modes(profiled):
-                print_profile(fn, device, args.profile, what, ranges=("conv ", "maps ", "collate"))
+                print_profile(fn, device, args.profile, what,
+                              ranges=("conv ", "maps ", "collate", "network", "decode "))
 
 
 if __name__ == "__main__":

@@ -277,24 +277,29 @@ def test_model_speed_times_the_training_steps_phases(capsys, monkeypatch):
 
 def test_model_speed_profile_names_each_conv_and_map_builder(capsys):
     """bench.model_speed --profile: our convs' ranges are named by layout, direction, map sizes
-    and channels, the kernel maps' builders and derivations and the collate by what they build,
-    each with its host time and calls (CPU: no device time; no timing assertion); the wrapped
-    functions are restored afterwards."""
+    and channels, the kernel maps' builders and derivations, the collate, a predict's network and
+    decoding by what they do, each with its host time and calls (CPU: no device time; no timing
+    assertion); the wrapped functions are restored afterwards."""
     from bench.model_speed import main
     from kernels.sparse import functional, kmap
     from kernels.sparse.tensor import CoordinateManager
-    before = (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts)
+    from tun3d.model import tun3d as tun3d_module
+    before = (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts,
+              tun3d_module.collate, tun3d_module.TUN3D._run)
     main(["--device", "cpu", "--config", "synthetic_small", "--points", "2000", "--batch", "2",
           "--repeats", "1", "--profile", "1"])
-    spans = [line for line in capsys.readouterr().out.splitlines()
-             if line.startswith(("conv ", "maps ", "collate"))]
+    out = capsys.readouterr().out
+    assert "torch profiler, 1 x predict (ours):" in out
+    spans = [line for line in out.splitlines()
+             if line.startswith(("conv ", "maps ", "collate", "network", "decode "))]
     names = {line.split(":")[0] for line in spans}
     assert any(re.fullmatch(r"conv \w+ forward \d+>\d+ K27 3>\d+", name) for name in names)  # the stem
     assert any(re.fullmatch(r"conv \w+ backward \d+>\d+ K\d+ \d+>\d+", name) for name in names)
     assert {"maps submanifold_map", "maps strided_map", "maps downsample", "maps table",
-            "maps read counts", "collate"} <= names
+            "maps read counts", "collate", "network", "decode detections", "decode walls"} <= names
     assert all(re.search(r": host \d+\.\d\d ms in [1-9]\d* calls per ", line) for line in spans)
-    assert (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts) == before
+    assert (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts,
+            tun3d_module.collate, tun3d_module.TUN3D._run) == before
 
 
 # ptxas -v's report of one kernel (CUDA 13), as bench.kernel_resources reads it
