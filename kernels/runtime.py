@@ -162,16 +162,28 @@ def _pack_descriptor(tensor: torch.Tensor, into) -> None:
 
 
 def _stream_for(device: torch.device):
-    wp = warp()
+    """The Warp stream wrapping torch's current stream on ``device`` (None on CPU), one wrapper per
+    raw stream. The raw handle is read without building a ``torch.cuda.Stream`` (~4 us a launch)."""
     if device.type != "cuda":
         return None
-    torch_stream = torch.cuda.current_stream(device)
-    key = (device.index, torch_stream.cuda_stream)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    key = (index, torch._C._cuda_getCurrentRawStream(index))
     stream = _cuda_stream_cache.get(key)
     if stream is None:
-        stream = wp.stream_from_torch(torch_stream)
+        stream = warp().stream_from_torch(torch.cuda.current_stream(index))
         _cuda_stream_cache[key] = stream
     return stream
+
+
+def _in_place_scalars(kernel, cmd) -> tuple:
+    """Per kernel argument of a recorded launch ``cmd``: whether a later value is written into the
+    command's own ctypes scalar (``.value``: what Warp's ``pack_arg`` builds afresh, ~1.5 us, with
+    the same conversion) rather than through ``set_param_at_index``; not for arrays, vectors,
+    structs, or 16-bit floats (Warp packs their bits)."""
+    wp = warp()
+    halves = (wp.float16, getattr(wp, "bfloat16", wp.float16))
+    return tuple(isinstance(cmd.params[i + 1], ctypes._SimpleCData) and arg.type not in halves
+                 for i, arg in enumerate(kernel.adj.args))
 
 
 # per thread: (kernel, device, block_dim) -> the recorded ``wp.Launch`` that later launches of
@@ -228,9 +240,9 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
             raise RuntimeError(f"this Warp ({wp.__version__}) lays out a recorded launch's "
                                "parameters differently from the 1.19 series kernels.runtime is "
                                "written for")
-        cache[key] = [cmd, dims]
+        cache[key] = [cmd, dims, _in_place_scalars(kernel, cmd)]
     else:
-        cmd, last_dims = recorded
+        cmd, last_dims, in_place = recorded
         if dims != last_dims:
             cmd.set_dim(list(dims) if block_dim is None else list(dims) + [cmd.block_dim])
             recorded[1] = dims
@@ -239,7 +251,9 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
             if isinstance(a, torch.Tensor):  # checked, then into the command's own descriptor
                 _check_array(kernel, params[i], a, device, device_index)
                 _pack_descriptor(a, descriptors[i + 1])
-            else:  # Warp arrays, scalars, vectors: Warp converts and checks them
+            elif in_place[i] and isinstance(a, (int, float)):
+                descriptors[i + 1].value = a
+            else:  # Warp arrays, vectors, 16-bit floats: Warp converts and checks them
                 cmd.set_param_at_index(i, a)
     cmd.launch(stream)
 
