@@ -10,6 +10,7 @@ import statistics
 import tempfile
 import time
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -69,13 +70,44 @@ def device_ms(fn, device, n: int) -> float:
     return _kernels_ms(prof.key_averages()) / n
 
 
+class RangeTime(NamedTuple):
+    """What :func:`range_times` gives a range name, summed over its calls: host and device ms,
+    calls, top-level torch ops (not inside another op) and kernel launches in its spans."""
+    host_ms: float
+    device_ms: float
+    calls: int
+    ops: int
+    launches: int
+
+
+def _starts_by_thread(events) -> dict:
+    """host thread -> the sorted start times of ``events``."""
+    starts = collections.defaultdict(list)
+    for e in events:
+        starts[e["tid"]].append(e["ts"])
+    for times in starts.values():
+        times.sort()
+    return starts
+
+
+def _top_level(ops) -> list:
+    """The ops (trace events) not inside another one of their host thread."""
+    top, end_by_thread = [], {}
+    for e in sorted(ops, key=lambda e: (e["tid"], e["ts"], -e["dur"])):
+        if e["ts"] >= end_by_thread.get(e["tid"], float("-inf")):
+            top.append(e)
+            end_by_thread[e["tid"]] = e["ts"] + e["dur"]
+    return top
+
+
 def range_times(trace_events: list, prefixes: str | tuple) -> dict:
-    """{name: (host ms, device ms, calls)} of the ``record_function`` ranges whose names start
-    with ``prefixes`` (one or a tuple), from a chrome trace's ``traceEvents``
-    (``export_chrome_trace``), children included. Host: the ranges' spans on their host thread.
-    Device: the kernels launched within those spans on that thread. Those launch-to-kernel links
-    (``correlation``) take in Warp's driver-API launches (``cuLaunchKernel``), which the
-    profiler's op tree charges to no op or range (a range's ``device_time_total`` misses them)."""
+    """{name: :class:`RangeTime`} of the ``record_function`` ranges whose names start with
+    ``prefixes`` (one or a tuple), from a chrome trace's ``traceEvents`` (``export_chrome_trace``),
+    children included. Host: the ranges' spans on their host thread. Device: the kernels launched
+    within those spans on that thread. Those launch-to-kernel links (``correlation``) take in
+    Warp's driver-API launches (``cuLaunchKernel``), which the profiler's op tree charges to no op
+    or range (a range's ``device_time_total`` misses them). Ops: the torch ops begun in the spans
+    outside any other op (what the Python code called), a measure of the host work there."""
     kernel_us = {e["args"]["correlation"]: e["dur"] for e in trace_events
                  if e.get("cat") == "kernel" and "correlation" in e.get("args", {})}
     launches = collections.defaultdict(list)  # host thread -> sorted [(launch time, kernel us)]
@@ -86,15 +118,20 @@ def range_times(trace_events: list, prefixes: str | tuple) -> dict:
                 launches[e["tid"]].append((e["ts"], kernel))
     for times in launches.values():
         times.sort()
+    op_starts = _starts_by_thread(_top_level([e for e in trace_events if e.get("cat") == "cpu_op"]))
     spans = {}
     for e in trace_events:
         if e.get("cat") == "user_annotation" and e["name"].startswith(prefixes):
+            end = e["ts"] + e["dur"]
             times = launches.get(e["tid"], [])
             first = bisect.bisect_left(times, (e["ts"], -1.0))
-            last = bisect.bisect_right(times, (e["ts"] + e["dur"], float("inf")))
-            host, device, calls = spans.get(e["name"], (0.0, 0.0, 0))
-            spans[e["name"]] = (host + e["dur"] / 1e3,
-                                device + sum(k for _, k in times[first:last]) / 1e3, calls + 1)
+            last = bisect.bisect_right(times, (end, float("inf")))
+            starts = op_starts.get(e["tid"], [])
+            ops = bisect.bisect_right(starts, end) - bisect.bisect_left(starts, e["ts"])
+            total = spans.get(e["name"], RangeTime(0.0, 0.0, 0, 0, 0))
+            spans[e["name"]] = RangeTime(total.host_ms + e["dur"] / 1e3,
+                                         total.device_ms + sum(k for _, k in times[first:last]) / 1e3,
+                                         total.calls + 1, total.ops + ops, total.launches + last - first)
     return spans
 
 
@@ -115,7 +152,6 @@ def print_profile(fn, device, n: int, what: str, ranges: str | tuple | None = No
     ``record_function`` ranges whose names start with it (one prefix or a tuple), children
     included, the ranges with the most time first: where a range's host time exceeds its device
     time, the device waited for the host there."""
-    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
@@ -136,15 +172,13 @@ def print_profile(fn, device, n: int, what: str, ranges: str | tuple | None = No
         print(f"device time {_kernels_ms(events) / n:.2f} ms per {what} against {wall_ms:.2f} ms "
               "wall (profiled)")
     if ranges is not None:
-        if device.type == "cuda":
-            spans = range_times(_trace_events(prof), ranges)
-        else:
-            spans = {e.key: (e.cpu_time_total / 1e3, None, e.count) for e in events
-                     if e.key.startswith(ranges) and e.device_type == DeviceType.CPU}
-        for name, (host, dev, calls) in sorted(spans.items(),
-                                               key=lambda kv: -max(kv[1][0], kv[1][1] or 0.0)):
-            on_device = "" if dev is None else f", device {dev / n:.2f} ms"
-            print(f"{name}: host {host / n:.2f} ms{on_device} in {calls / n:.0f} calls per {what}")
+        on_cuda = device.type == "cuda"
+        spans = range_times(_trace_events(prof), ranges)
+        for name, t in sorted(spans.items(), key=lambda kv: -max(kv[1].host_ms, kv[1].device_ms)):
+            on_device = f", device {t.device_ms / n:.2f} ms" if on_cuda else ""
+            launched = f", {t.launches / n:.0f} launches" if on_cuda else ""
+            print(f"{name}: host {t.host_ms / n:.2f} ms{on_device} in {t.calls / n:.0f} calls, "
+                  f"{t.ops / n:.0f} torch ops{launched} per {what}")
     calls = {e.key: e.count for e in events}
     for key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaMemcpyAsync", "cudaStreamSynchronize",
                 "cudaDeviceSynchronize"):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from bench.timing import (autocast, median_p90, print_host_profile, print_profile, print_syncs,
-                          range_times, times_ms)
+                          RangeTime, range_times, times_ms)
 
 
 def test_times_ms_runs_warmup_then_repeats():
@@ -36,13 +36,15 @@ def test_print_profile_sums_named_ranges(capsys):
                 (x * 2).sum()
     print_profile(twice, "cpu", 3, "call", ranges=("step ", "other"))
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("step doubling:"))
-    assert line.endswith("in 2 calls per call") and float(line.split()[3]) > 0  # host ms
+    # each range runs a mul and a sum (the sum's own ops inside it are not top-level)
+    assert line.endswith("in 2 calls, 4 torch ops per call") and float(line.split()[3]) > 0  # host ms
 
 
-def test_range_times_charges_each_range_its_span_and_the_kernels_launched_in_it():
+def test_range_times_charges_each_range_its_span_the_kernels_launched_and_the_ops_begun_in_it():
     # a trace of two ranges on host thread 1 (one nested in the other) and one on thread 2: a
     # kernel counts where its launch ran (a runtime or, as Warp's, a driver-API launch), a launch
-    # outside every range or of another prefix counts nowhere
+    # outside every range or of another prefix counts nowhere; an op counts where it began, unless
+    # it runs inside another op
     def launch(cat, tid, ts, correlation):
         return {"cat": cat, "tid": tid, "ts": ts, "dur": 1, "args": {"correlation": correlation}}
 
@@ -50,16 +52,19 @@ def test_range_times_charges_each_range_its_span_and_the_kernels_launched_in_it(
         return {"cat": "kernel", "tid": 7, "ts": 1000 + correlation, "dur": dur,
                 "args": {"correlation": correlation}}
 
-    def span(name, tid, ts, dur):
-        return {"cat": "user_annotation", "name": name, "tid": tid, "ts": ts, "dur": dur}
+    def span(name, tid, ts, dur, cat="user_annotation"):
+        return {"cat": cat, "name": name, "tid": tid, "ts": ts, "dur": dur}
     events = [span("conv a", 1, 0, 100), span("conv b", 1, 10, 20), span("conv a", 2, 0, 100),
               span("other", 1, 0, 100),
               launch("cuda_runtime", 1, 5, 1), launch("cuda_driver", 1, 15, 2),
               launch("cuda_runtime", 1, 150, 3), launch("cuda_driver", 2, 50, 4),
               kernel(1, 1000), kernel(2, 2000), kernel(3, 4000), kernel(4, 8000),
-              {"cat": "gpu_user_annotation", "name": "conv a", "tid": 7, "ts": 0, "dur": 1e6}]
-    assert range_times(events, "conv ") == {"conv a": (0.2, 1.0 + 2.0 + 8.0, 2),
-                                            "conv b": (0.02, 2.0, 1)}
+              {"cat": "gpu_user_annotation", "name": "conv a", "tid": 7, "ts": 0, "dur": 1e6},
+              span("aten::add", 1, 2, 3, "cpu_op"), span("aten::mm", 1, 12, 6, "cpu_op"),
+              span("aten::empty", 1, 13, 1, "cpu_op"),  # inside the mm
+              span("aten::sum", 2, 60, 5, "cpu_op"), span("aten::copy_", 1, 200, 5, "cpu_op")]
+    assert range_times(events, "conv ") == {"conv a": RangeTime(0.2, 1.0 + 2.0 + 8.0, 2, 3, 3),
+                                            "conv b": RangeTime(0.02, 2.0, 1, 1, 1)}
     assert set(range_times(events, ("conv b", "other"))) == {"conv b", "other"}
 
 
@@ -297,7 +302,8 @@ def test_model_speed_profile_names_each_conv_and_map_builder(capsys):
     assert any(re.fullmatch(r"conv \w+ backward \d+>\d+ K\d+ \d+>\d+", name) for name in names)
     assert {"maps submanifold_map", "maps strided_map", "maps downsample", "maps table",
             "maps read counts", "collate", "network", "decode detections", "decode walls"} <= names
-    assert all(re.search(r": host \d+\.\d\d ms in [1-9]\d* calls per ", line) for line in spans)
+    assert all(re.search(r": host \d+\.\d\d ms in [1-9]\d* calls, \d+ torch ops per ", line)
+               for line in spans)
     assert (dict(functional._LAYOUT_FUNCTIONS), CoordinateManager.strided_map, kmap.read_counts,
             tun3d_module.collate, tun3d_module.TUN3D._run) == before
 
