@@ -285,6 +285,11 @@ def test_predict_inputs(scene, device, request):
         model.predict(pts[:, :3])
     with pytest.raises(ValueError, match="empty"):
         model.predict(pts[:0])
+    for row, col, bad in ((0, 0, np.nan), (len(pts) - 1, 4, np.inf), (3, 2, -np.inf), (5, 5, np.nan)):
+        broken = pts.copy()
+        broken[row, col] = bad
+        with pytest.raises(ValueError, match="NaN or infinite"):
+            model.predict(broken)
     with pytest.raises(KeyError):
         model.predict(pts, dataset="nope")
 
