@@ -72,7 +72,7 @@ def device_ms(fn, device, n: int) -> float:
 
 class RangeTime(NamedTuple):
     """What :func:`range_times` gives a range name, summed over its calls: host and device ms,
-    calls, top-level torch ops (not inside another op) and kernel launches in its spans."""
+    calls, its outermost torch ops and its kernel launches."""
     host_ms: float
     device_ms: float
     calls: int
@@ -80,24 +80,25 @@ class RangeTime(NamedTuple):
     launches: int
 
 
-def _starts_by_thread(events) -> dict:
-    """host thread -> the sorted start times of ``events``."""
-    starts = collections.defaultdict(list)
-    for e in events:
-        starts[e["tid"]].append(e["ts"])
-    for times in starts.values():
-        times.sort()
-    return starts
+def _ops_by_thread(trace_events: list) -> dict:
+    """host thread -> its torch ops (``cpu_op`` trace events) as sorted (start, -duration, end)."""
+    ops = collections.defaultdict(list)
+    for e in trace_events:
+        if e.get("cat") == "cpu_op":
+            ops[e["tid"]].append((e["ts"], -e["dur"], e["ts"] + e["dur"]))
+    for spans in ops.values():
+        spans.sort()
+    return ops
 
 
-def _top_level(ops) -> list:
-    """The ops (trace events) not inside another one of their host thread."""
-    top, end_by_thread = [], {}
-    for e in sorted(ops, key=lambda e: (e["tid"], e["ts"], -e["dur"])):
-        if e["ts"] >= end_by_thread.get(e["tid"], float("-inf")):
-            top.append(e)
-            end_by_thread[e["tid"]] = e["ts"] + e["dur"]
-    return top
+def _outermost(ops: list, start: float, end: float) -> int:
+    """How many of ``ops`` (sorted as :func:`_ops_by_thread` gives them) begin in [start, end]
+    outside any other op that begins there."""
+    count, covered = 0, float("-inf")
+    for ts, _, op_end in ops[bisect.bisect_left(ops, (start,)):bisect.bisect_right(ops, (end, 1))]:
+        if ts >= covered:
+            count, covered = count + 1, op_end
+    return count
 
 
 def range_times(trace_events: list, prefixes: str | tuple) -> dict:
@@ -107,7 +108,8 @@ def range_times(trace_events: list, prefixes: str | tuple) -> dict:
     within those spans on that thread. Those launch-to-kernel links (``correlation``) take in
     Warp's driver-API launches (``cuLaunchKernel``), which the profiler's op tree charges to no op
     or range (a range's ``device_time_total`` misses them). Ops: the torch ops begun in the spans
-    outside any other op (what the Python code called), a measure of the host work there."""
+    outside any other op begun there (what the range's Python called, e.g. inside an autograd
+    Function's op), a measure of the host work there."""
     kernel_us = {e["args"]["correlation"]: e["dur"] for e in trace_events
                  if e.get("cat") == "kernel" and "correlation" in e.get("args", {})}
     launches = collections.defaultdict(list)  # host thread -> sorted [(launch time, kernel us)]
@@ -118,7 +120,7 @@ def range_times(trace_events: list, prefixes: str | tuple) -> dict:
                 launches[e["tid"]].append((e["ts"], kernel))
     for times in launches.values():
         times.sort()
-    op_starts = _starts_by_thread(_top_level([e for e in trace_events if e.get("cat") == "cpu_op"]))
+    ops = _ops_by_thread(trace_events)
     spans = {}
     for e in trace_events:
         if e.get("cat") == "user_annotation" and e["name"].startswith(prefixes):
@@ -126,12 +128,12 @@ def range_times(trace_events: list, prefixes: str | tuple) -> dict:
             times = launches.get(e["tid"], [])
             first = bisect.bisect_left(times, (e["ts"], -1.0))
             last = bisect.bisect_right(times, (end, float("inf")))
-            starts = op_starts.get(e["tid"], [])
-            ops = bisect.bisect_right(starts, end) - bisect.bisect_left(starts, e["ts"])
+            outermost = _outermost(ops.get(e["tid"], []), e["ts"], end)
             total = spans.get(e["name"], RangeTime(0.0, 0.0, 0, 0, 0))
             spans[e["name"]] = RangeTime(total.host_ms + e["dur"] / 1e3,
                                          total.device_ms + sum(k for _, k in times[first:last]) / 1e3,
-                                         total.calls + 1, total.ops + ops, total.launches + last - first)
+                                         total.calls + 1, total.ops + outermost,
+                                         total.launches + last - first)
     return spans
 
 

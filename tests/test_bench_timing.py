@@ -43,8 +43,8 @@ def test_print_profile_sums_named_ranges(capsys):
 def test_range_times_charges_each_range_its_span_the_kernels_launched_and_the_ops_begun_in_it():
     # a trace of two ranges on host thread 1 (one nested in the other) and one on thread 2: a
     # kernel counts where its launch ran (a runtime or, as Warp's, a driver-API launch), a launch
-    # outside every range or of another prefix counts nowhere; an op counts where it began, unless
-    # it runs inside another op
+    # outside every range or of another prefix counts nowhere; an op counts in a range it began in
+    # unless it runs inside another op begun there
     def launch(cat, tid, ts, correlation):
         return {"cat": cat, "tid": tid, "ts": ts, "dur": 1, "args": {"correlation": correlation}}
 
@@ -60,8 +60,9 @@ def test_range_times_charges_each_range_its_span_the_kernels_launched_and_the_op
               launch("cuda_runtime", 1, 150, 3), launch("cuda_driver", 2, 50, 4),
               kernel(1, 1000), kernel(2, 2000), kernel(3, 4000), kernel(4, 8000),
               {"cat": "gpu_user_annotation", "name": "conv a", "tid": 7, "ts": 0, "dur": 1e6},
-              span("aten::add", 1, 2, 3, "cpu_op"), span("aten::mm", 1, 12, 6, "cpu_op"),
-              span("aten::empty", 1, 13, 1, "cpu_op"),  # inside the mm
+              span("aten::add", 1, 2, 3, "cpu_op"),
+              span("Function", 1, 8, 30, "cpu_op"),  # an op around conv b (as an autograd Function)
+              span("aten::mm", 1, 12, 6, "cpu_op"), span("aten::empty", 1, 13, 1, "cpu_op"),  # in the mm
               span("aten::sum", 2, 60, 5, "cpu_op"), span("aten::copy_", 1, 200, 5, "cpu_op")]
     assert range_times(events, "conv ") == {"conv a": RangeTime(0.2, 1.0 + 2.0 + 8.0, 2, 3, 3),
                                             "conv b": RangeTime(0.02, 2.0, 1, 1, 1)}
