@@ -150,9 +150,9 @@ def print_profile(fn, device, n: int, what: str, ranges: str | tuple | None = No
     """Run ``fn`` ``n`` times under the torch profiler and print its top ops (by self device time
     on CUDA, else self CPU time), the device time and wall time per call, and the launch, copy and
     synchronisation calls per call. ``what`` names one call in the printout. ``ranges``: also the
-    host time, on CUDA the device time (:func:`range_times`), and the count per call of the
-    ``record_function`` ranges whose names start with it (one prefix or a tuple), children
-    included, the ranges with the most time first: where a range's host time exceeds its device
+    host time, on CUDA the device time and the launches (:func:`range_times`), the count and the
+    outermost torch ops per call of the ``record_function`` ranges whose names start with it (one
+    prefix or a tuple), children included, the ranges with the most time first: where a range's host time exceeds its device
     time, the device waited for the host there."""
     from torch.profiler import ProfilerActivity, profile
     device = torch.device(device)
