@@ -4,7 +4,7 @@ same architecture in spconv 2.x (``bench/spconv_peer.py``) measured in the same 
     python -m bench.model_speed [--device cuda] [--points 100000] [--batch 16] [--repeats 30]
 
 The scene is a generated synthetic room of ``--points`` points (ScanNet-size by default), voxelized
-at 1 cm. The spconv peer is skipped (with a note) where spconv is not installed. Reports median and
+at 1 cm; the model has random weights (seed 0: the same boxes decoded in every run). The spconv peer is skipped (with a note) where spconv is not installed. Reports median and
 p90 milliseconds, the ratio peer / ours, and peak memory of the training steps.
 """
 from __future__ import annotations
@@ -313,16 +313,22 @@ def main(argv=None):
     n_distinct = 1 if args.no_train else min(args.batch, 4)  # the predict and forward use one
     scenes = [generate_scene(seed, max_points=args.points) for seed in range(n_distinct)]
     scenes = [scenes[i % len(scenes)] for i in range(args.batch)]
+    # random weights, the same in every run (and as bench.model_forward's): a predict's decoding
+    # then sees the same scores, and as many boxes, each time
+    torch.manual_seed(0)
     model = TUN3D.from_config(args.config).to(device).eval()
     rows = []
     amp = autocast(args.amp if device.type == "cuda" else None, "cuda")
 
     one = collate(scenes[:1], model.config.voxel_size, device=device)
-    print(f"scene: {len(scenes[0]['points'])} points -> {len(one.coords)} voxels; card: {card}")
 
     def predict():
         with torch.no_grad(), amp:
-            model.predict(scenes[0]["points"])
+            return model.predict(scenes[0]["points"])
+    decoded = predict()
+    print(f"scene: {len(scenes[0]['points'])} points -> {len(one.coords)} voxels; card: {card}; "
+          f"a predict keeps {len(decoded['boxes'])} boxes and {len(decoded['walls'])} walls "
+          "(random weights, seed 0)")
     rows.append(("predict (voxelize+net+NMS), 1 scene", *timed(predict, device, args.repeats), None))
 
     def ours_forward(batch):  # as in TUN3D._run: the maps of the last forward built first
