@@ -204,8 +204,8 @@ def launch(kernel, dim, inputs: Sequence, device: torch.device | str,
     kernels as Warp's low-level array descriptors, to generic ones as ``wp.array`` views. With
     ``block_dim``, a tiled launch: ``dim`` blocks of ``block_dim`` threads (one thread on CPU).
     A non-generic kernel's first launch on a device is recorded (``record_cmd``) and later ones
-    replay it with their own arguments (tensors written into the command's own descriptors) and
-    dimensions (reset only where they changed).
+    replay it with their own arguments (tensors written into the command's own descriptors, plain
+    int and float scalars into its own ctypes values) and dimensions (reset only where they changed).
     """
     wp = warp()
     if not isinstance(device, torch.device):
