@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 __all__ = [
-    "warp", "taichi", "warp_device", "launch", "compile_loaded_modules", "require_cuda_arch",
-    "supported_cuda_archs", "check_cuda_archs",
+    "warp", "taichi", "cuda_index", "warp_device", "launch", "compile_loaded_modules",
+    "require_cuda_arch", "supported_cuda_archs", "check_cuda_archs",
     "writable_dir", "retain_freed_memory",
     "check_tensor", "check_finite", "check_same_device", "check_positive", "small_matrix",
 ]
@@ -86,11 +86,16 @@ def taichi(device: torch.device | str | None = None):
     return ti
 
 
+def cuda_index(device: torch.device) -> int:
+    """The index of CUDA ``device`` (the current device where it names none)."""
+    return torch.cuda.current_device() if device.index is None else device.index
+
+
 def warp_device(device: torch.device | str) -> str:
     """Warp's name for a torch device: ``"cpu"`` or ``"cuda:N"``."""
     device = torch.device(device)
     if device.type == "cuda":
-        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+        return f"cuda:{cuda_index(device)}"
     if device.type == "cpu":
         return "cpu"
     raise ValueError(f"unsupported device {device}: kernels run on 'cpu' or 'cuda'")
@@ -166,7 +171,7 @@ def _stream_for(device: torch.device):
     raw stream. The raw handle is read without building a ``torch.cuda.Stream`` (~4 us a launch)."""
     if device.type != "cuda":
         return None
-    index = device.index if device.index is not None else torch.cuda.current_device()
+    index = cuda_index(device)
     key = (index, torch._C._cuda_getCurrentRawStream(index))
     stream = _cuda_stream_cache.get(key)
     if stream is None:

@@ -35,7 +35,7 @@ import functools
 import torch
 import warp as wp  # kernels are only defined here; runtime.launch initialises Warp on first use
 
-from ..runtime import launch, require_cuda_arch
+from ..runtime import cuda_index, launch, require_cuda_arch
 
 CHANNEL_MULTIPLE = 64   # C_src, C_dst of every GEMM here are multiples of this
 THREADS = 256           # per CUDA block, both kernels: 8 warps
@@ -378,11 +378,6 @@ def _tile(channels: int) -> int:
     return 128 if channels % 128 == 0 else 64
 
 
-def _device_index(device: torch.device) -> int:
-    """The index of CUDA ``device`` (the current device where it names none)."""
-    return torch.cuda.current_device() if device.index is None else device.index
-
-
 @functools.lru_cache(maxsize=16)
 def _sm_count(device_index: int) -> int:
     """CUDA device ``device_index``'s number of SMs (read once)."""
@@ -391,7 +386,7 @@ def _sm_count(device_index: int) -> int:
 
 def _min_blocks(device: torch.device) -> int:
     """Blocks a grid needs on ``device`` to keep :data:`MIN_BLOCKS_PER_SM` per SM."""
-    return MIN_BLOCKS_PER_SM * _sm_count(_device_index(device))
+    return MIN_BLOCKS_PER_SM * _sm_count(cuda_index(device))
 
 
 def _gemm_cols(row_blocks: int, c_dst: int, device: torch.device) -> int:
@@ -504,7 +499,7 @@ def supports(c_in: int, c_out: int, dtype: torch.dtype, device: torch.device) ->
     of compute capability 8.0 or newer)."""
     if device.type != "cuda" or not supports_channels(c_in, c_out, dtype):
         return False
-    return _arch(_device_index(device)) >= MIN_CUDA_ARCH
+    return _arch(cuda_index(device)) >= MIN_CUDA_ARCH
 
 
 def multiplied_rows(table: torch.Tensor, order: torch.Tensor, n_src: int) -> int:
