@@ -227,12 +227,13 @@ def main(argv=None):
                         "(gather_gemm 64 output channels, weight_grad fewer rows a chunk); 0: the "
                         "widest blocks always (kernels.sparse.mma_conv.MIN_BLOCKS_PER_SM)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
-                   help="after the timings, profile N forwards and N training steps (surrogate loss) "
+                   help="after the timings, profile N predicts, forwards and training steps (surrogate loss) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
                         "time, the host time and (CUDA) the device time of the kernels launched "
                         "in each conv (ours by layout, map size and channels, the peer's by rows "
-                        "and channels), in each of our kernel-map builders and derivations and in "
-                        "the collate, launches and copies per call")
+                        "and channels), in each of our kernel-map builders and derivations, in "
+                        "the collate and in a predict's network and decoding, each with its torch "
+                        "ops and (CUDA) kernel launches; launches and copies per call")
     p.add_argument("--host-profile", type=int, default=0, metavar="N",
                    help="after the timings, cProfile N calls of each of ours: predict, forward, the "
                         "training step, the step on a batch whose kernel maps are built (no host "
