@@ -4,8 +4,9 @@ same architecture in spconv 2.x (``bench/spconv_peer.py``) measured in the same 
     python -m bench.model_speed [--device cuda] [--points 100000] [--batch 16] [--repeats 30]
 
 The scene is a generated synthetic room of ``--points`` points (ScanNet-size by default), voxelized
-at 1 cm; the model has random weights (seed 0: the same boxes decoded in every run). The spconv peer is skipped (with a note) where spconv is not installed. Reports median and
-p90 milliseconds, the ratio peer / ours, and peak memory of the training steps.
+at 1 cm; the model has random weights (seed 0: the same boxes decoded in every run). The spconv
+peer is skipped (with a note) where spconv is not installed. Reports median and p90 milliseconds,
+the ratio peer / ours, and peak memory of the training steps.
 """
 from __future__ import annotations
 
