@@ -447,10 +447,11 @@ def main(argv=None):
                                        + host_profiled):
             print_host_profile(fn, device, args.host_profile, what)
     if args.profile:
+        peer_ranges = contextlib.nullcontext()
         if peer is not None:
-            from bench.spconv_peer import name_conv_ranges
-            name_conv_ranges()
-        with _named_ranges():
+            from bench.spconv_peer import named_conv_ranges
+            peer_ranges = named_conv_ranges()
+        with peer_ranges, _named_ranges():
             for what, fn in in_their_modes(profiled):
                 print_profile(fn, device, args.profile, what,
                               ranges=("conv ", "maps ", "collate", "network", "decode "))

@@ -12,6 +12,7 @@ Only importable where spconv is installed (``bench/README.md`` says how it is st
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -90,11 +91,12 @@ class SpconvTR3D(nn.Module):
         return [(self.cls(o.features), self.reg(o.features)) for o in (out_0, out_1)]
 
 
-def name_conv_ranges() -> None:
-    """Wrap spconv's conv function (``SparseImplicitGemmFunction``, every conv of the peer) in
-    profiler ranges ``conv spconv forward|backward <N_in> rows K<volume> <C_in>><C_out>``, named
-    like ours in ``bench.model_speed --profile`` (a few microseconds of host time per conv more:
-    only for the profiled runs)."""
+@contextlib.contextmanager
+def named_conv_ranges():
+    """Within it spconv's conv function (``SparseImplicitGemmFunction``, every conv of the peer)
+    runs in profiler ranges ``conv spconv forward|backward <N_in> rows K<volume> <C_in>><C_out>``,
+    named like ours in ``bench.model_speed --profile`` (a few microseconds of host time per conv
+    more: only for the profiled runs); unwrapped on leaving."""
     gemm = spF.SparseImplicitGemmFunction
     forward, backward = gemm.forward, gemm.backward
 
@@ -108,6 +110,10 @@ def name_conv_ranges() -> None:
         with torch.profiler.record_function(f"conv spconv backward {ctx.range_name}"):
             return backward(ctx, *grads)
     gemm.forward, gemm.backward = staticmethod(ranged_forward), staticmethod(ranged_backward)
+    try:
+        yield
+    finally:
+        gemm.forward, gemm.backward = staticmethod(forward), staticmethod(backward)
 
 
 def _union_add(a, b):
