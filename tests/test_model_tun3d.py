@@ -478,12 +478,13 @@ def _assert_same_up_to_order(items, scores, labels, ref_items, ref_scores, ref_l
 
 def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypatch):
     """The second predict builds the whole coordinate plan of the first before its convs, and
-    predicts exactly what a model without a plan predicts."""
+    predicts exactly what a model without a plan predicts; training keeps a plan of its own
+    (what its convs derive from the maps differs), which the second training step replays."""
     from kernels.sparse.tensor import CoordinateManager
     built = []
     build_plan = CoordinateManager.build_plan
     monkeypatch.setattr(CoordinateManager, "build_plan",
-                        lambda self, plan: built.append((build_plan(self, plan), len(plan))))
+                        lambda self, plan, *args: built.append((build_plan(self, plan, *args), len(plan))))
     model = _tiny().eval()
     other = generate_scene(5, shape="rect", max_points=3000, points_spacing=0.03)
     model.predict(other["points"])
@@ -495,8 +496,10 @@ def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypat
         assert torch.equal(planned[key], fresh[key]), key
     # training forwards too: the loss and its gradients with the plan equal a fresh model's
     batch = collate([scene], model.config.voxel_size, model.config.color_mean)
+    model.train()(collate([other], model.config.voxel_size, model.config.color_mean))
+    assert built[-1] == (0, 0)  # no training plan yet: the predicts' is not replayed
     grads = []
-    for m in (model.train(), _tiny().train()):
+    for m in (model, _tiny().train()):
         m(batch)["loss"].backward()
         grads.append([p.grad for p in m.parameters()])
     assert built[-2][0] == built[-2][1] > 20 and built[-1] == (0, 0)  # planned, then fresh
@@ -504,17 +507,19 @@ def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypat
 
 
 def test_a_prepared_batch_trains_as_its_scenes(scene):
-    """``prepare`` collates and builds the kernel maps once; the forward on the prepared batch
-    builds none and gives the bits (losses and gradients) of a forward on the scenes."""
+    """``prepare`` collates and builds the kernel maps once, and the layouts the convs of the
+    last training step derived from them; the step on the prepared batch builds and derives
+    none and gives the bits (losses and gradients) of a step on the scenes."""
     other = {k: v for k, v in generate_scene(5, shape="rect", max_points=3000,
                                               points_spacing=0.03).items() if k in KEYS}
     model = _tiny().train()
-    model([other])  # a plan to build from
+    model([other])["loss"].backward()  # a plan to build from
     torch.manual_seed(1)
     batch = model.prepare([scene, other])
     manager = batch.network_input.manager
-    built = manager.misses
+    built, planned = manager.misses, len(manager.plan)
     assert built > 20 and model.prepare(batch) is batch and manager.misses == built
+    assert any(name[0] == "derive" for name, _ in manager.plan)
     results = []
     for inputs in (batch, [scene, other]):
         model.zero_grad(set_to_none=True)
@@ -523,5 +528,6 @@ def test_a_prepared_batch_trains_as_its_scenes(scene):
         loss.backward()
         results.append((loss.detach(), [p.grad.clone() for p in model.parameters()]))
     assert manager.misses == built  # the prepared forward found every structure built
+    assert len(manager.plan) == planned  # and every layout derived
     assert torch.equal(results[0][0], results[1][0])
     assert all(torch.equal(a, b) for a, b in zip(results[0][1], results[1][1]))

@@ -563,16 +563,30 @@ def test_build_plan_replays_a_forward(device):
     forward computes exactly what it computes without the plan; a plan of another input stops."""
     net = _PlanNet().double().to(device)
     first = sp.SparseTensor(*random_sparse(device, 3, seed=21))
-    net(first)
+    net(first).sum().backward()
     plan = first.manager.plan
-    assert sorted({name[0] for name, _ in plan}) == ["bev", "down", "generative", "strided", "sub",
-                                                     "union"]
+    assert sorted({name[0] for name, _ in plan}) == ["bev", "derive", "down", "generative",
+                                                     "strided", "sub", "union"]
     feats, coords = random_sparse(device, 3, seed=22)
     planned = sp.SparseTensor(feats, coords)
-    assert planned.manager.build_plan(plan) == len(plan)
+    assert planned.manager.build_plan(plan, derive=True) == len(plan)
+    # the plan holds what the forward and backward derived, the replay derives it again
+    assert [name for name, _ in planned.manager.plan] == [name for name, _ in plan]
     misses = planned.manager.misses
     out = net(planned)
+    out.sum().backward()
     assert planned.manager.misses == misses  # nothing left to build in the forward
+    assert len(planned.manager.plan) == len(plan)  # nor to derive in it or its backward
+    # without derive the maps are built and their layouts left to the convs, which record them;
+    # the counts of maps built before the first conv are read back once, for all of them
+    lazy = sp.SparseTensor(feats, coords)
+    assert lazy.manager.build_plan(plan) == len(plan)
+    assert not any(name[0] == "derive" for name, _ in lazy.manager.plan)
+    net(lazy).sum().backward()
+    derived = [name for name, _ in lazy.manager.plan if name[0] == "derive"]
+    assert [name for name in derived if name[1] != "counts"] == [
+        name for name, _ in plan if name[0] == "derive" and name[1] != "counts"]
+    assert sum(name[1] == "counts" for name in derived) == 1
     unplanned = net(sp.SparseTensor(feats, coords))
     if device.type == "cpu":
         assert torch.equal(out, unplanned)
@@ -582,6 +596,28 @@ def test_build_plan_replays_a_forward(device):
     # an input at another tensor stride: the first entry names a set it lacks, nothing is built
     other = sp.SparseTensor(*random_sparse(device, 3, stride=2, seed=23), stride=2)
     assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0
+
+
+def test_a_derived_layout_is_recorded_once_and_replayed(device):
+    """A map reports the first derivation of each layout to its manager's plan, and ``derive``
+    builds what the property would (the same orders and tables); an unknown name is refused."""
+    x = sp.SparseTensor(*random_sparse(device, 3, seed=26))
+    manager = x.manager
+    kernel_map = manager.submanifold_map(x.coord_key, 3)
+    entries = len(manager.plan)
+    for _ in range(2):
+        kernel_map.out_order, kernel_map.in_table
+    derived = [name[:2] for name, _ in manager.plan[entries:]]
+    assert derived == [("derive", "out_order"), ("derive", "partners")]
+    assert all(name[2:] == ("sub", x.coord_key, 3) for name, _ in manager.plan[entries:])
+    again = sp.SparseTensor(x.feats, x.coords)
+    again.manager.build_plan(manager.plan, derive=True)
+    replayed = again.manager.submanifold_map(again.coord_key, 3)
+    assert replayed._out_order is not None and replayed._partner_table is not None
+    assert torch.equal(replayed.out_order, kernel_map.out_order)
+    assert torch.equal(replayed.in_table, kernel_map.in_table)
+    with pytest.raises(ValueError, match="unknown derived layout"):
+        replayed.derive("rows")
 
 
 def test_kernel_maps_are_freed_with_their_manager():
@@ -610,7 +646,7 @@ def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device, no_devi
     x = sp.SparseTensor(*random_sparse(device, 3, seed=24))
     net(x)
     fresh = sp.SparseTensor(*random_sparse(device, 3, seed=25))
-    fresh.manager.build_plan(x.manager.plan)
+    fresh.manager.build_plan(x.manager.plan)  # the maps alone, their layouts not derived
     maps = list(fresh.manager.kernel_maps().values())
     group = maps[0].group  # the generative map (cached with its output set) among them
     assert len(group) == len(maps) + 1 and all(m.group is group for m in maps)

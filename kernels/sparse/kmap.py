@@ -31,6 +31,11 @@ STRIDED_FROM_INPUTS = {"cpu": True, "cuda": False}
 # torch's nonzero_static, which takes the count instead of reading it back, runs on CUDA from 2.6
 _NONZERO_STATIC_ON_CUDA = tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (2, 6)
 
+# what the convs derive from a map on first use (:meth:`KernelMap.derive`): its pair counts, pair
+# lists, inverted table (``partners``: the output table of a transposed map, the input table of
+# a conv's), row orders and the tile layout's tables
+DERIVED_LAYOUTS = ("counts", "pairs", "partners", "out_order", "in_order", "nbr", "tile", "tile_fill")
+
 
 class KernelMap:
     """The voxel pairs of one sparse conv, from a table of partners.
@@ -41,8 +46,10 @@ class KernelMap:
     ``centre_is_out`` (convs, pooling: ``coord_in = coord_out + offset``), else the input voxels
     (transposed convs: ``coord_out = coord_in + offset``). ``identity``: the offset whose pairs are
     ``(i, i)`` for every voxel (input set = output set), run as a plain GEMM, or None.
-    Layouts derived on first use and kept: :attr:`pairs`, :attr:`out_table`, :attr:`in_table`,
-    :attr:`nbr`, :attr:`tile`, :attr:`out_order` and :attr:`in_order`. ``group``: the maps (this
+    Layouts derived on first use and kept: :attr:`counts`, :attr:`pairs`, :attr:`out_table`,
+    :attr:`in_table`, :attr:`nbr`, :attr:`tile`, :attr:`out_order` and :attr:`in_order`; each
+    first derivation is reported to ``on_derive`` (a callable taking the layout's name, see
+    :meth:`derive`; a coordinate manager's plan records them), if set. ``group``: the maps (this
     one among them) whose :attr:`counts` are read back from the device together, or None for this
     one alone (a coordinate manager groups its maps; a ``weakref.WeakSet``, so that a map and its
     group make no reference cycle, which would keep the map's tables on the device until Python's
@@ -66,6 +73,22 @@ class KernelMap:
         self._in_order = None
         self._counts = None
         self.group: weakref.WeakSet | None = None
+        self.on_derive = None
+
+    def _deriving(self, layout: str) -> None:
+        if self.on_derive is not None:
+            self.on_derive(layout)
+
+    def derive(self, layout: str) -> None:
+        """Derive ``layout`` (one of :data:`DERIVED_LAYOUTS`) now if it is not yet: where a
+        plan replays what the convs of an earlier forward and backward derived from its maps
+        (``CoordinateManager.build_plan``), before the first conv runs."""
+        if layout not in DERIVED_LAYOUTS:
+            raise ValueError(f"unknown derived layout {layout!r}; expected one of {DERIVED_LAYOUTS}")
+        if layout == "partners":
+            self._partners_table()
+        else:
+            getattr(self, layout)
 
     @property
     def n_centres(self) -> int:
@@ -91,6 +114,7 @@ class KernelMap:
         one wait for the device for all of a network's maps where they are built before its
         first conv."""
         if self._counts is None:
+            self._deriving("counts")
             read_counts(list(self.group) if self.group is not None else [self])
         return self._counts
 
@@ -104,6 +128,7 @@ class KernelMap:
         """``(in_idx, out_idx, counts)``: int64 [P] pairs grouped by offset (offset 0's, then 1's,
         ...; the identity offset's left out) and the pairs per offset (python ints, length K)."""
         if self._pairs is None:
+            self._deriving("pairs")
             if self.padded is None:
                 empty = torch.empty(0, dtype=torch.int64, device=self.device)
                 self._pairs = (empty, empty, (0,))
@@ -124,6 +149,7 @@ class KernelMap:
     def nbr(self) -> torch.Tensor:
         """int32 [K, M]: :attr:`padded` transposed, misses as -1 (the tile layout's table)."""
         if self._nbr is None:
+            self._deriving("nbr")
             self._nbr = torch.where(self.padded < self.n_partner, self.padded, -1).t().contiguous()
         return self._nbr
 
@@ -147,6 +173,7 @@ class KernelMap:
         """int32 [n_partner, K]: :attr:`padded` inverted, for each partner and offset k the centre
         it pairs with, or ``n_centres`` where none does."""
         if self._partner_table is None:
+            self._deriving("partners")
             table = torch.full((self.n_partner, self.volume), self.n_centres, dtype=torch.int32,
                                device=self.device)
             launch(_invert_table, tuple(self.padded.shape), [self.padded, self.n_partner, table],
@@ -160,6 +187,7 @@ class KernelMap:
         so that runs of outputs share their offsets: the mma kernels (:mod:`kernels.sparse.mma_conv`)
         skip the offsets none of a block of them has."""
         if self._out_order is None:
+            self._deriving("out_order")
             self._out_order = _sorted_by_offsets(self.out_table, self.n_in)
         return self._out_order
 
@@ -168,6 +196,7 @@ class KernelMap:
         """int32 [n_in]: the inputs sorted by which offsets have a partner (:attr:`in_table`), as
         :attr:`out_order` sorts the outputs."""
         if self._in_order is None:
+            self._deriving("in_order")
             self._in_order = _sorted_by_offsets(self.in_table, self.n_out)
         return self._in_order
 
@@ -177,6 +206,7 @@ class KernelMap:
         offsets have a partner, so most blocks of ``TILE_ROWS`` share a few offsets and skip the
         rest, padded with -1 to whole blocks."""
         if self._tile is None:
+            self._deriving("tile")
             order = _sorted_by_offsets(self.padded, self.n_partner)
             pad = -self.nbr.shape[1] % TILE_ROWS
             nbr = self.nbr.index_select(1, order)
@@ -190,6 +220,7 @@ class KernelMap:
         """The fraction of the rows the tile kernels multiply (``TILE_ROWS`` per active (offset,
         block)) that are pairs, the identity offset's included; waits for the device once."""
         if self._tile_fill is None:
+            self._deriving("tile_fill")
             slots = int(self.tile.active.sum()) * TILE_ROWS
             self._tile_fill = self.n_pairs / slots if slots else 0.0
         return self._tile_fill

@@ -13,6 +13,7 @@ convs queue back to back.
 """
 from __future__ import annotations
 
+import functools
 import numbers
 import weakref
 
@@ -53,6 +54,13 @@ _BUILDERS = {"sub": ("submanifold_map", 1), "down": ("downsample", 1),
              "generative": ("generative", 1), "union": ("union", 2), "bev": ("bev", 1)}
 
 
+def _record_derivation(plan: list, map_name: tuple, layout: str) -> None:
+    """A plan's entry for ``layout`` derived from the map cached under ``map_name``: replayed
+    by :meth:`CoordinateManager.build_plan` (the plan, not the manager, is kept by the map: no
+    reference cycle)."""
+    plan.append((("derive", layout, *map_name), ()))
+
+
 class CoordinateManager:
     """Coordinate sets and the kernel maps between them, for all tensors derived from one input.
 
@@ -68,7 +76,9 @@ class CoordinateManager:
         self._parents: dict[tuple[int, int], torch.Tensor] = {}  # (set, its downsampling) -> rows
         self.hits = 0
         self.misses = 0
-        self.plan: list[tuple[tuple, tuple]] = []  # (cache name, (stride, dimension) of its sets)
+        # (cache name, (stride, dimension) of its sets), or for a layout derived from a map
+        # (("derive", layout, the map's cache name), ())
+        self.plan: list[tuple[tuple, tuple]] = []
         self._maps = weakref.WeakSet()  # every kernel map built: one group for their counts
 
     # ---- coordinate sets
@@ -131,6 +141,7 @@ class CoordinateManager:
                 if isinstance(part, _kmap.KernelMap):
                     part.group = self._maps
                     self._maps.add(part)
+                    part.on_derive = functools.partial(_record_derivation, self.plan, name)
             self.plan.append((name, sets))
         else:
             self.hits += 1
@@ -140,19 +151,35 @@ class CoordinateManager:
         s = self._sets[key]
         return s.stride, s.coords.shape[1] - 1
 
-    def build_plan(self, plan) -> int:
+    def build_plan(self, plan, derive: bool = False) -> int:
         """Build, in order, the structures another manager built (its ``plan``): those of one
         forward of a network, which a later forward of it over new coordinates asks for in the
-        same order. Stops at the first entry whose sets this manager lacks or holds at another
-        stride or dimension (a different network or input); the forward builds the rest on
-        demand, as without a plan. Returns how many entries were built or found."""
+        same order; with ``derive``, also the layouts its convs derived from the maps in the
+        forward and the backward (pair counts, row orders, inverted tables:
+        :meth:`KernelMap.derive`), else the convs derive them on first use. Stops at the first
+        entry whose sets this manager lacks or holds at another stride or dimension (a
+        different network or input); the forward builds the rest on demand, as without a plan.
+        Returns how many entries were built, found or passed over."""
         for done, (name, sets) in enumerate(plan):
+            if name[0] == "derive":
+                kernel_map = self._kernel_map(name[2:])
+                if kernel_map is None:
+                    return done
+                if derive:
+                    kernel_map.derive(name[1])
+                continue
             method, n_sets = _BUILDERS[name[0]]
             if any(key >= len(self._sets) or self._signature(key) != sig
                    for key, sig in zip(name[1:1 + n_sets], sets)):
                 return done
             getattr(self, method)(*name[1:])
         return len(plan)
+
+    def _kernel_map(self, name: tuple):
+        """The kernel map cached under ``name`` (alone or with its output set), or None."""
+        value = self._cache.get(name)
+        return next((part for part in (value if isinstance(value, tuple) else (value,))
+                     if isinstance(part, _kmap.KernelMap)), None)
 
     def kernel_maps(self) -> dict:
         """The kernel maps built so far, by cache key: ``(kind, input set key, ...)`` with kind

@@ -60,7 +60,9 @@ class TUN3D(nn.Module):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = config
         self._dataset_tables = {}  # (kind, dataset, device) -> tensor, see _dataset_table
-        self._coord_plan = []  # the coordinate structures the last forward built, see _network_input
+        # per mode (training or not), the coordinate structures the last forward built and the
+        # layouts its convs derived from them, see _network_input
+        self._coord_plans = {True: [], False: []}
         self.wall_param = get_wall_param(config.wall_param)
         self.backbone = MinkResNet(config.in_channels, config.backbone_planes, config.backbone_blocks)
         self.neck = TR3DNeck(config.backbone_planes[1:], config.neck_channels)
@@ -113,21 +115,26 @@ class TUN3D(nn.Module):
         which the host waits for the device. ``training.run`` prepares the next batch on another
         thread and CUDA stream while the current step runs."""
         batch = self._batch(batch)
-        batch.network_input = self._network_input(batch)  # a prepared batch's own, kept
+        batch.network_input = self._network_input(batch, derive=True)  # a prepared batch's own, kept
         return batch
 
-    def _network_input(self, batch: Batch) -> SparseTensor:
+    def _network_input(self, batch: Batch, derive: bool = False) -> SparseTensor:
         """The batch's input tensor, its manager holding every kernel map, downsampling, union and
-        BEV projection the last forward built, in that order (``CoordinateManager.build_plan``):
-        on CUDA the host waits for the device (sizes of new sets and pair lists) only here,
-        before the first conv, and the forward's convs are queued without a wait. A prepared
-        batch's own (:meth:`prepare`)."""
+        BEV projection the last forward in this mode (training or not) built, in that order
+        (``CoordinateManager.build_plan``): on CUDA the host waits for the device (sizes of new
+        sets) only here, before the first conv. With ``derive`` (:meth:`prepare`, on the
+        prepare's thread and stream), also the layouts that forward's convs and its backward
+        derived from the maps (pair counts, whose read-back waits for the device, row orders,
+        inverted tables), none of them left to the step; else the convs derive them on first use
+        (in the step, after the maps: its waits are then short, and the tables are not held
+        through the forward). A prepared batch's own input (:meth:`prepare`)."""
         x = batch.network_input
         if x is None:
             x = batch.sparse_tensor()
             if BUILD_MAPS_FIRST:
-                x.manager.build_plan(self._coord_plan)
-        self._coord_plan = x.manager.plan  # this forward's, completed by what it builds itself
+                x.manager.build_plan(self._coord_plans[self.training], derive)
+        # this forward's, completed by what it and its backward build and derive themselves
+        self._coord_plans[self.training] = x.manager.plan
         return x
 
     def _run(self, batch: Batch):
