@@ -506,6 +506,28 @@ def test_predict_builds_coordinate_structures_from_last_forward(scene, monkeypat
     assert all(torch.equal(a, b) for a, b in zip(*grads))
 
 
+def test_the_network_on_a_prepared_batch_waits_for_nothing(scene, device, no_device_waits):
+    """Once a training step has recorded the plan, the network's forward and backward (backbone,
+    neck, detection head; fp16 on CUDA) on a prepared batch neither wait for the device nor
+    derive a layout from the maps: ``prepare`` derived them."""
+    model = _tiny().to(device).train()
+
+    def step(batch):
+        with torch.autocast(device.type, torch.float16, enabled=device.type == "cuda"):
+            levels = model.neck(model.backbone(model._network_input(batch)))
+            loss = sum((t.float() ** 2).mean() for level in levels for t in model.det_head(level))
+        loss.backward()
+
+    step(model.prepare([scene]))  # records the training plan
+    batch = model.prepare([scene])
+    manager = batch.network_input.manager
+    planned = len(manager.plan)
+    assert any(name[0] == "derive" for name, _ in manager.plan)
+    with no_device_waits():
+        step(batch)
+    assert len(manager.plan) == planned
+
+
 def test_a_prepared_batch_trains_as_its_scenes(scene):
     """``prepare`` collates and builds the kernel maps once, and the layouts the convs of the
     last training step derived from them; the step on the prepared batch builds and derives
