@@ -228,7 +228,8 @@ def main(argv=None):
                         "(gather_gemm 64 output channels, weight_grad fewer rows a chunk); 0: the "
                         "widest blocks always (kernels.sparse.mma_conv.MIN_BLOCKS_PER_SM)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
-                   help="after the timings, profile N predicts, forwards and training steps (surrogate loss) "
+                   help="after the timings, profile N predicts, forwards and training steps (surrogate loss; "
+                        "ours also with the TUN3D losses) "
                         "of ours and of the peer with the torch profiler: top ops, device vs wall "
                         "time, the host time and (CUDA) the device time of the kernels launched "
                         "in each conv (ours by layout, map size and channels, the peer's by rows "
@@ -258,8 +259,8 @@ def main(argv=None):
                     "its kernel maps in the step, the same work, and with every map and map "
                     "table the step uses built already)",
         "--syncs": "CUDA: after the timings, list the lines of one predict, forward and training "
-                   "step of ours that make the host wait for the device (torch's sync debug "
-                   "mode), with their counts",
+                   "step of ours (surrogate loss, and TUN3D losses) that make the host wait for "
+                   "the device (torch's sync debug mode), with their counts",
     }
     for flag, text in switches.items():
         p.add_argument(flag, action="store_true", help=text)
@@ -407,7 +408,8 @@ def main(argv=None):
                                         ahead_repeats),
                      None if peer is None else prepared_ahead_ms(collate_batch, peer_step, scenes,
                                                                  device, ahead_repeats)))
-        profiled.append(("train step (ours)", lambda: ours_step(False), True))
+        profiled += [("train step (ours)", lambda: ours_step(False), True),
+                     ("train step with TUN3D losses (ours)", lambda: ours_step(True), True)]
         if peer is not None:
             profiled.append(("train step (spconv)", peer_step, True))
         if args.host_profile:

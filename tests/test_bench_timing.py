@@ -296,6 +296,7 @@ def test_model_speed_profile_names_each_conv_and_map_builder(capsys):
           "--repeats", "1", "--profile", "1"])
     out = capsys.readouterr().out
     assert "torch profiler, 1 x predict (ours):" in out
+    assert "torch profiler, 1 x train step with TUN3D losses (ours):" in out
     spans = [line for line in out.splitlines()
              if line.startswith(("conv ", "maps ", "collate", "network", "decode "))]
     names = {line.split(":")[0] for line in spans}
