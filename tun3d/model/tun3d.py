@@ -121,8 +121,8 @@ class TUN3D(nn.Module):
     def _network_input(self, batch: Batch, derive: bool = False) -> SparseTensor:
         """The batch's input tensor, its manager holding every kernel map, downsampling, union and
         BEV projection the last forward in this mode (training or not) built, in that order
-        (``CoordinateManager.build_plan``): on CUDA the host waits for the device (sizes of new
-        sets) only here, before the first conv. With ``derive`` (:meth:`prepare`, on the
+        (``CoordinateManager.build_plan``): on CUDA the host waits for the device for the sizes
+        of new sets only here, before the first conv. With ``derive`` (:meth:`prepare`, on the
         prepare's thread and stream), also the layouts that forward's convs and its backward
         derived from the maps (pair counts, whose read-back waits for the device, row orders,
         inverted tables), none of them left to the step; else the convs derive them on first use
