@@ -4,6 +4,7 @@ import tempfile
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 # Warp's kernel cache must be writable; tests keep it in one place per machine so CI compiles once.
 os.environ.setdefault("WARP_CACHE_PATH", os.path.join(tempfile.gettempdir(), "tun3d-warp-cache"))
@@ -26,14 +27,39 @@ def device(request):
     return torch.device(request.param)
 
 
+# ops that on CUDA make the host wait for the device: a value read (``item``, ``bool``, ``int``), or
+# an output whose size depends on the data
+_WAITING_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "_unique2", "unique_dim",
+                "unique_consecutive", "bincount"}
+
+
+class _RaiseOnWaitingOps(TorchDispatchMode):
+    """On CPU, raises at each torch op that would wait for the device on CUDA (``_WAITING_OPS``, a
+    boolean-mask index, ``repeat_interleave`` without ``output_size``). Host-to-device copies of
+    pageable memory, which also wait, have no CPU counterpart: the CUDA run catches those."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = func.overloadpacket.__name__
+        bool_index = name in ("index", "index_put", "index_put_") and any(
+            isinstance(t, torch.Tensor) and t.dtype == torch.bool for t in args[1] if t is not None)
+        unsized = name == "repeat_interleave" and kwargs.get("output_size") is None and (
+            isinstance(args[0], torch.Tensor) and (len(args) == 1 or isinstance(args[1], torch.Tensor)))
+        if name in _WAITING_OPS or bool_index or unsized:
+            raise RuntimeError(f"{func} would wait for the device on CUDA")
+        return func(*args, **kwargs)
+
+
 @pytest.fixture
 def no_device_waits(device):
-    """A context manager factory: on CUDA, a wait of the host for the device inside the block
-    raises (torch's sync debug mode); on CPU the block runs as it is."""
+    """A context manager factory: a wait of the host for the device inside the block raises. On
+    CUDA torch's sync debug mode catches it; on CPU the ops that would wait on CUDA raise
+    (:class:`_RaiseOnWaitingOps`)."""
     @contextlib.contextmanager
     def guard():
         if device.type != "cuda":
-            yield
+            with _RaiseOnWaitingOps():
+                yield
             return
         torch.cuda.set_sync_debug_mode("error")
         try:

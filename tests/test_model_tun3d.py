@@ -177,6 +177,54 @@ def test_batched_losses_equal_per_scene_reference():
     assert got["bbox_loss"] > 0 and got["layout_loss"] > 0
     for key, value in want.items():
         torch.testing.assert_close(got[key], value.float(), rtol=1e-5, atol=1e-6, msg=key)
+    # the background's masked terms give no gradient: the gradients of the positives' terms alone
+    grads = [torch.autograd.grad(sum(losses[k] for k in want), model.parameters(), allow_unused=True)
+             for losses in (got, _per_scene_losses(model, batch))]
+    assert sum(g is not None for g in grads[0]) > 20
+    for name, a, b in zip(dict(model.named_parameters()), *grads):
+        if a is None or b is None:
+            assert a is None and b is None, name
+            continue
+        torch.testing.assert_close(a, b.float(), rtol=1e-4, atol=1e-7, msg=name)
+
+
+@pytest.mark.parametrize("wall_param", ["bev", "2x3d_height", "4x3d", "pq"])
+def test_background_regression_outputs_reach_neither_losses_nor_gradients(scene, wall_param,
+                                                                          monkeypatch):
+    """The regression terms run over every location, the background's against stand-in targets
+    (a unit box; an all-zero wall quad, whose "pq" normal is undefined) and masked out: raw box and
+    wall outputs of 1e4 at the background rows (exp() overflows there) leave the losses and every
+    gradient bit for bit as they were."""
+    import tun3d.model.tun3d as module
+    model = _tiny(wall_param=wall_param)
+    assigned = {}
+    for name in ("assign_boxes", "assign_walls"):
+        def capture(*args, real=getattr(module, name), name=name, **kwargs):
+            assigned[name] = real(*args, **kwargs)
+            return assigned[name]
+        monkeypatch.setattr(module, name, capture)
+    run = model._run
+
+    def background_outputs_large(batch):
+        det, (wall_loc, wall_batch, wall_cls, wall_reg) = run(batch)
+        box_bg = (assigned["assign_boxes"] < 0).split([len(level[2]) for level in det])
+        det = [(loc, b, reg + 1e4 * bg[:, None], cls) for (loc, b, reg, cls), bg in zip(det, box_bg)]
+        wall_reg = wall_reg + 1e4 * (assigned["assign_walls"] < 0)[:, None]
+        return det, (wall_loc, wall_batch, wall_cls, wall_reg)
+
+    batch = collate([scene], model.config.voxel_size)
+    results = []
+    for large in (False, True):
+        if large:
+            monkeypatch.setattr(model, "_run", background_outputs_large)
+        model.zero_grad(set_to_none=True)
+        losses = model(batch)
+        losses["loss"].backward()
+        results.append((losses, [p.grad for p in model.parameters()]))
+    (clean, clean_grads), (large, large_grads) = results
+    assert (assigned["assign_boxes"] < 0).any() and (assigned["assign_walls"] < 0).any()
+    assert all(torch.isfinite(v) and torch.equal(v, large[k]) for k, v in clean.items())
+    assert all(torch.equal(a, b) for a, b in zip(clean_grads, large_grads) if a is not None)
 
 
 def test_scene_without_objects_or_walls(scene):
@@ -526,6 +574,36 @@ def test_the_network_on_a_prepared_batch_waits_for_nothing(scene, device, no_dev
     with no_device_waits():
         step(batch)
     assert len(manager.plan) == planned
+
+
+def test_a_training_step_on_a_prepared_batch_waits_for_nothing(scene, device, no_device_waits):
+    """The TUN3D losses' step on a prepared batch (network, assignment, losses, their reduction,
+    backward; fp16 on CUDA) never waits for the device: the positives are masked, not selected,
+    and the normalisers stay on the device (the training loop reads a step's values once, after
+    queueing the next)."""
+    model = _tiny().to(device).train()
+
+    def step(batch):
+        with torch.autocast(device.type, torch.float16, enabled=device.type == "cuda"):
+            losses = model(batch)
+        losses["loss"].backward()
+        return losses
+
+    step(model.prepare([scene]))  # records the training plan
+    batch = model.prepare([scene, scene])
+    with no_device_waits():
+        losses = step(batch)
+    assert losses["bbox_loss"] > 0 and losses["layout_loss"] > 0
+
+
+def test_a_batch_without_label_bounds_checks_its_labels_on_the_device(scene):
+    """A ``Batch`` made without ``collate`` (no host label bounds) still has its labels checked."""
+    import dataclasses
+    model = _tiny()
+    batch = collate([dict(scene, labels=scene["labels"] + 100)], model.config.voxel_size)
+    assert batch.label_bounds[0][0] >= 100
+    with pytest.raises(ValueError, match="labels outside"):
+        model(dataclasses.replace(batch, label_bounds=None))
 
 
 def test_a_prepared_batch_trains_as_its_scenes(scene):

@@ -1,6 +1,7 @@
 """kernels.sparse against dense torch references (conv3d / conv_transpose3d / max_pool3d on a
 small grid holding the sparse voxels of several batch items), python-set / dict / numpy
 references for coordinates, union-add and BEV, and gradcheck in float64."""
+import contextlib
 import io
 import itertools
 
@@ -660,7 +661,8 @@ def test_pair_counts_read_back_for_all_maps_of_a_manager_at_once(device, no_devi
             continue
         direct = [int((m.padded[:, k] < m.n_partner).sum()) for k in range(m.volume)]
         assert list(m.counts) == direct
-        with no_device_waits():
+        # (on CPU the pair list takes torch's nonzero: there is no wait to save)
+        with no_device_waits() if device.type == "cuda" else contextlib.nullcontext():
             in_idx, out_idx, counts = m.pairs
             table = m.out_table
         expect = list(direct)

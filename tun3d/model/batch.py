@@ -24,6 +24,8 @@ class Batch:
     scenes: the B input dicts (for names, dataset and classes);
     coord_bounds: ``(lo, hi)``, the smallest / largest value of each coords column (python ints,
     from the voxelization), or None if unknown;
+    label_bounds: per scene ``(smallest, largest)`` label (python ints; None for a scene without
+    labels), from the host labels, or None if unknown (see :func:`label_bounds`);
     network_input: the input tensor with its kernel maps built (``TUN3D.prepare``), or None.
     """
     coords: torch.Tensor
@@ -35,6 +37,7 @@ class Batch:
     scenes: list
     voxel_size: float
     coord_bounds: tuple | None = None
+    label_bounds: list | None = None
     network_input: SparseTensor | None = None
 
     def __len__(self):
@@ -50,6 +53,14 @@ class Batch:
         if self.coord_bounds is None:
             return SparseTensor(self.feats, self.coords)
         return SparseTensor.from_unique(self.feats, self.coords, *self.coord_bounds)
+
+
+def label_bounds(labels: list) -> list:
+    """Per scene ``(smallest, largest)`` of int [G_b] labels as python ints, None for a scene
+    without labels (one read-back for device tensors, none on the host)."""
+    extremes = iter(torch.stack([torch.stack(torch.aminmax(t)) for t in labels if t.numel()]).tolist()
+                    if any(t.numel() for t in labels) else ())
+    return [tuple(next(extremes)) if t.numel() else None for t in labels]
 
 
 def _host_tensor(value, dtype, shape_tail):
@@ -74,6 +85,12 @@ def to_device(parts: list, dtype: torch.dtype, device: torch.device) -> torch.Te
     if staged:
         out.copy_(fill, non_blocking=True)
     return out
+
+
+def small_to_device(values: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A small host array as a tensor on ``device``, with no wait for the device (:func:`to_device`)."""
+    tensor = torch.from_numpy(np.ascontiguousarray(values))
+    return to_device([tensor], tensor.dtype, torch.device(device))
 
 
 def _each_to_device(parts: list, device: torch.device) -> list:
@@ -132,6 +149,7 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
         walls.append(_host_tensor(scene.get("walls"), torch.float32, (4, 3)))
         if boxes[-1].shape[0] != labels[-1].shape[0]:
             raise ValueError(f"scene {b}: {boxes[-1].shape[0]} boxes but {labels[-1].shape[0]} labels")
+    bounds_of_labels = label_bounds(labels)
     points_all = to_device(clouds, torch.float32, device)
     xyz = points_all[:, :3].contiguous()
     rgb = (points_all[:, 3:6] - color_mean) / 255.0
@@ -144,4 +162,4 @@ def collate(scenes, voxel_size: float, color_mean: float = 0.0, reduce: str = "f
     # after the voxelization: the centres' read-back then waits for little more than its own
     walls = _each_to_device(_oriented(walls, points), device)
     return Batch(coords, feats, points, boxes, labels, walls, list(scenes), float(voxel_size),
-                 bounds)
+                 bounds, bounds_of_labels)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from kernels.sparse import SparseTensor, fold_batchnorm
-from tun3d.model.batch import to_device
+from tun3d.model.batch import small_to_device
 
 __all__ = ["DetectionHead", "LayoutHead", "quantile_levels", "PRIOR_BIAS"]
 
@@ -23,12 +23,6 @@ def quantile_levels(n: int) -> torch.Tensor:
     if n:
         q[0], q[-1] = 0.005, 0.995
     return q
-
-
-def _on(device: torch.device, values: np.ndarray) -> torch.Tensor:
-    """A small host array on ``device``, with no wait for the device (:func:`to_device`)."""
-    tensor = torch.from_numpy(values)
-    return to_device([tensor], tensor.dtype, device)
 
 
 class DetectionHead(nn.Module):
@@ -132,13 +126,14 @@ class LayoutHead(nn.Module):
         values, order = torch.sort(z)
         if len(points) > 1:  # group the sorted values by scene, each scene's kept in z order
             scene = torch.repeat_interleave(torch.arange(len(sizes), device=z.device),
-                                            _on(z.device, sizes), output_size=z.shape[0])
+                                            small_to_device(sizes, z.device), output_size=z.shape[0])
             values = values[torch.sort(scene[order], stable=True).indices]
         ranks = self._levels_host[None, :] * (sizes[:, None] - 1).astype(np.float32)  # [B, Q] float32
         below = ranks.astype(np.int64)
         starts = (np.cumsum(sizes) - sizes)[:, None]
-        index = _on(z.device, np.concatenate([below + starts, np.ceil(ranks).astype(np.int64) + starts]))
-        weights = _on(z.device, ranks - below.astype(np.float32))
+        index = small_to_device(np.concatenate([below + starts, np.ceil(ranks).astype(np.int64) + starts]),
+                                z.device)
+        weights = small_to_device(ranks - below.astype(np.float32), z.device)
         below_above = values[index]
         return torch.lerp(below_above[: len(sizes)], below_above[len(sizes):], weights)
 

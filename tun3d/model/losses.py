@@ -34,7 +34,7 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
     """
     n_cls = logits.shape[1]
     logits = logits.float()
-    onehot = F.one_hot(targets.long(), n_cls + 1)[:, :n_cls].to(logits.dtype)
+    onehot = (targets.long()[:, None] == torch.arange(n_cls, device=logits.device)).to(logits.dtype)
     p = logits.sigmoid()
     p_t = p * onehot + (1 - p) * (1 - onehot)
     alpha_t = alpha * onehot + (1 - alpha) * (1 - onehot)
@@ -79,19 +79,20 @@ class LossSums:
         self.layout_cls, self.layout_pos, self.layout_reg = layout_cls, layout_pos, layout_reg
 
 
-def _global_counts(counts: torch.Tensor) -> list:
-    """Positive counts (float64 [n]) as the batch normalisers, read back once: under DDP, summed
-    over all ranks and divided by the world size, so that DDP's averaging of gradients normalises
-    by the global count (the result equals one process with the whole batch); the local counts
+def _global_counts(counts: torch.Tensor) -> torch.Tensor:
+    """Positive counts (float32 [n], on the device) as the batch normalisers: under DDP summed over
+    all ranks and divided by the world size, so that DDP's averaging of gradients normalises by
+    the global count (the result equals one process with the whole batch); the local counts
     otherwise."""
     if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
         dist.all_reduce(counts)
         counts = counts / dist.get_world_size()
-    return counts.tolist()
+    return counts
 
 
 def reduce_losses(sums: LossSums, anchor: torch.Tensor) -> dict:
-    """Batch normalisation of the loss sums (see the module docstring).
+    """Batch normalisation of the loss sums (see the module docstring), on the device: nothing is
+    read back.
 
     ``anchor`` is any scalar of the graph (e.g. the sum of the outputs) used to make zeros that keep
     the graph. Returns ``{"cls_bbox_loss", "bbox_loss", "cls_layout_loss", "layout_loss", "loss"}``,
@@ -100,14 +101,15 @@ def reduce_losses(sums: LossSums, anchor: torch.Tensor) -> dict:
     """
     anchor = anchor.float()
     zero = anchor * 0.0
-    counts = torch.stack([torch.as_tensor(c, dtype=torch.float64, device=anchor.device)
-                          for c in (sums.det_pos, sums.layout_pos)])
-    det_pos, layout_pos = _global_counts(counts)
+    counts = _global_counts(torch.stack([torch.as_tensor(c, device=anchor.device).float()
+                                         for c in (sums.det_pos, sums.layout_pos)]))
+    focal_norm = counts.clamp(min=1.0)                                 # max(#positives, 1)
+    reg_norm = torch.where(counts > 0, counts, torch.ones_like(counts))  # a sum of no terms is 0
     out = {
-        "cls_bbox_loss": zero + sums.det_cls / max(det_pos, 1.0),
-        "bbox_loss": zero + sums.det_reg / det_pos if det_pos > 0 else zero,
-        "cls_layout_loss": zero + sums.layout_cls / max(layout_pos, 1.0),
-        "layout_loss": zero + sums.layout_reg / layout_pos if layout_pos > 0 else zero,
+        "cls_bbox_loss": zero + sums.det_cls / focal_norm[0],
+        "bbox_loss": zero + sums.det_reg / reg_norm[0],
+        "cls_layout_loss": zero + sums.layout_cls / focal_norm[1],
+        "layout_loss": zero + sums.layout_reg / reg_norm[1],
     }
     out["loss"] = sum(out.values())
     return out

@@ -7,12 +7,13 @@ import math
 import numpy as np
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 from kernels.sparse import SparseTensor
 
 from .assign import assign_boxes, assign_walls
 from .backbone import MinkResNet
-from .batch import Batch, collate
+from .batch import Batch, collate, label_bounds
 from .boxes import decode_boxes
 from .configs import ModelConfig, get_config
 from .heads import DetectionHead, LayoutHead
@@ -29,6 +30,14 @@ _LAYOUT_LEVEL = 1
 # build the last forward's coordinate structures before the first conv (TUN3D._network_input);
 # False: each when a conv first asks for it (for side-by-side timings, bench.model_speed --no-plan)
 BUILD_MAPS_FIRST = True
+
+
+def _masked(keep: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``values`` [N,...] where ``keep`` (bool [N]), else 0: a selection of rows that keeps the
+    shape (no wait for the size of a boolean selection). Its gradient is exactly 0 outside
+    ``keep``, so non-finite terms of the rows left out (the background's) reach neither the loss
+    nor the gradients when both the inputs and the outputs of a term are masked."""
+    return torch.where(keep.view(-1, *([1] * (values.dim() - 1))), values, 0.0)
 
 
 def _scene_rows(batch_index: torch.Tensor, b: int, n_scenes: int):
@@ -193,8 +202,9 @@ class TUN3D(nn.Module):
     def forward(self, batch) -> dict:
         """Training losses of a batch (see the class docstring and ``tun3d.model.losses``).
 
-        The whole batch is assigned and reduced at once (no per-scene loop); the host waits on
-        the device only for the sizes of the positive sets and the normalisers."""
+        The whole batch is assigned and reduced at once (no per-scene loop) and, on a prepared
+        batch (:meth:`prepare`), without a wait for the device: every location's terms are
+        computed, the background's masked out, and the normalisers stay on the device."""
         batch = self._batch(batch)
         det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
         device = wall_cls.device
@@ -216,34 +226,38 @@ class TUN3D(nn.Module):
         targets = torch.cat([c[labels.long()] for c, labels in zip(columns, batch.labels)]
                             + [columns[0].new_full((1,), n_classes)])
         focal = sigmoid_focal_loss(cls, targets[assigned]) * in_dataset[scene]
-        boxes = torch.cat(batch.boxes).to(device)
-        diou = diou_loss(decode_boxes(loc[pos], reg[pos].float()), boxes[assigned[pos]])
+        # the regression terms of every location, the background's masked out (its target the
+        # appended unit box): no set of positives whose size the host would wait for
+        boxes = F.pad(torch.cat(batch.boxes).to(device), (0, 0, 0, 1), value=1.0)
+        pred = decode_boxes(loc, _masked(pos, reg.float()))
+        diou = _masked(pos, diou_loss(pred, boxes[assigned]))
 
-        walls = torch.cat(batch.walls).to(device)
         w_assigned = assign_walls(wall_loc, wall_batch, batch.walls, self.config.layout_k)
         w_pos = w_assigned >= 0
         # the wall focal loss counts only scenes with wall positives (the reference's rule)
-        has_walls = torch.bincount(wall_batch[w_pos].long(), minlength=len(specs)) > 0
+        has_walls = torch.zeros(len(specs), device=device).index_add_(0, wall_batch, w_pos.float()) > 0
         w_focal = sigmoid_focal_loss(wall_cls, (~w_pos).long()).sum(1)
-        target = self.wall_param.encode(walls[w_assigned[w_pos]], wall_loc[w_pos])
-        w_l1 = wall_l1_loss(self.wall_param.activate(wall_reg[w_pos].float()), target)
+        walls = F.pad(torch.cat(batch.walls).to(device), (0, 0, 0, 0, 0, 1))
+        target = self.wall_param.encode(walls[w_assigned], wall_loc)
+        w_l1 = _masked(w_pos, wall_l1_loss(self.wall_param.activate(_masked(w_pos, wall_reg.float())),
+                                           target))
         sums = LossSums(
             det_cls=(focal.sum(1) * det_w[scene]).sum(), det_pos=pos.sum(),
-            det_reg=(diou * det_w[scene[pos]]).sum(),
-            layout_cls=(w_focal * (layout_w * has_walls)[wall_batch.long()]).sum(),
-            layout_pos=w_pos.sum(), layout_reg=(w_l1 * layout_w[wall_batch[w_pos].long()]).sum())
+            det_reg=(diou * det_w[scene]).sum(),
+            layout_cls=(w_focal * (layout_w * has_walls)[wall_batch]).sum(),
+            layout_pos=w_pos.sum(), layout_reg=(w_l1 * layout_w[wall_batch]).sum())
         anchor = sum(t.sum() for _, _, r, c in det for t in (r, c)) + wall_cls.sum() + wall_reg.sum()
         return reduce_losses(sums, anchor)
 
     @staticmethod
     def _check_labels(batch: Batch, columns: list) -> None:
         """Raise ValueError naming the first scene with a label outside its dataset's classes
-        (one host read-back for the whole batch)."""
-        bad = [(labels < 0) | (labels >= len(cols)) for labels, cols in zip(batch.labels, columns)]
-        if not bad or not bool(torch.cat(bad).any()):
-            return
-        b = next(b for b, m in enumerate(bad) if bool(m.any()))
-        raise ValueError(f"scene {batch.scenes[b].get('name', b)}: labels outside 0..{len(columns[b]) - 1}")
+        (from the host labels' bounds that ``collate`` kept; else one read-back for the batch)."""
+        bounds = batch.label_bounds if batch.label_bounds is not None else label_bounds(batch.labels)
+        for b, (extremes, cols) in enumerate(zip(bounds, columns)):
+            if extremes is not None and (extremes[0] < 0 or extremes[1] >= len(cols)):
+                raise ValueError(f"scene {batch.scenes[b].get('name', b)}: labels outside "
+                                 f"0..{len(cols) - 1}")
 
     # ---- inference -------------------------------------------------------------------------
     @torch.no_grad()
