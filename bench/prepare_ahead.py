@@ -5,7 +5,7 @@ their own batch: what ``training.run.prepared_batches`` saves a step.
                                   [--rounds 2] [--switch-intervals S ...]
 
 Both run ``training.run.train_step`` (TUN3D losses, bf16 autocast on CUDA, gradients clipped,
-fused AdamW, one read-back per step) over the same ``--steps`` batches of generated scenes held on
+fused AdamW, each step's values read back once the next is queued) over the same ``--steps`` batches of generated scenes held on
 the host (as the loader hands them over): "in the step" collates and builds the kernel maps inside
 each step, "ahead" gets ``(scenes, batch)`` from ``prepared_batches``, which prepares the next
 batch (``TUN3D.prepare``) while the step runs (on CUDA on its own stream). The two alternate per
@@ -57,13 +57,22 @@ def main(argv=None) -> int:
     optimizer = build_optimizer(model.parameters(), 1e-4, 1e-4)
     use_amp = device.type == "cuda"
 
+    def steps(inputs):
+        """``train_step`` on each input, each step's values read back once the next is queued
+        (as the training loop reads them)."""
+        queued = None
+        for x in inputs:
+            values = train_step(model, optimizer, x, use_amp, 10.0)
+            if queued is not None:
+                queued.read()
+            queued = values
+        queued.read()
+
     def in_the_step():
-        for scenes in batches:
-            train_step(model, optimizer, scenes, use_amp, 10.0)
+        steps(batches)
 
     def ahead():
-        for _, batch in prepared_batches(batches, model.prepare, device):
-            train_step(model, optimizer, batch, use_amp, 10.0)
+        steps(batch for _, batch in prepared_batches(batches, model.prepare, device))
 
     def under_interval(interval):
         def run():

@@ -70,7 +70,9 @@ def timed_steps(model, optimizer, batches, use_amp) -> list:
     steps = []
     for _, batch in items:
         before, start = process_counters(), time.perf_counter()
-        train_step(model, optimizer, batch, use_amp, clip=10.0)  # ends with a read-back
+        # read back at once, so that each step's counters are its own (the loop reads a step's
+        # values once the next is queued)
+        train_step(model, optimizer, batch, use_amp, clip=10.0).read()
         wall = (time.perf_counter() - start) * 1e3
         steps.append((wall, *(b - a for a, b in zip(before, process_counters()))))
     return steps

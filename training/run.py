@@ -415,11 +415,26 @@ def prepared_batches(batches, prepare, device: torch.device):
                 done.synchronize()
 
 
-def train_step(net, optimizer, batch, use_amp: bool, clip: float) -> tuple[float, float, dict]:
+class StepValues:
+    """A training step's loss, gradient norm before clipping and loss terms, kept on the device:
+    :meth:`read` brings them to the host in one copy, which waits for the step to finish."""
+
+    def __init__(self, total: torch.Tensor, grad_norm: torch.Tensor, terms: dict):
+        self._names = list(terms)
+        self._values = torch.stack([t.detach().float() for t in (total, grad_norm, *terms.values())])
+
+    def read(self) -> tuple[float, float, dict]:
+        """(loss, gradient norm, {term: value}) as python floats."""
+        loss, grad_norm, *terms = self._values.tolist()
+        return loss, grad_norm, dict(zip(self._names, terms))
+
+
+def train_step(net, optimizer, batch, use_amp: bool, clip: float) -> StepValues:
     """One optimizer step on a batch (scene dicts or a ``Batch``, e.g. from
     :func:`prepared_batches`; bf16 autocast when ``use_amp``, gradients clipped to L2 norm
-    ``clip``); returns the loss, the gradient norm before clipping and the loss terms, read back
-    together once (each read-back stalls the host until the device is idle)."""
+    ``clip``); returns its values unread (:class:`StepValues`): the training loop reads them once
+    it has queued the next step, so that the host queues that step while the device finishes this
+    one (a read-back stalls the host until the device is idle)."""
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
         losses = net(batch)
     total = losses["loss"]
@@ -428,10 +443,7 @@ def train_step(net, optimizer, batch, use_amp: bool, clip: float) -> tuple[float
     params = [p for group in optimizer.param_groups for p in group["params"]]
     grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
     optimizer.step()
-    names = [k for k in losses if k != "loss"]
-    loss, grad_norm, *terms = torch.stack([t.detach().float() for t in (
-        total, grad_norm, *(losses[k] for k in names))]).tolist()
-    return loss, grad_norm, dict(zip(names, terms))
+    return StepValues(total, grad_norm, {k: v for k, v in losses.items() if k != "loss"})
 
 
 def main(argv=None):
@@ -515,27 +527,40 @@ def main(argv=None):
                    else ((scenes, prepare(scenes)) for scenes in loader))
         bar = tqdm(batches, total=len(loader), desc=f"epoch {epoch + 1}/{args.epochs}",
                    disable=not ddp.main, dynamic_ncols=True, file=sys.stdout)
-        step_end = time.time()
-        for scenes, batch in bar:
-            tick = time.time()
-            data_s = tick - step_end  # waiting for the loader and the batch's prepare
-            loss, grad_norm, values = exit_on_out_of_memory(
-                lambda: train_step(net, optimizer, batch, use_amp, args.clip), scenes, step, args,
-                ahead)
+        step_end = last_read = time.time()
+        queued = None  # (step, scenes, StepValues, data_s) of the step before, read after the next
+
+        def report(at, scenes, step_values, data_s):
+            """Read back a queued step's values (its loss checked) and log them; ``step_s`` is the
+            time since the step before was read: one step's share of the loop."""
+            nonlocal count, last_read
+            loss, grad_norm, values = step_values.read()
             if not math.isfinite(loss):
                 names = ", ".join(s["name"] for s in scenes)
-                sys.exit(f"error: non-finite loss {loss} at step {step + 1} (scenes {names})")
-            step += 1
+                sys.exit(f"error: non-finite loss {loss} at step {at} (scenes {names})")
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
-            step_end = time.time()
+            now = time.time()
+            step_s, last_read = now - last_read, now
             bar.set_postfix({k.replace("loss_", ""): f"{v:.3f}" for k, v in values.items()}
-                            | {"scenes/s": f"{len(scenes) * ddp.world / (step_end - tick):.1f}",
+                            | {"scenes/s": f"{len(scenes) * ddp.world / step_s:.1f}",
                                "data ms": f"{1e3 * data_s:.0f}"})
-            log.write({"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
+            log.write({"step": at, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
                        "loss": loss, "grad_norm": grad_norm, **values,
-                       "data_s": data_s, "step_s": step_end - tick})
+                       "data_s": data_s, "step_s": step_s})
+
+        for scenes, batch in bar:
+            tick = time.time()
+            data_s = tick - step_end  # waiting for the loader and the batch's prepare
+            step_values = exit_on_out_of_memory(
+                lambda: train_step(net, optimizer, batch, use_amp, args.clip), scenes, step, args,
+                ahead)
+            step += 1
+            if queued is not None:  # the step before, read now that this one is queued
+                report(*queued)
+            queued = (step, scenes, step_values, data_s)
+            step_end = time.time()
             if args.max_steps and step >= args.max_steps:
                 stop = True
             minutes = (time.time() - started) / 60
@@ -543,6 +568,8 @@ def main(argv=None):
                            or bool(args.fit_minutes and spent + minutes > args.fit_minutes))
             if stop:
                 break
+        if queued is not None:
+            report(*queued)
         batches.close()  # after a break: the next batch's prepare finishes before validation runs
         completed = count == len(loader)
         if completed:
