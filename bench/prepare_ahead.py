@@ -5,13 +5,13 @@ their own batch: what ``training.run.prepared_batches`` saves a step.
                                   [--rounds 2] [--switch-intervals S ...]
 
 Both run ``training.run.train_step`` (TUN3D losses, bf16 autocast on CUDA, gradients clipped,
-fused AdamW, each step's values read back once the next is queued) over the same ``--steps`` batches of generated scenes held on
-the host (as the loader hands them over): "in the step" collates and builds the kernel maps inside
-each step, "ahead" gets ``(scenes, batch)`` from ``prepared_batches``, which prepares the next
-batch (``TUN3D.prepare``) while the step runs (on CUDA on its own stream). The two alternate per
-round after one warm-up pass each; reported are the median and p90 ms per step (the wall time of the
-pass over the batches divided by the steps, per pass), on CUDA the peak memory of the warm-up
-pass, and the ratio.
+fused AdamW, each step's values read back once the next is queued) over the same ``--steps``
+batches of generated scenes held on the host (as the loader hands them over): "in the step"
+collates and builds the kernel maps inside each step, "ahead" gets ``(scenes, batch)`` from
+``prepared_batches``, which prepares the next batch (``TUN3D.prepare``) while the step runs (on
+CUDA on its own stream). The two alternate per round after one warm-up pass each; reported are
+the median and p90 ms per step (the wall time of the pass over the batches divided by the steps,
+per pass), on CUDA the peak memory of the warm-up pass, and the ratio.
 """
 from __future__ import annotations
 
