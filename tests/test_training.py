@@ -288,6 +288,34 @@ def test_non_finite_loss_names_the_step_and_scenes(tmp_path, monkeypatch):
                                                                               "synthetic000001"]
 
 
+def test_a_step_is_read_back_once_the_next_is_queued(tmp_path, monkeypatch):
+    """The loop reads a step's values (the host's one wait for the device) after queueing the next
+    step, and the epoch's last step's at the epoch's end; the log keeps each step's own values."""
+    events, train_step = [], run.train_step
+
+    def logged_step(*args, **kwargs):
+        values = train_step(*args, **kwargs)
+        n = sum(e[0] == "step" for e in events) + 1
+        events.append(("step", n))
+        read = values.read
+
+        def logged_read():
+            events.append(("read", n))
+            loss, grad_norm, terms = read()
+            events.append(("loss", n, loss))
+            return loss, grad_norm, terms
+        values.read = logged_read
+        return values
+
+    monkeypatch.setattr(run, "train_step", logged_step)
+    out = str(tmp_path / "run")
+    run.main(TINY + ["--out", out, "--repeat", "3", "--max-steps", "3"])  # one epoch
+    assert [e[:2] for e in events if e[0] != "loss"] == [
+        ("step", 1), ("step", 2), ("read", 1), ("step", 3), ("read", 2), ("read", 3)]
+    logged = [r for r in _log(out) if "loss" in r]
+    assert [(r["step"], r["loss"]) for r in logged] == [e[1:] for e in events if e[0] == "loss"]
+
+
 @pytest.mark.parametrize("args, phrase", [
     (["--batch-size", "0"], "--batch-size must be >= 1, got 0"),
     (["--workers", "-1"], "--workers must be >= 0"),

@@ -8,11 +8,12 @@ Defaults follow the authors' recipe: AdamW lr 1e-3, weight decay 1e-4, 12 epochs
 Every epoch writes ``<out>/last.pt`` atomically (``--resume`` continues its schedule), logs JSONL to
 ``<out>/log.jsonl`` (one record per step: lr, loss terms, grad norm, ``data_s`` spent waiting for the
 loader and for the batch's prepare (collate and kernel maps; on a GPU made on a background thread
-during the step before unless ``--no-prepare-ahead``) and ``step_s`` for forward, backward and
-optimizer; one per epoch with the means; TensorBoard too when installed) and, every
-``--val-every`` epochs, evaluates mAP and layout F1 on the validation split. Started by
-``torchrun``, it trains with DDP (NCCL on GPU, gloo on CPU), shards the data, synchronises
-BatchNorm and lets rank 0 alone write files.
+during the step before unless ``--no-prepare-ahead``) and ``step_s``, the time between two steps'
+read-backs (a step's share of the loop: its values are read once the next step is queued, so the
+host queues a step while the device finishes the one before); one per epoch with the means;
+TensorBoard too when installed) and, every ``--val-every`` epochs, evaluates mAP and layout F1 on
+the validation split. Started by ``torchrun``, it trains with DDP (NCCL on GPU, gloo on CPU),
+shards the data, synchronises BatchNorm and lets rank 0 alone write files.
 """
 from __future__ import annotations
 
