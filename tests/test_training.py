@@ -288,6 +288,26 @@ def test_non_finite_loss_names_the_step_and_scenes(tmp_path, monkeypatch):
                                                                               "synthetic000001"]
 
 
+def test_a_training_step_on_a_prepared_batch_waits_for_nothing(device, no_device_waits):
+    """``train_step`` on a prepared batch (bf16 on CUDA: network, TUN3D losses, backward, clipping,
+    fused AdamW) never waits for the device; its values are read afterwards."""
+    from tun3d.data.synthetic.generator import generate_scene
+    scenes = [{k: v for k, v in generate_scene(seed, shape="rect", max_points=3000,
+                                               points_spacing=0.03).items()
+               if k in ("name", "points", "boxes", "labels", "walls", "classes")} for seed in (3, 4)]
+    torch.manual_seed(0)
+    model = TUN3D.from_config("synthetic_small", backbone_planes=(16, 32, 32, 32),
+                              backbone_blocks=(1, 1, 1, 1), neck_channels=32).to(device).train()
+    optimizer = run.build_optimizer(model.parameters(), 1e-4, 1e-4)
+    use_amp = device.type == "cuda"
+    run.train_step(model, optimizer, model.prepare(scenes), use_amp, 10.0).read()  # the plan
+    batch = model.prepare(scenes)
+    with no_device_waits():
+        values = run.train_step(model, optimizer, batch, use_amp, 10.0)
+    loss, grad_norm, terms = values.read()
+    assert np.isfinite(loss) and grad_norm > 0 and terms["bbox_loss"] > 0
+
+
 def test_a_step_is_read_back_once_the_next_is_queued(tmp_path, monkeypatch):
     """The loop reads a step's values (the host's one wait for the device) after queueing the next
     step, and the epoch's last step's at the epoch's end; the log keeps each step's own values."""
