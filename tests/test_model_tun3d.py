@@ -127,7 +127,7 @@ def _per_scene_losses(model, batch):
     from tun3d.model.assign import assign_nearest
     from tun3d.model.boxes import decode_boxes
     from tun3d.model.losses import diou_loss, sigmoid_focal_loss, wall_l1_loss
-    det, (wall_loc, wall_batch, wall_cls, wall_reg) = model._run(batch)
+    det, (wall_loc, wall_batch, wall_cls, wall_reg), _ = model._run(batch)
     sums = dict(cls_bbox=0.0, bbox=0.0, cls_layout=0.0, layout=0.0, det_pos=0, layout_pos=0)
     for b, sc in enumerate(batch.scenes):
         spec = model.config.dataset_of(sc)
@@ -206,11 +206,11 @@ def test_background_regression_outputs_reach_neither_losses_nor_gradients(scene,
     run = model._run
 
     def background_outputs_large(batch):
-        det, (wall_loc, wall_batch, wall_cls, wall_reg) = run(batch)
+        det, (wall_loc, wall_batch, wall_cls, wall_reg), levels = run(batch)
         box_bg = (assigned["assign_boxes"] < 0).split([len(level[2]) for level in det])
         det = [(loc, b, reg + 1e4 * bg[:, None], cls) for (loc, b, reg, cls), bg in zip(det, box_bg)]
         wall_reg = wall_reg + 1e4 * (assigned["assign_walls"] < 0)[:, None]
-        return det, (wall_loc, wall_batch, wall_cls, wall_reg)
+        return det, (wall_loc, wall_batch, wall_cls, wall_reg), levels
 
     batch = collate([scene], model.config.voxel_size)
     results = []
@@ -420,7 +420,7 @@ def _head_candidates(model, batch):
     wall scores [M], all float32."""
     from tun3d.model.boxes import decode_boxes
     with torch.no_grad():
-        det, (wall_loc, _, wall_cls, wall_reg) = model._run(batch)
+        det, (wall_loc, _, wall_cls, wall_reg), _ = model._run(batch)
     loc, reg, cls = model._scene_det(det, 0, len(batch.scenes), model.config.datasets[0].name)
     return (decode_boxes(loc.float(), reg.float()), cls.float().sigmoid(),
             model.wall_param.decode_raw(wall_reg.float(), wall_loc.float()), wall_cls.float().sigmoid()[:, 0])

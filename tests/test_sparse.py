@@ -599,6 +599,25 @@ def test_build_plan_replays_a_forward(device):
     assert other.manager.build_plan(plan) == 0 and other.manager.misses == 0
 
 
+def test_batch_counts_are_read_once_recorded_and_replayed(device, no_device_waits):
+    """A set's rows per batch item, read back once (zeros past its last item with rows, cut at
+    ``batch_size``) and recorded in the plan; a manager that builds the plan with ``derive`` has
+    them before anyone asks, so asking then waits for nothing."""
+    feats, coords = random_sparse(device, 3, seed=27)
+    keep = coords[:, 0] != B - 1  # the last item has no rows
+    x = sp.SparseTensor(feats[keep], coords[keep])
+    down = sp.Conv3d(3, 3, 3, stride=2).double().to(device)(x)
+    want = [int((down.coords[:, 0] == b).sum()) for b in range(B + 1)]
+    assert want[0] > 0 and want[-2:] == [0, 0] and down.batch_counts(B + 1) == tuple(want)
+    assert down.batch_counts(1) == tuple(want[:1])
+    assert [name for name, _ in x.manager.plan].count(("batch_counts", down.coord_key)) == 1
+    again = sp.SparseTensor(x.feats, x.coords)
+    again.manager.build_plan(x.manager.plan, derive=True)
+    with no_device_waits():
+        counts = again.manager.batch_counts(down.coord_key, B)
+    assert counts == tuple(want[:B])
+
+
 def test_a_derived_layout_is_recorded_once_and_replayed(device):
     """A map reports the first derivation of each layout to its manager's plan, and ``derive``
     builds what the property would (the same orders and tables); an unknown name is refused."""

@@ -22,7 +22,7 @@ import torch
 from ..runtime import check_same_device, check_tensor
 from . import kmap as _kmap
 from . import rows
-from .hashing import HashTable, coordinate_bounds, pack, unpack
+from .hashing import BATCH_MAX, HashTable, coordinate_bounds, pack, unpack
 
 # per device type, whether a union-add of one float dtype runs on the Warp kernel of
 # :func:`kernels.sparse.rows.add_rows` (a copy and one kernel forward, a row gather backward)
@@ -36,7 +36,7 @@ class _CoordSet:
     """One coordinate set. ``bounds``: (lo, hi) python ints with every spatial coordinate of the
     set in [lo, hi] (not necessarily tight: derived sets widen their source's), or None if
     unknown; lets a derived set skip the device read of its coordinate range."""
-    __slots__ = ("coords", "stride", "bounds", "table", "batch_size")
+    __slots__ = ("coords", "stride", "bounds", "table", "batch_size", "batch_counts")
 
     def __init__(self, coords: torch.Tensor, stride: int, bounds: tuple[int, int] | None,
                  table: HashTable | None):
@@ -45,6 +45,7 @@ class _CoordSet:
         self.bounds = bounds
         self.table = table
         self.batch_size = None
+        self.batch_counts = None
 
 
 # per kind of cache name: the manager method that builds it, and how many of its arguments
@@ -76,8 +77,9 @@ class CoordinateManager:
         self._parents: dict[tuple[int, int], torch.Tensor] = {}  # (set, its downsampling) -> rows
         self.hits = 0
         self.misses = 0
-        # (cache name, (stride, dimension) of its sets), or for a layout derived from a map
-        # (("derive", layout, the map's cache name), ())
+        # (cache name, (stride, dimension) of its sets), for a layout derived from a map
+        # (("derive", layout, the map's cache name), ()), for a set's rows per batch item
+        # (("batch_counts", set key), ((stride, dimension),))
         self.plan: list[tuple[tuple, tuple]] = []
         self._maps = weakref.WeakSet()  # every kernel map built: one group for their counts
 
@@ -121,6 +123,21 @@ class CoordinateManager:
             s.batch_size = int(s.coords[:, 0].max().item()) + 1 if s.coords.shape[0] else 0
         return s.batch_size
 
+    def batch_counts(self, key: int, batch_size: int) -> tuple[int, ...]:
+        """Rows of a set per batch item ``0..batch_size-1`` (python ints). The set's counts are
+        read back once (a wait for the device) and recorded in the plan, so that
+        ``build_plan(plan, derive=True)`` reads them where waiting costs nothing."""
+        s = self._sets[key]
+        if s.batch_counts is None:
+            item = s.coords[:, 0].long()
+            counts = torch.zeros(BATCH_MAX + 1, dtype=torch.int64, device=item.device).index_add_(
+                0, item, torch.ones_like(item)).tolist()
+            while counts and not counts[-1]:
+                counts.pop()
+            s.batch_counts = tuple(counts)
+            self.plan.append((("batch_counts", key), (self._signature(key),)))
+        return s.batch_counts[:batch_size] + (0,) * (batch_size - len(s.batch_counts))
+
     def default_key(self, dimension: int, stride: int) -> int:
         """The first coordinate set registered at this stride (the input's own downsampling
         chain), the target of a non-generative transposed conv."""
@@ -156,8 +173,9 @@ class CoordinateManager:
         forward of a network, which a later forward of it over new coordinates asks for in the
         same order; with ``derive``, also the layouts its convs derived from the maps in the
         forward and the backward (pair counts, row orders, inverted tables:
-        :meth:`KernelMap.derive`), else the convs derive them on first use. Stops at the first
-        entry whose sets this manager lacks or holds at another stride or dimension (a
+        :meth:`KernelMap.derive`) and the sets' rows per batch item it read
+        (:meth:`batch_counts`), else the forward derives and reads them on first use. Stops at
+        the first entry whose sets this manager lacks or holds at another stride or dimension (a
         different network or input); the forward builds the rest on demand, as without a plan.
         Returns how many entries were built, found or passed over."""
         for done, (name, sets) in enumerate(plan):
@@ -167,6 +185,12 @@ class CoordinateManager:
                     return done
                 if derive:
                     kernel_map.derive(name[1])
+                continue
+            if name[0] == "batch_counts":
+                if name[1] >= len(self._sets) or self._signature(name[1]) != sets[0]:
+                    return done
+                if derive:
+                    self.batch_counts(name[1], 0)
                 continue
             method, n_sets = _BUILDERS[name[0]]
             if any(key >= len(self._sets) or self._signature(key) != sig
@@ -370,6 +394,11 @@ class SparseTensor:
     @property
     def batch_size(self) -> int:
         return self.manager.batch_size(self.coord_key)
+
+    def batch_counts(self, batch_size: int) -> tuple[int, ...]:
+        """Rows per batch item ``0..batch_size-1`` (python ints; read once per coordinate set:
+        :meth:`CoordinateManager.batch_counts`)."""
+        return self.manager.batch_counts(self.coord_key, batch_size)
 
     def __len__(self) -> int:
         return self.feats.shape[0]

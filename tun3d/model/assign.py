@@ -6,9 +6,10 @@ smallest distances are found and a location is kept when its distance is strictl
 the farthest are kept, as in the reference). A location claimed by several objects goes to the one
 with the nearest centre (the lower index on ties). Unclaimed locations are background.
 
-``assign_boxes`` / ``assign_walls`` take a whole batch: every location is measured against its own
-scene's objects (laid out as [B, Gmax]), so one set of tensor ops serves all scenes with exactly the
-per-scene result (objects never reach into another scene) and the host never waits for the device.
+``assign_boxes`` / ``assign_walls`` take a whole batch: the rows of every scene are laid out as
+[B, Lmax] and the objects as [B, Gmax], so one set of tensor ops serves all scenes with exactly the
+per-scene result (objects never reach into another scene); given ``Lmax`` on the host (``width``),
+the host never waits for the device.
 """
 from __future__ import annotations
 
@@ -24,29 +25,23 @@ __all__ = ["assign_nearest", "assign_boxes", "assign_walls"]
 _INF = float("inf")
 
 
-def _nearest(dist: torch.Tensor, scene: torch.Tensor, n_scenes: int, k: int) -> torch.Tensor:
-    """The assignment rule on a batch's distances, with no wait for the device.
+def _nearest_padded(dist: torch.Tensor, n_loc: torch.Tensor, k: int) -> torch.Tensor:
+    """The assignment rule on scene-padded distances.
 
-    dist: float [L,G] squared distance of each location to the G object slots of its scene, +inf
-    for forbidden pairs and empty slots; scene: int64 [L]. The ``k+1``-th smallest distance of
-    each column is taken over the locations of the row's scene (as if each scene were alone): each
-    column sorted by distance, then stably by scene. Returns int64 [L]: the slot, or -1.
+    dist: float [B,L,G] squared distances, +inf for forbidden pairs and padding; n_loc: int [B]
+    real locations per scene (the ``k+1``-th smallest is taken over them, as if each scene were
+    alone). Returns int64 [B,L]: the scene-local centre index, or -1.
     """
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
-    n_rows, n_obj = dist.shape
+    n_scenes, n_rows, n_obj = dist.shape
     if n_rows == 0 or n_obj == 0:
-        return torch.full((n_rows,), -1, dtype=torch.int64, device=dist.device)
-    order = torch.sort(dist, dim=0, stable=True).indices                              # [L,G]
-    if n_scenes > 1:
-        order = order.gather(0, torch.sort(scene[order], dim=0, stable=True).indices)
-    counts = torch.zeros(n_scenes, dtype=torch.int64, device=dist.device).index_add_(
-        0, scene, torch.ones_like(scene))
-    starts = torch.cumsum(counts, 0) - counts
-    kth_row = (starts + (counts.clamp(max=k + 1) - 1).clamp(min=0)).clamp(max=n_rows - 1)  # [B]
-    kth = dist.gather(0, order[kth_row])                                                # [B,G]
-    dist = torch.where(dist < kth[scene], dist, torch.full_like(dist, _INF))
-    best, index = dist.min(dim=1)
+        return torch.full((n_scenes, n_rows), -1, dtype=torch.int64, device=dist.device)
+    smallest = torch.topk(dist, min(k + 1, n_rows), dim=1, largest=False).values   # [B,m,G] ascending
+    which = (n_loc.clamp(max=k + 1) - 1).clamp(min=0).to(torch.int64)
+    kth = smallest.gather(1, which[:, None, None].expand(n_scenes, 1, n_obj))       # [B,1,G]
+    dist = torch.where(dist < kth, dist, torch.full_like(dist, _INF))
+    best, index = dist.min(dim=2)
     return torch.where(torch.isfinite(best), index, torch.full_like(index, -1))
 
 
@@ -70,30 +65,62 @@ def assign_nearest(locations: torch.Tensor, centres: torch.Tensor, k: int,
         if allowed.shape != dist.shape:
             raise ValueError(f"allowed must have shape {tuple(dist.shape)}, got {tuple(allowed.shape)}")
         dist = torch.where(allowed, dist, torch.full_like(dist, _INF))
-    scene = torch.zeros(locations.shape[0], dtype=torch.int64, device=locations.device)
-    return _nearest(dist, scene, 1, k)
+    n_loc = torch.full((1,), locations.shape[0], device=locations.device)
+    return _nearest_padded(dist[None], n_loc, k)[0]
 
 
-def _assign_batch(locations, scene, centres: list, k: int, loc_groups=None, centre_groups=None):
+class _SceneRows:
+    """Rows of a batch (scene id int [L]) laid out as [B, width]: ``slot`` [L] is each row's place
+    in its scene, ``counts`` [B] the rows per scene. ``width``: the most rows a scene has (a host
+    int), or None to read it back from the device (a wait)."""
+
+    def __init__(self, scene: torch.Tensor, n_scenes: int, width: int | None):
+        scene = scene.to(torch.int64)
+        self.scene, self.n_scenes = scene, n_scenes
+        self.counts = torch.zeros(n_scenes, dtype=torch.int64, device=scene.device).index_add_(
+            0, scene, torch.ones_like(scene))
+        order = torch.argsort(scene, stable=True)
+        starts = torch.cumsum(self.counts, 0) - self.counts
+        self.slot = torch.empty_like(scene)
+        self.slot[order] = torch.arange(len(scene), device=scene.device) - starts[scene[order]]
+        if width is None:
+            width = int(self.counts.max()) if len(scene) else 0
+        self.width = width
+
+    def pad(self, values: torch.Tensor) -> torch.Tensor:
+        """[L,...] -> [B,width,...], zeros where a scene has fewer rows."""
+        out = values.new_zeros((self.n_scenes, self.width, *values.shape[1:]))
+        out[self.scene, self.slot] = values
+        return out
+
+    def unpad(self, padded: torch.Tensor) -> torch.Tensor:
+        return padded[self.scene, self.slot]
+
+
+def _assign_batch(locations, scene, centres: list, k: int, width: int | None, loc_groups=None,
+                  centre_groups=None):
     """Batched :func:`assign_nearest` with one object list per scene; a pair is allowed when it is
-    in one scene (and, with groups, when ``loc_groups[l] == centre_groups[b][g]``). Each location
-    is measured against the object slots of its own scene (the lists padded to the longest, the
-    padding at +inf), so nothing waits for the device. Returns int64 [L]: the object's index in
-    ``torch.cat(centres)``, or -1."""
-    scene = scene.to(torch.int64)
+    in one scene (and, with groups, when ``loc_groups[l] == centre_groups[b][g]``). ``width``: the
+    most locations a scene has (host int), else read back from the device. Returns int64 [L]: the
+    object's index in ``torch.cat(centres)``, or -1."""
+    rows = _SceneRows(scene, len(centres), width)
+    loc = rows.pad(locations)                                                        # [B,L,D]
     cen = pad_sequence([c.to(locations) for c in centres], batch_first=True, padding_value=_INF)
-    dist = ((locations[:, None, :] - cen[scene]) ** 2).sum(-1)                          # [L,G]
+    dist = ((loc[:, :, None, :] - cen[:, None, :, :]) ** 2).sum(-1)                  # [B,L,G]
+    valid = (torch.arange(loc.shape[1], device=loc.device) < rows.counts[:, None])[:, :, None]
     if loc_groups is not None:
-        groups = pad_sequence([g.to(loc_groups) for g in centre_groups], batch_first=True)
-        dist = torch.where(loc_groups[:, None] == groups[scene], dist, torch.full_like(dist, _INF))
-    local = _nearest(dist, scene, len(centres), k)
+        lg = rows.pad(loc_groups.to(torch.int64))
+        cg = pad_sequence([g.to(lg) for g in centre_groups], batch_first=True)
+        valid = valid & (lg[:, :, None] == cg[:, None, :])
+    dist = torch.where(valid, dist, torch.full_like(dist, _INF))
+    local = rows.unpad(_nearest_padded(dist, rows.counts, k))
     sizes = np.array([len(c) for c in centres], dtype=np.int64)
     first = small_to_device(np.cumsum(sizes) - sizes, locations.device)
-    return torch.where(local >= 0, local + first[scene], local)
+    return torch.where(local >= 0, local + first[rows.scene], local)
 
 
 def assign_boxes(locations: torch.Tensor, scene: torch.Tensor, levels: torch.Tensor, boxes: list,
-                 box_levels: list, k: int = 6) -> torch.Tensor:
+                 box_levels: list, k: int = 6, width: int | None = None) -> torch.Tensor:
     """Detection assignment of a batch: a box may use only locations of its scene on its head level.
 
     Args:
@@ -101,15 +128,19 @@ def assign_boxes(locations: torch.Tensor, scene: torch.Tensor, levels: torch.Ten
         scene: int [L] the scene of each location; levels: int [L] its level (0 = 0.16 m, 1 = 0.32 m).
         boxes: B float [G_b,6] ``(cx, cy, cz, dx, dy, dz)``; box_levels: B int [G_b] the head level
             of each box (``label2level[label]``).
+        width: the most locations a scene has (a host int, e.g. from the levels' ``batch_counts``),
+            or None to read it back from the device (a wait).
     Returns:
         int64 [L] index into ``torch.cat(boxes)``, or -1.
     """
-    return _assign_batch(locations, scene, [b[:, :3] for b in boxes], k, levels, box_levels)
+    return _assign_batch(locations, scene, [b[:, :3] for b in boxes], k, width, levels, box_levels)
 
 
-def assign_walls(locations: torch.Tensor, scene: torch.Tensor, walls: list, k: int = 6) -> torch.Tensor:
+def assign_walls(locations: torch.Tensor, scene: torch.Tensor, walls: list, k: int = 6,
+                 width: int | None = None) -> torch.Tensor:
     """Wall assignment of a batch on the layout grid (no level condition): locations [L,2] (BEV) or
-    [L,3], scene int [L], walls B float [W_b,4,3]; the centre of a wall is the mean of its corners.
-    Returns int64 [L], an index into ``torch.cat(walls)``, or -1."""
+    [L,3], scene int [L], walls B float [W_b,4,3]; the centre of a wall is the mean of its corners;
+    ``width`` as in :func:`assign_boxes`. Returns int64 [L], an index into ``torch.cat(walls)``, or
+    -1."""
     dim = locations.shape[1]
-    return _assign_batch(locations, scene, [wall_centres(w, dim) for w in walls], k)
+    return _assign_batch(locations, scene, [wall_centres(w, dim) for w in walls], k, width)

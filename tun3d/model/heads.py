@@ -137,6 +137,13 @@ class LayoutHead(nn.Module):
         below_above = values[index]
         return torch.lerp(below_above[: len(sizes)], below_above[len(sizes):], weights)
 
+    def rows_per_scene(self, x: SparseTensor, n_scenes: int) -> tuple[int, ...]:
+        """Locations per scene of the head's output on level ``x`` (python ints, read once per
+        coordinate set: ``SparseTensor.batch_counts``); the BEV grid's in BEV."""
+        if self.bev:
+            return x.manager.batch_counts(x.manager.bev(x.coord_key)[0], n_scenes)
+        return x.batch_counts(n_scenes)
+
     def forward(self, x: SparseTensor, quantiles: torch.Tensor | None):
         """x: the 0.32 m level; quantiles [B, n_quantiles] (None when n_quantiles = 0).
 

@@ -147,8 +147,9 @@ class TUN3D(nn.Module):
         return x
 
     def _run(self, batch: Batch):
-        """Network outputs: per level (locations [N,3] m, batch [N], reg [N,6], cls [N,C]) and the
-        layout head's (locations [M,D], batch [M], cls [M,1], reg [M,n])."""
+        """Network outputs: per level (locations [N,3] m, batch [N], reg [N,6], cls [N,C]), the
+        layout head's (locations [M,D], batch [M], cls [M,1], reg [M,n]) and the head levels
+        (SparseTensors)."""
         levels = self.neck(self.backbone(self._network_input(batch)))
         for level, stride in zip(levels, _LEVEL_STRIDES):
             if level.stride != stride:
@@ -161,7 +162,7 @@ class TUN3D(nn.Module):
         quantiles = (self.layout_head.scene_quantiles(batch.points)
                      if self.config.n_z_quantiles > 0 else None)
         layout = self.layout_head(levels[_LAYOUT_LEVEL], quantiles)
-        return det, layout
+        return det, layout, levels
 
     def _dataset_table(self, kind: str, dataset: str, device) -> torch.Tensor:
         """A per-dataset table on ``device``, by ``kind``: "columns" int64 [C_dataset] is
@@ -203,10 +204,11 @@ class TUN3D(nn.Module):
         """Training losses of a batch (see the class docstring and ``tun3d.model.losses``).
 
         The whole batch is assigned and reduced at once (no per-scene loop) and, on a prepared
-        batch (:meth:`prepare`), without a wait for the device: every location's terms are
-        computed, the background's masked out, and the normalisers stay on the device."""
+        batch (:meth:`prepare`), without a wait for the device: the assignment's padded widths
+        come from the levels' rows per scene (which ``prepare`` reads), every location's terms
+        are computed with the background's masked out, and the normalisers stay on the device."""
         batch = self._batch(batch)
-        det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
+        det, (wall_loc, wall_batch, wall_cls, wall_reg), levels = self._run(batch)
         device = wall_cls.device
         specs = [self.config.dataset_of(scene) for scene in batch.scenes]
         columns = [self._dataset_table("columns", s.name, device) for s in specs]
@@ -220,7 +222,12 @@ class TUN3D(nn.Module):
         level = torch.cat([torch.full_like(d[1], i) for i, d in enumerate(det)])
         box_levels = [self._dataset_table("levels", s.name, device)[labels.long()]
                       for s, labels in zip(specs, batch.labels)]
-        assigned = assign_boxes(loc, scene, level, batch.boxes, box_levels, self.config.center_k)
+        # the most locations a scene has, from the levels' rows per scene (read by prepare)
+        n_scenes = len(specs)
+        box_width = max(map(sum, zip(*(lv.batch_counts(n_scenes) for lv in levels))))
+        wall_width = max(self.layout_head.rows_per_scene(levels[_LAYOUT_LEVEL], n_scenes))
+        assigned = assign_boxes(loc, scene, level, batch.boxes, box_levels, self.config.center_k,
+                                box_width)
         pos = assigned >= 0
         # labels as columns of the union class list; index -1 (background) picks the appended n_classes
         targets = torch.cat([c[labels.long()] for c, labels in zip(columns, batch.labels)]
@@ -232,10 +239,11 @@ class TUN3D(nn.Module):
         pred = decode_boxes(loc, _masked(pos, reg.float()))
         diou = _masked(pos, diou_loss(pred, boxes[assigned]))
 
-        w_assigned = assign_walls(wall_loc, wall_batch, batch.walls, self.config.layout_k)
+        w_assigned = assign_walls(wall_loc, wall_batch, batch.walls, self.config.layout_k,
+                                  wall_width)
         w_pos = w_assigned >= 0
         # the wall focal loss counts only scenes with wall positives (the reference's rule)
-        has_walls = torch.zeros(len(specs), device=device).index_add_(0, wall_batch, w_pos.float()) > 0
+        has_walls = torch.zeros(n_scenes, device=device).index_add_(0, wall_batch, w_pos.float()) > 0
         w_focal = sigmoid_focal_loss(wall_cls, (~w_pos).long()).sum(1)
         walls = F.pad(torch.cat(batch.walls).to(device), (0, 0, 0, 0, 0, 1))
         target = self.wall_param.encode(walls[w_assigned], wall_loc)
@@ -271,7 +279,7 @@ class TUN3D(nn.Module):
             self.eval()
         try:
             batch = self._batch(batch)
-            det, (wall_loc, wall_batch, wall_cls, wall_reg) = self._run(batch)
+            det, (wall_loc, wall_batch, wall_cls, wall_reg), _ = self._run(batch)
             out = []
             n_scenes = len(batch.scenes)
             for b, scene in enumerate(batch.scenes):
