@@ -42,6 +42,12 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
     return alpha_t * (1 - p_t).pow(gamma) * bce
 
 
+def _volume(extent: torch.Tensor) -> torch.Tensor:
+    """[P,3] box extents -> [P] volumes, as products of the columns (``prod``'s backward looks
+    for zeros on the host: a wait for the device)."""
+    return extent[:, 0] * extent[:, 1] * extent[:, 2]
+
+
 def diou_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """Axis-aligned DIoU loss ``1 - IoU + |c_p - c_t|^2 / diag^2`` of paired boxes.
 
@@ -50,9 +56,9 @@ def diou_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> to
     """
     p, t = box_to_corners(pred.float()), box_to_corners(target.float())
     lo, hi = torch.maximum(p[:, :3], t[:, :3]), torch.minimum(p[:, 3:], t[:, 3:])
-    inter = (hi - lo).clamp(min=0).prod(dim=1)
-    vol_p = (p[:, 3:] - p[:, :3]).prod(dim=1)
-    vol_t = (t[:, 3:] - t[:, :3]).prod(dim=1)
+    inter = _volume((hi - lo).clamp(min=0))
+    vol_p = _volume(p[:, 3:] - p[:, :3])
+    vol_t = _volume(t[:, 3:] - t[:, :3])
     iou = inter / (vol_p + vol_t - inter).clamp(min=eps)
     centre2 = ((pred[:, :3].float() - target[:, :3].float()) ** 2).sum(dim=1)
     enclose = torch.maximum(p[:, 3:], t[:, 3:]) - torch.minimum(p[:, :3], t[:, :3])
