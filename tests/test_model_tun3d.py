@@ -191,10 +191,10 @@ def test_batched_losses_equal_per_scene_reference():
 @pytest.mark.parametrize("wall_param", ["bev", "2x3d_height", "4x3d", "pq"])
 def test_background_regression_outputs_reach_neither_losses_nor_gradients(scene, wall_param,
                                                                           monkeypatch):
-    """The regression terms run over every location, the background's against stand-in targets
-    (a unit box; an all-zero wall quad, whose "pq" normal is undefined) and masked out: raw box and
-    wall outputs of 1e4 at the background rows (exp() overflows there) leave the losses and every
-    gradient bit for bit as they were."""
+    """The positives' regression terms are gathered into lists of fixed length whose fill rows
+    (row 0, against a stand-in target: a unit box, an all-zero wall quad whose "pq" normal is
+    undefined) are masked out: raw box and wall outputs of 1e4 at the background rows (exp()
+    overflows there) leave the losses and every gradient bit for bit as they were."""
     import tun3d.model.tun3d as module
     model = _tiny(wall_param=wall_param)
     assigned = {}

@@ -32,11 +32,22 @@ _LAYOUT_LEVEL = 1
 BUILD_MAPS_FIRST = True
 
 
+def _first_rows(keep: torch.Tensor, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The True rows of ``keep`` (bool [N]) in order, as a list of fixed length ``capacity`` (a
+    host int no smaller than their count): int64 [capacity] row indices (the rows past the count
+    are 0) and bool [capacity], which of them are real. A boolean selection with no wait for the
+    device to learn its size."""
+    slot = torch.where(keep, keep.cumsum(0) - 1, capacity).clamp(max=capacity)
+    rows = torch.zeros(capacity + 1, dtype=torch.int64, device=keep.device).scatter_(
+        0, slot, torch.arange(len(keep), device=keep.device))[:capacity]
+    return rows, torch.arange(capacity, device=keep.device) < keep.sum()
+
+
 def _masked(keep: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-    """``values`` [N,...] where ``keep`` (bool [N]), else 0: a selection of rows that keeps the
-    shape (no wait for the size of a boolean selection). Its gradient is exactly 0 outside
-    ``keep``, so non-finite terms of the rows left out (the background's) reach neither the loss
-    nor the gradients when both the inputs and the outputs of a term are masked."""
+    """``values`` [N,...] where ``keep`` (bool [N]), else 0. Its gradient is exactly 0 outside
+    ``keep``, so non-finite terms of the rows left out (the fill rows of :func:`_first_rows`)
+    reach neither the loss nor the gradients when both the inputs and the outputs of a term are
+    masked."""
     return torch.where(keep.view(-1, *([1] * (values.dim() - 1))), values, 0.0)
 
 
@@ -205,8 +216,9 @@ class TUN3D(nn.Module):
 
         The whole batch is assigned and reduced at once (no per-scene loop) and, on a prepared
         batch (:meth:`prepare`), without a wait for the device: the assignment's padded widths
-        come from the levels' rows per scene (which ``prepare`` reads), every location's terms
-        are computed with the background's masked out, and the normalisers stay on the device."""
+        come from the levels' rows per scene (which ``prepare`` reads), the positives are
+        gathered into lists of a length known on the host (:func:`_first_rows`), and the
+        normalisers stay on the device."""
         batch = self._batch(batch)
         det, (wall_loc, wall_batch, wall_cls, wall_reg), levels = self._run(batch)
         device = wall_cls.device
@@ -233,11 +245,12 @@ class TUN3D(nn.Module):
         targets = torch.cat([c[labels.long()] for c, labels in zip(columns, batch.labels)]
                             + [columns[0].new_full((1,), n_classes)])
         focal = sigmoid_focal_loss(cls, targets[assigned]) * in_dataset[scene]
-        # the regression terms of every location, the background's masked out (its target the
-        # appended unit box): no set of positives whose size the host would wait for
+        # the regression terms of the positives, gathered into a list of fixed length (each
+        # object claims at most k locations; the fill rows masked out): no wait for their count
         boxes = F.pad(torch.cat(batch.boxes).to(device), (0, 0, 0, 1), value=1.0)
-        pred = decode_boxes(loc, _masked(pos, reg.float()))
-        diou = _masked(pos, diou_loss(pred, boxes[assigned]))
+        rows, real = _first_rows(pos, self.config.center_k * (len(boxes) - 1))
+        pred = decode_boxes(loc[rows], _masked(real, reg.index_select(0, rows).float()))
+        diou = _masked(real, diou_loss(pred, boxes[assigned[rows]]))
 
         w_assigned = assign_walls(wall_loc, wall_batch, batch.walls, self.config.layout_k,
                                   wall_width)
@@ -246,14 +259,15 @@ class TUN3D(nn.Module):
         has_walls = torch.zeros(n_scenes, device=device).index_add_(0, wall_batch, w_pos.float()) > 0
         w_focal = sigmoid_focal_loss(wall_cls, (~w_pos).long()).sum(1)
         walls = F.pad(torch.cat(batch.walls).to(device), (0, 0, 0, 0, 0, 1))
-        target = self.wall_param.encode(walls[w_assigned], wall_loc)
-        w_l1 = _masked(w_pos, wall_l1_loss(self.wall_param.activate(_masked(w_pos, wall_reg.float())),
-                                           target))
+        w_rows, w_real = _first_rows(w_pos, self.config.layout_k * (len(walls) - 1))
+        target = self.wall_param.encode(walls[w_assigned[w_rows]], wall_loc[w_rows])
+        raw = _masked(w_real, wall_reg.index_select(0, w_rows).float())
+        w_l1 = _masked(w_real, wall_l1_loss(self.wall_param.activate(raw), target))
         sums = LossSums(
             det_cls=(focal.sum(1) * det_w[scene]).sum(), det_pos=pos.sum(),
-            det_reg=(diou * det_w[scene]).sum(),
+            det_reg=(diou * det_w[scene[rows]]).sum(),
             layout_cls=(w_focal * (layout_w * has_walls)[wall_batch]).sum(),
-            layout_pos=w_pos.sum(), layout_reg=(w_l1 * layout_w[wall_batch]).sum())
+            layout_pos=w_pos.sum(), layout_reg=(w_l1 * layout_w[wall_batch[w_rows]]).sum())
         anchor = sum(t.sum() for _, _, r, c in det for t in (r, c)) + wall_cls.sum() + wall_reg.sum()
         return reduce_losses(sums, anchor)
 
