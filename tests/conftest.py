@@ -36,7 +36,8 @@ _WAITING_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "_unique2", "
 class _RaiseOnWaitingOps(TorchDispatchMode):
     """On CPU, raises at each torch op that would wait for the device on CUDA (``_WAITING_OPS``, a
     boolean-mask index, ``repeat_interleave`` without ``output_size``). Host-to-device copies of
-    pageable memory, which also wait, have no CPU counterpart: the CUDA run catches those."""
+    pageable memory and CUDA-only waits inside torch's own formulas (``prod``'s backward looks for
+    zeros on the host) have no CPU counterpart: the CUDA run catches those."""
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
