@@ -188,6 +188,20 @@ def test_batched_losses_equal_per_scene_reference():
         torch.testing.assert_close(a, b.float(), rtol=1e-4, atol=1e-7, msg=name)
 
 
+def test_first_rows_are_a_boolean_selection_of_fixed_length():
+    """The True rows in order, then fill rows (0) marked not real; the length is the capacity, cut
+    at the number of rows (also for none)."""
+    from tun3d.model.tun3d import _first_rows
+    gen = torch.Generator().manual_seed(0)
+    for n, capacity in ((50, 40), (50, 500), (7, 7), (0, 5)):
+        keep = torch.rand(n, generator=gen) < 0.3
+        rows, real = _first_rows(keep, capacity)
+        assert len(rows) == len(real) == min(capacity, n)
+        count = int(keep.sum())
+        assert rows[real].tolist() == keep.nonzero().squeeze(1).tolist() and int(real.sum()) == count
+        assert (rows[~real] == 0).all()
+
+
 @pytest.mark.parametrize("wall_param", ["bev", "2x3d_height", "4x3d", "pq"])
 def test_background_regression_outputs_reach_neither_losses_nor_gradients(scene, wall_param,
                                                                           monkeypatch):

@@ -33,10 +33,11 @@ BUILD_MAPS_FIRST = True
 
 
 def _first_rows(keep: torch.Tensor, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The True rows of ``keep`` (bool [N]) in order, as a list of fixed length ``capacity`` (a
-    host int no smaller than their count): int64 [capacity] row indices (the rows past the count
-    are 0) and bool [capacity], which of them are real. A boolean selection with no wait for the
+    """The True rows of ``keep`` (bool [N]) in order, as a list of fixed length ``min(capacity,
+    N)`` (``capacity``: a host int no smaller than their count): int64 row indices (the rows past
+    the count are 0) and bool, which of them are real. A boolean selection with no wait for the
     device to learn its size."""
+    capacity = min(capacity, len(keep))
     slot = torch.where(keep, keep.cumsum(0) - 1, capacity).clamp(max=capacity)
     rows = torch.zeros(capacity + 1, dtype=torch.int64, device=keep.device).scatter_(
         0, slot, torch.arange(len(keep), device=keep.device))[:capacity]
