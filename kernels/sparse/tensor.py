@@ -127,6 +127,11 @@ class CoordinateManager:
         """Rows of a set per batch item ``0..batch_size-1`` (python ints). The set's counts are
         read back once (a wait for the device) and recorded in the plan, so that
         ``build_plan(plan, derive=True)`` reads them where waiting costs nothing."""
+        counts = self._read_batch_counts(key)
+        return counts[:batch_size] + (0,) * (batch_size - len(counts))
+
+    def _read_batch_counts(self, key: int) -> tuple[int, ...]:
+        """A set's rows per batch item up to its last item with rows, read back on first use."""
         s = self._sets[key]
         if s.batch_counts is None:
             item = s.coords[:, 0].long()
@@ -136,7 +141,7 @@ class CoordinateManager:
                 counts.pop()
             s.batch_counts = tuple(counts)
             self.plan.append((("batch_counts", key), (self._signature(key),)))
-        return s.batch_counts[:batch_size] + (0,) * (batch_size - len(s.batch_counts))
+        return s.batch_counts
 
     def default_key(self, dimension: int, stride: int) -> int:
         """The first coordinate set registered at this stride (the input's own downsampling
@@ -190,7 +195,7 @@ class CoordinateManager:
                 if name[1] >= len(self._sets) or self._signature(name[1]) != sets[0]:
                     return done
                 if derive:
-                    self.batch_counts(name[1], 0)
+                    self._read_batch_counts(name[1])
                 continue
             method, n_sets = _BUILDERS[name[0]]
             if any(key >= len(self._sets) or self._signature(key) != sig

@@ -249,7 +249,7 @@ class TUN3D(nn.Module):
         # the regression terms of the positives, gathered into a list of fixed length (each
         # object claims at most k locations; the fill rows masked out): no wait for their count
         boxes = F.pad(torch.cat(batch.boxes).to(device), (0, 0, 0, 1), value=1.0)
-        rows, real = _first_rows(pos, self.config.center_k * (len(boxes) - 1))
+        rows, real = _first_rows(pos, self.config.center_k * sum(map(len, batch.boxes)))
         pred = decode_boxes(loc[rows], _masked(real, reg.index_select(0, rows).float()))
         diou = _masked(real, diou_loss(pred, boxes[assigned[rows]]))
 
@@ -260,7 +260,7 @@ class TUN3D(nn.Module):
         has_walls = torch.zeros(n_scenes, device=device).index_add_(0, wall_batch, w_pos.float()) > 0
         w_focal = sigmoid_focal_loss(wall_cls, (~w_pos).long()).sum(1)
         walls = F.pad(torch.cat(batch.walls).to(device), (0, 0, 0, 0, 0, 1))
-        w_rows, w_real = _first_rows(w_pos, self.config.layout_k * (len(walls) - 1))
+        w_rows, w_real = _first_rows(w_pos, self.config.layout_k * sum(map(len, batch.walls)))
         target = self.wall_param.encode(walls[w_assigned[w_rows]], wall_loc[w_rows])
         raw = _masked(w_real, wall_reg.index_select(0, w_rows).float())
         w_l1 = _masked(w_real, wall_l1_loss(self.wall_param.activate(raw), target))
